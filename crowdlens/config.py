@@ -1,0 +1,199 @@
+"""Frozen configuration dataclasses: the one source of defaults for the simulator.
+
+Every artifact embeds the resolved config as sorted-key JSON (``to_dict``) and its
+``config_hash``. Units are SI (metres, seconds, m/s) unless a field says otherwise.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import types
+import typing
+from dataclasses import dataclass, field
+from typing import Any, Literal, TypeVar
+
+CONFIG_SCHEMA_VERSION = 1
+
+Scenario = Literal["circle", "street", "static"]
+SCENARIOS: tuple[str, ...] = typing.get_args(Scenario)
+
+
+@dataclass(frozen=True, kw_only=True, slots=True)
+class OrcaParams:
+    """Parameters of the humans' ORCA (RVO2 semantics, CrowdNav's hard-coded values)."""
+
+    neighbor_dist: float = 10.0
+    """Agents farther than this (m, centre to centre) are ignored."""
+    max_neighbors: int = 10
+    """Each agent keeps at most this many closest neighbours."""
+    time_horizon: float = 5.0
+    """Look-ahead of the velocity obstacles (s)."""
+    radius_pad: float = 0.01
+    """Added to every radius an agent sees (m); CrowdNav's ORCA adds 0.01 m."""
+
+    def __post_init__(self) -> None:
+        if self.neighbor_dist <= 0 or self.time_horizon <= 0:
+            raise ValueError("neighbor_dist and time_horizon must be positive")
+        if self.max_neighbors < 1:
+            raise ValueError("max_neighbors must be at least 1")
+
+
+@dataclass(frozen=True, kw_only=True, slots=True)
+class SocialForceParams:
+    """Cautious social-force robot policy (paper §IV.E: low attraction, high repulsion).
+
+    v_new = v + dt·(F_goal + Σ_j F_j), clipped to v_des = ``speed_fraction``·v_pref, with
+    F_goal = goal_gain·(v_des·e_goal − v) and F_j = repulsion_strength·exp((r_i + r_j − d_ij)/repulsion_range)·n_ij.
+    The paper gives no values. Starting from CrowdNav++'s form (K = 1, A = 2, B = 1, full speed),
+    the defaults were chosen by measurement (200 episodes of 4-human circle crossing): 3× the
+    repulsion with a short range, and 60 % of v_pref — the attraction toward the goal is a
+    slow desired speed, so the force field, not the goal, dominates near people. Measured:
+    success 0.985, collision 0.0, 16.5 s mean navigation time (ORCA robot: 9.3 s).
+    """
+
+    goal_gain: float = 2.0
+    """Relaxation gain K = 1/τ toward the desired velocity (1/s); CrowdNav++ uses 1."""
+    repulsion_strength: float = 6.0
+    """Repulsion amplitude A (m/s²); CrowdNav++ uses 2."""
+    repulsion_range: float = 0.3
+    """Repulsion length scale B (m); CrowdNav++ uses 1 (which here stalls the robot near humans standing at their goals)."""
+    speed_fraction: float = 0.6
+    """Desired and maximum speed as a fraction of the robot's v_pref (cautious: < 1)."""
+    stop_distance: float = 0.05
+    """Within this surface distance (m) of a human, the velocity component toward that human is removed."""
+    cutoff: float = 3.0
+    """Humans farther than this (m, surface to surface) exert no force."""
+
+
+@dataclass(frozen=True, kw_only=True, slots=True)
+class SimConfig:
+    """The crowd simulator: scenario, agents, step rules and rewards (paper §III, §V.A; CrowdNav).
+
+    Choices the paper leaves open are documented on each field and in the README.
+    """
+
+    scenario: Scenario = "circle"
+    """``circle`` (circle crossing), ``street`` (street crossing) or ``static`` (circle with static humans)."""
+    n_humans: int = 4
+    dt: float = 0.25
+    """Simulation step (s)."""
+    time_limit: float = 25.0
+    """An episode still running when sim time reaches this (s) is truncated (timeout): at most 100 steps."""
+    circle_radius: float = 4.0
+    """Radius of the robot's (and, in ``circle``, the humans') start/goal circle (m)."""
+    inner_circle_radius: float = 2.0
+    """``static`` scenario: radius of the humans' circle (m)."""
+    static_probability: float = 0.5
+    """``static`` scenario: probability that a human never moves."""
+    street_distance: float = 8.0
+    """``street`` scenario: distance between the start and goal lines (m)."""
+    street_half_width: float = 4.0
+    """``street`` scenario: start/goal x is drawn in [−w, w] (m). Not given by the paper."""
+    perturbation: float = 0.5
+    """Uniform ±noise (m) added independently to the x and y of every start and goal."""
+    spawn_margin: float = 0.2
+    """A spawn closer than r_i + r_j + margin to a placed start or goal is redrawn (m)."""
+    human_radius: float = 0.3
+    robot_radius: float = 0.3
+    human_v_pref: float = 1.0
+    """Mean preferred speed of humans (m/s)."""
+    human_v_pref_noise: float = 0.5
+    """Humans' v_pref = human_v_pref + U[−noise, noise] (m/s)."""
+    robot_v_pref: float = 1.0
+    robot_v_pref_noise: float = 0.0
+    """Robot's v_pref = robot_v_pref + U[−noise, noise] (m/s); the paper fixes 1.0."""
+    robot_start: Literal["random", "fixed"] = "random"
+    """``random``: the robot is placed like the scenario's agents; ``fixed``: (0, −R) → (0, R), CrowdNav's rule."""
+    robot_visible: bool = True
+    """Humans see (and avoid) the robot. The paper: visible; CrowdNav's own results: invisible."""
+    human_action_quantization: bool = False
+    """Humans execute the nearest of the 81 discrete velocities (paper §V.B, demonstrations)."""
+    orca: OrcaParams = field(default_factory=OrcaParams)
+    success_reward: float = 1.0
+    collision_penalty: float = -0.25
+    discomfort_dist: float = 0.2
+    """Surface distance (m) under which the discomfort penalty applies."""
+    discomfort_penalty_factor: float = 0.5
+    """Discomfort reward = factor·(d_min − discomfort_dist)·dt (eq. 3)."""
+
+    def __post_init__(self) -> None:
+        if self.scenario not in SCENARIOS:
+            raise ValueError(f"unknown scenario {self.scenario!r}; choose one of {', '.join(SCENARIOS)}")
+        if self.n_humans < 1:
+            raise ValueError("n_humans must be at least 1")
+        if self.dt <= 0 or self.time_limit <= 0:
+            raise ValueError("dt and time_limit must be positive")
+        if self.robot_start not in ("random", "fixed"):
+            raise ValueError("robot_start must be 'random' or 'fixed'")
+        if not 0.0 <= self.static_probability <= 1.0:
+            raise ValueError("static_probability must be in [0, 1]")
+
+    @property
+    def max_steps(self) -> int:
+        """Number of steps after which an episode times out."""
+        return int(round(self.time_limit / self.dt))
+
+
+PRESETS: dict[str, dict[str, Any]] = {
+    "paper": {},
+    # CrowdNav's env.config: robot fixed at (0, -4) -> (0, 4), invisible, 5 humans, no speed noise.
+    "crowdnav": {
+        "robot_start": "fixed",
+        "robot_visible": False,
+        "n_humans": 5,
+        "human_v_pref_noise": 0.0,
+        "perturbation": 0.5,
+    },
+}
+
+
+def sim_config_from_preset(preset: str, **overrides: Any) -> SimConfig:
+    """The preset's SimConfig with ``overrides`` applied (None values are ignored)."""
+    if preset not in PRESETS:
+        raise ValueError(f"unknown preset {preset!r}; choose one of {', '.join(PRESETS)}")
+    values = {**PRESETS[preset], **{k: v for k, v in overrides.items() if v is not None}}
+    return SimConfig(**values)
+
+
+# --------------------------------------------------------------------------- serialization
+
+T = TypeVar("T")
+
+
+def to_dict(cfg: Any) -> dict[str, Any]:
+    """A config dataclass as a plain nested dict."""
+    return dataclasses.asdict(cfg)
+
+
+def to_json(cfg: Any) -> str:
+    """Canonical sorted-key JSON of a config."""
+    return json.dumps(to_dict(cfg), sort_keys=True, separators=(",", ":"))
+
+
+def config_hash(cfg: Any) -> str:
+    """sha256 of the canonical JSON, 12 hex characters."""
+    return hashlib.sha256(to_json(cfg).encode()).hexdigest()[:12]
+
+
+def from_dict(cls: type[T], data: dict[str, Any]) -> T:
+    """Rebuild a config dataclass from ``to_dict`` output; unknown or missing keys are errors."""
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
+    unknown = set(data) - names
+    if unknown:
+        raise ValueError(f"{cls.__name__}: unknown keys {sorted(unknown)}")
+    missing = names - set(data)
+    if missing:
+        raise ValueError(f"{cls.__name__}: missing keys {sorted(missing)}")
+    values: dict[str, Any] = {}
+    for name in names:
+        value = data[name]
+        hint = hints[name]
+        if dataclasses.is_dataclass(hint) and isinstance(value, dict):
+            value = from_dict(hint, value)  # type: ignore[arg-type]
+        elif typing.get_origin(hint) in (tuple,) or (isinstance(hint, types.GenericAlias) and hint.__origin__ is tuple):
+            value = tuple(value)
+        values[name] = value
+    return cls(**values)

@@ -1,0 +1,1 @@
+"""Datasets: MCAP demonstration files and the transition arrays models train on."""

@@ -1,0 +1,98 @@
+"""Provenance of artifacts: who made a file, from what, with which config; atomic writes.
+
+Every artifact (MCAP, checkpoint, parquet, rrd) carries a manifest built here: the
+crowdlens version, the config and its hash, the seed, and the sha256 of its inputs.
+Timestamps never enter data that tests compare.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import os
+import sys
+import tempfile
+from collections.abc import Iterator, Mapping
+from pathlib import Path
+from typing import Any
+
+from crowdlens import __version__
+
+
+class CrowdlensError(Exception):
+    """A user-facing error: the message is one line saying what is wrong and what to do."""
+
+
+def file_sha256(path: str | os.PathLike[str], chunk_size: int = 1 << 20) -> str:
+    """Hex sha256 of a file's bytes."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as handle:
+        while block := handle.read(chunk_size):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def bytes_sha256(data: bytes) -> str:
+    return hashlib.sha256(data).hexdigest()
+
+
+def build_manifest(
+    *,
+    kind: str,
+    config: Mapping[str, Any],
+    config_hash: str,
+    seed: int | None,
+    inputs: Mapping[str, str] | None = None,
+    extra: Mapping[str, Any] | None = None,
+) -> dict[str, Any]:
+    """The provenance record of an artifact.
+
+    Args:
+        kind: what the artifact is (``dataset``, ``policy``, ``flow``, ``ldm``, ``eval``...).
+        config: the resolved config as a plain dict.
+        config_hash: its hash (``crowdlens.config.config_hash``).
+        seed: the root seed, if any.
+        inputs: name → sha256 of every input file (datasets, parent checkpoints).
+        extra: further kind-specific fields.
+    """
+    import numpy as np
+
+    manifest: dict[str, Any] = {
+        "kind": kind,
+        "crowdlens_version": __version__,
+        "python": sys.version.split()[0],
+        "numpy": np.__version__,
+        "config": dict(config),
+        "config_hash": config_hash,
+        "seed": seed,
+        "inputs": dict(inputs or {}),
+    }
+    if extra:
+        manifest.update(extra)
+    return manifest
+
+
+@contextlib.contextmanager
+def atomic_path(final_path: str | os.PathLike[str]) -> Iterator[Path]:
+    """Yield a temporary path beside ``final_path``; rename it into place only on success.
+
+    An interrupted or failed write leaves no file at ``final_path`` (and removes the
+    temporary), so a file that exists under its final name is always complete.
+    """
+    final = Path(final_path)
+    final.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp_name = tempfile.mkstemp(prefix=f".{final.name}.", suffix=".part", dir=final.parent)
+    os.close(fd)
+    tmp = Path(tmp_name)
+    try:
+        yield tmp
+        os.replace(tmp, final)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+def atomic_write_bytes(final_path: str | os.PathLike[str], data: bytes) -> None:
+    """Write ``data`` to ``final_path`` atomically."""
+    with atomic_path(final_path) as tmp:
+        tmp.write_bytes(data)

@@ -1,0 +1,1 @@
+"""The crowd simulator: pure numpy (no torch), batched over episodes."""

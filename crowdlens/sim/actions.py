@@ -1,0 +1,55 @@
+"""The 81 discrete holonomic actions of the paper's eq. 4, in CrowdNav's order.
+
+Index 0 is stop; then for each heading jπ/8 (j = 0..15, world frame) the five speeds
+(e^{(i+1)/5} − 1)/(e − 1)·v_pref, i = 0..4 (rotation-major, speed-minor), as CrowdNav's
+``build_action_space`` enumerates them.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import NDArray
+
+N_ACTIONS = 81
+N_SPEEDS = 5
+N_HEADINGS = 16
+
+SPEED_FRACTIONS: NDArray[np.float64] = (np.exp((np.arange(N_SPEEDS) + 1) / N_SPEEDS) - 1.0) / (np.e - 1.0)
+"""The five speeds as fractions of v_pref: 0.128851, 0.286231, 0.478454, 0.713236, 1.0."""
+HEADINGS: NDArray[np.float64] = np.arange(N_HEADINGS) * (2.0 * np.pi / N_HEADINGS)
+
+
+def unit_action_table() -> NDArray[np.float64]:
+    """(81, 2) action velocities for v_pref = 1 (m/s, world frame)."""
+    speeds = np.tile(SPEED_FRACTIONS, N_HEADINGS)  # (80,) speed-minor
+    headings = np.repeat(HEADINGS, N_SPEEDS)  # (80,) rotation-major
+    moving = np.stack([speeds * np.cos(headings), speeds * np.sin(headings)], axis=-1)
+    return np.concatenate([np.zeros((1, 2)), moving], axis=0)
+
+
+_UNIT_TABLE = unit_action_table()
+
+
+def action_velocities(actions: NDArray[np.integer], v_pref: NDArray[np.floating] | float) -> NDArray[np.float64]:
+    """Velocities (…, 2) in m/s of action indices (…,) for preferred speeds v_pref (…,)."""
+    return _UNIT_TABLE[np.asarray(actions)] * np.asarray(v_pref, dtype=np.float64)[..., None]
+
+
+def quantize_velocities(velocities: NDArray[np.floating], v_pref: NDArray[np.floating] | float) -> NDArray[np.int64]:
+    """Index (…,) of the action nearest (Euclidean, in velocity space) to each velocity (…, 2).
+
+    Speeds are scaled by each agent's v_pref, so the table is the agent's own action set.
+    """
+    velocities = np.asarray(velocities, dtype=np.float64)
+    scale = np.asarray(v_pref, dtype=np.float64)[..., None, None]
+    table = _UNIT_TABLE * scale  # (…, 81, 2)
+    dist2 = np.sum((velocities[..., None, :] - table) ** 2, axis=-1)  # (…, 81)
+    return np.argmin(dist2, axis=-1)
+
+
+def quantize_to_action_velocities(
+    velocities: NDArray[np.floating], v_pref: NDArray[np.floating] | float
+) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
+    """The nearest action indices and their velocities, (…,) and (…, 2)."""
+    actions = quantize_velocities(velocities, v_pref)
+    return actions, action_velocities(actions, v_pref)

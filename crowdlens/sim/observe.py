@@ -1,0 +1,77 @@
+"""Observations: the joint state and CrowdNav's ego-centric transform.
+
+World frame: x right, y up, metres. The robot's full state row is
+(px, py, vx, vy, radius, gx, gy, v_pref, theta); a human's observable row is
+(px, py, vx, vy, radius).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+ROBOT_FIELDS: tuple[str, ...] = ("px", "py", "vx", "vy", "radius", "gx", "gy", "v_pref", "theta")
+HUMAN_FIELDS: tuple[str, ...] = ("px", "py", "vx", "vy", "radius")
+EGO_FIELDS: tuple[str, ...] = (
+    "dg", "v_pref", "theta", "radius", "vx", "vy",
+    "px1", "py1", "vx1", "vy1", "radius1", "da", "radius_sum",
+)  # fmt: skip
+SELF_DIM = 6
+"""The first six ego features describe the robot; the remaining seven one human."""
+EGO_DIM = len(EGO_FIELDS)
+
+
+@dataclass(frozen=True, slots=True)
+class JointObservation:
+    """What the robot observes at one step, batched over B episodes.
+
+    Attributes:
+        robot: (B, 9) robot full state, world frame.
+        humans: (B, N, 5) humans' observable states, world frame; padded rows are zero.
+        human_mask: (B, N) True for real humans, False for padding.
+    """
+
+    robot: NDArray[np.float64]
+    humans: NDArray[np.float64]
+    human_mask: NDArray[np.bool_]
+
+    @property
+    def batch_size(self) -> int:
+        return int(self.robot.shape[0])
+
+
+def ego_rows(robot: NDArray[np.floating], humans: NDArray[np.floating]) -> NDArray[np.floating]:
+    """CrowdNav's ``rotate``: (…, 9) robot states and (…, N, 5) humans → (…, N, 13) ego rows.
+
+    The frame's origin is the robot and its x axis points from the robot to its goal.
+    Features, in order: dg (distance to goal), v_pref, theta (0: holonomic), radius, robot
+    velocity (2, rotated), human position relative to the robot (2, rotated), human
+    velocity (2, rotated), human radius, robot–human centre distance, radius sum.
+    Works on numpy float32 or float64 arrays; the dtype of ``robot`` is kept.
+    """
+    dtype = np.result_type(robot.dtype, np.float32)
+    robot = robot.astype(dtype, copy=False)
+    humans = humans.astype(dtype, copy=False)
+    px, py, vx, vy, radius, gx, gy, v_pref = (robot[..., k] for k in range(8))
+    dx, dy = gx - px, gy - py
+    rot = np.arctan2(dy, dx)
+    cos, sin = np.cos(rot)[..., None], np.sin(rot)[..., None]  # (…, 1) broadcast over humans
+    out = np.empty(humans.shape[:-1] + (EGO_DIM,), dtype=dtype)
+    out[..., 0] = np.hypot(dx, dy)[..., None]
+    out[..., 1] = v_pref[..., None]
+    out[..., 2] = 0.0  # holonomic: heading is not a state variable
+    out[..., 3] = radius[..., None]
+    out[..., 4] = vx[..., None] * cos + vy[..., None] * sin
+    out[..., 5] = vy[..., None] * cos - vx[..., None] * sin
+    rel_x = humans[..., 0] - px[..., None]
+    rel_y = humans[..., 1] - py[..., None]
+    out[..., 6] = rel_x * cos + rel_y * sin
+    out[..., 7] = rel_y * cos - rel_x * sin
+    out[..., 8] = humans[..., 2] * cos + humans[..., 3] * sin
+    out[..., 9] = humans[..., 3] * cos - humans[..., 2] * sin
+    out[..., 10] = humans[..., 4]
+    out[..., 11] = np.hypot(rel_x, rel_y)
+    out[..., 12] = radius[..., None] + humans[..., 4]
+    return out

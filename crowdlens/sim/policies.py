@@ -1,0 +1,76 @@
+"""Robot policies with one interface: a batch of joint observations → (B, 2) velocities."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+from numpy.typing import NDArray
+
+from crowdlens.config import OrcaParams, SocialForceParams
+from crowdlens.sim.dynamics import clip_speed
+from crowdlens.sim.observe import JointObservation
+from crowdlens.sim.orca import orca_velocities
+from crowdlens.sim.social_force import social_force_velocities
+
+
+class RobotPolicy(Protocol):
+    """Maps a batch of observations to commanded robot velocities (m/s, world frame)."""
+
+    name: str
+
+    def __call__(self, obs: JointObservation) -> NDArray[np.float64]: ...
+
+
+@dataclass(frozen=True, slots=True)
+class OrcaExpert:
+    """The ORCA expert robot: the robot's own RVO2-style step (CrowdNav's ORCA policy).
+
+    The robot sees every human (position, velocity, radius); all radii it sees are padded by
+    ``orca.radius_pad + safety_space``. Its preferred velocity is goal − position, clipped to v_pref.
+    """
+
+    dt: float
+    orca: OrcaParams = field(default_factory=OrcaParams)
+    safety_space: float = 0.0
+    """Extra clearance the robot keeps (m); CrowdNav uses 0 (visible robot) or 0.15 (invisible)."""
+    name: str = "orca"
+
+    def __call__(self, obs: JointObservation) -> NDArray[np.float64]:
+        robot = obs.robot
+        batch, n_humans = obs.humans.shape[:2]
+        positions = np.concatenate([robot[:, None, 0:2], obs.humans[:, :, 0:2]], axis=1)
+        velocities = np.concatenate([robot[:, None, 2:4], obs.humans[:, :, 2:4]], axis=1)
+        radii = np.concatenate([robot[:, 4:5], obs.humans[:, :, 4]], axis=1)
+        pref = np.zeros_like(positions)
+        pref[:, 0] = clip_speed(robot[:, 5:7] - robot[:, 0:2], robot[:, 7])
+        max_speeds = np.ones((batch, 1 + n_humans))
+        max_speeds[:, 0] = robot[:, 7]
+        active = np.concatenate([np.ones((batch, 1), dtype=bool), obs.human_mask], axis=1)
+        new = orca_velocities(
+            positions,
+            velocities,
+            radii,
+            pref,
+            max_speeds,
+            neighbor_dist=self.orca.neighbor_dist,
+            max_neighbors=self.orca.max_neighbors,
+            time_horizon=self.orca.time_horizon,
+            dt=self.dt,
+            safety_space=np.full(radii.shape, self.orca.radius_pad + self.safety_space),
+            active=active,
+        )
+        return new[:, 0]
+
+
+@dataclass(frozen=True, slots=True)
+class SocialForcePolicy:
+    """The cautious social-force policy of §IV.E (see ``crowdlens.sim.social_force``)."""
+
+    dt: float
+    params: SocialForceParams = field(default_factory=SocialForceParams)
+    name: str = "force"
+
+    def __call__(self, obs: JointObservation) -> NDArray[np.float64]:
+        return social_force_velocities(obs, self.params, self.dt)
