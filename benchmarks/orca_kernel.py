@@ -2,7 +2,7 @@
 
 Usage::
 
-    python benchmarks/orca_kernel.py [--batches 1 256] [--agents 6] [--json]
+    python benchmarks/orca_kernel.py [--json] [--batches 1,256] [--agents 6]
 
 Reports the first call in this process (numba compile, or cache load when the on-disk
 cache is warm) and the steady-state time per call for each batch size, on random
@@ -51,36 +51,36 @@ def _time_per_call(args: tuple[np.ndarray, ...], min_seconds: float = 0.5) -> fl
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--batches", type=int, nargs="+", default=[1, 256])
-    parser.add_argument("--agents", type=int, default=6)
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--batches", default="1,256", help="comma-separated batch sizes")
+    parser.add_argument("--agents", default="6", help="comma-separated agents per episode")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--json", action="store_true", help="print one JSON object instead of text")
+    parser.add_argument("--json", action="store_true", help="print a JSON list of records")
     opts = parser.parse_args()
+    batches = [int(b) for b in opts.batches.split(",")]
+    agents = [int(a) for a in opts.agents.split(",")]
 
     rng = np.random.default_rng(opts.seed)
     t0 = time.perf_counter()
-    orca_velocities(*_crowd(rng, 1, opts.agents))
+    orca_velocities(*_crowd(rng, 1, agents[0]))
     first_call_s = time.perf_counter() - t0
 
-    rows = []
-    for b in opts.batches:
-        per_call = _time_per_call(_crowd(rng, b, opts.agents))
-        rows.append({"batch": b, "agents": opts.agents, "us_per_call": per_call * 1e6,
-                     "us_per_agent": per_call * 1e6 / (b * opts.agents)})  # fmt: skip
-    result = {
-        "first_call_s": first_call_s,
-        "numba": numba.__version__,
-        "numpy": np.__version__,
-        "python": platform.python_version(),
-        "rows": rows,
-    }
+    records = []
+    for a in agents:
+        for b in batches:
+            per_call = _time_per_call(_crowd(rng, b, a))
+            records.append({
+                "batch": b, "agents": a, "us_per_call": per_call * 1e6,
+                "us_per_agent": per_call * 1e6 / (b * a), "first_call_s": first_call_s,
+                "numba": numba.__version__, "numpy": np.__version__, "python": platform.python_version(),
+            })  # fmt: skip
     if opts.json:
-        print(json.dumps(result, indent=2))
+        print(json.dumps(records, indent=2))
         return
-    print(f"first call (compile or cache load): {first_call_s * 1e3:.1f} ms")
-    for r in rows:
-        print(f"B={r['batch']:5d} A={r['agents']}: {r['us_per_call']:9.2f} µs/call  ({r['us_per_agent']:.3f} µs/agent)")
+    print(f"first call (compile, or cache load when warm): {first_call_s * 1e3:.1f} ms")
+    print(f"{'batch':>6} {'agents':>6} {'µs/call':>10} {'µs/agent':>9}")
+    for r in records:
+        print(f"{r['batch']:6d} {r['agents']:6d} {r['us_per_call']:10.2f} {r['us_per_agent']:9.3f}")
 
 
 if __name__ == "__main__":
