@@ -74,8 +74,10 @@ def preferred_velocities(state: CrowdState) -> NDArray[np.float64]:
 
 def human_velocities(state: CrowdState, cfg: SimConfig) -> NDArray[np.float64]:
     """(B, A, 2) new ORCA velocities of the humans (column 0, the robot, is left zero)."""
-    visible = np.ones_like(state.active)
-    visible[:, 0] = cfg.robot_visible
+    visible = None
+    if not cfg.robot_visible:
+        visible = np.ones_like(state.active)
+        visible[:, 0] = False
     velocities = orca_velocities(
         state.positions,
         state.velocities,
@@ -86,14 +88,15 @@ def human_velocities(state: CrowdState, cfg: SimConfig) -> NDArray[np.float64]:
         max_neighbors=cfg.orca.max_neighbors,
         time_horizon=cfg.orca.time_horizon,
         dt=cfg.dt,
-        safety_space=np.full(state.radii.shape, cfg.orca.radius_pad),
+        safety_space=cfg.orca.radius_pad,
         visible=visible,
         active=state.active,
     )
-    velocities[:, 0] = 0.0
     if cfg.human_action_quantization:
         _, velocities = quantize_to_action_velocities(velocities, state.v_pref)
-    return np.where((state.static | ~state.active)[..., None], 0.0, velocities)
+    velocities[:, 0] = 0.0
+    velocities[state.static | ~state.active] = 0.0
+    return velocities
 
 
 @numba.njit(cache=True, fastmath=False)

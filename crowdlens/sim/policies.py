@@ -38,16 +38,22 @@ class OrcaExpert:
     name: str = "orca"
 
     def __call__(self, obs: JointObservation) -> NDArray[np.float64]:
-        robot = obs.robot
-        batch, n_humans = obs.humans.shape[:2]
-        positions = np.concatenate([robot[:, None, 0:2], obs.humans[:, :, 0:2]], axis=1)
-        velocities = np.concatenate([robot[:, None, 2:4], obs.humans[:, :, 2:4]], axis=1)
-        radii = np.concatenate([robot[:, 4:5], obs.humans[:, :, 4]], axis=1)
+        robot, humans = obs.robot, obs.humans
+        batch, n_agents = humans.shape[0], 1 + humans.shape[1]
+        positions = np.empty((batch, n_agents, 2))
+        velocities = np.empty((batch, n_agents, 2))
+        radii = np.empty((batch, n_agents))
+        active = np.empty((batch, n_agents), dtype=bool)
+        positions[:, 0], positions[:, 1:] = robot[:, 0:2], humans[:, :, 0:2]
+        velocities[:, 0], velocities[:, 1:] = robot[:, 2:4], humans[:, :, 2:4]
+        radii[:, 0], radii[:, 1:] = robot[:, 4], humans[:, :, 4]
+        active[:, 0], active[:, 1:] = True, obs.human_mask
+        # Only the robot's own row matters: others' preferred velocities and speeds do not
+        # enter agent 0's result, so they are left at zero.
         pref = np.zeros_like(positions)
         pref[:, 0] = clip_speed(robot[:, 5:7] - robot[:, 0:2], robot[:, 7])
-        max_speeds = np.ones((batch, 1 + n_humans))
+        max_speeds = np.zeros((batch, n_agents))
         max_speeds[:, 0] = robot[:, 7]
-        active = np.concatenate([np.ones((batch, 1), dtype=bool), obs.human_mask], axis=1)
         new = orca_velocities(
             positions,
             velocities,
@@ -58,7 +64,7 @@ class OrcaExpert:
             max_neighbors=self.orca.max_neighbors,
             time_horizon=self.orca.time_horizon,
             dt=self.dt,
-            safety_space=np.full(radii.shape, self.orca.radius_pad + self.safety_space),
+            safety_space=self.orca.radius_pad + self.safety_space,
             active=active,
         )
         return new[:, 0]

@@ -1,0 +1,180 @@
+"""Frozen training configs: the one source of defaults for CQL, the flow and the LDM.
+
+Each field's docstring gives its unit and the source of its default:
+[P] the paper (§IV–V), [CN] CrowdNav / RGL configs, [D3] d3rlpy, [LDM2] the LDM authors' code,
+[ALG] ``shared/reference/algorithms.md`` recommendations, [MEAS] our timing measurements on the
+2-core CPU (the whole paper training set must fit in ≈ 20 min, see ``benchmarks/train.py``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+EncoderKind = Literal["sarl", "gcn"]
+ENCODER_KINDS: tuple[str, ...] = ("sarl", "gcn")
+
+
+def _check_cadence(log_every: int, checkpoint_every: int) -> None:
+    if log_every < 1 or checkpoint_every < 1:
+        raise ValueError("log_every and checkpoint_every must be at least 1")
+    # Resume restarts at a checkpoint; metrics are averaged over log intervals, so a
+    # checkpoint must close an interval for a resumed run to log exactly what an
+    # uninterrupted one logs.
+    if checkpoint_every % log_every:
+        raise ValueError("checkpoint_every must be a multiple of log_every")
+
+
+@dataclass(frozen=True, kw_only=True, slots=True)
+class CQLConfig:
+    """Discrete CQL(H) on the 81-action DQN (paper §IV.C, eq. 6; Kumar et al. 2020).
+
+    loss = alpha · mean_s[logsumexp_a Q(s, a) − Q(s, a_data)] + Huber(Q(s, a_data) − y),
+    y = r + γ^(dt·v_pref) · Q_targ(s', argmax_a' Q(s', a')) · (1 − terminal)  (Double DQN).
+    """
+
+    alpha: float = 0.1
+    """Weight of the conservative term [P §IV.F]. The reward scale fixes its effective strength."""
+    gamma: float = 0.9
+    """Discount per second of travel at v_pref: the step discount is gamma^(dt·v_pref) [P eq. 1, CN]."""
+    lr: float = 3e-4
+    """Adam learning rate; the top of [ALG]'s 5e-5…3e-4 range, because the step budget is small [MEAS]."""
+    adam_eps: float = 1e-8
+    """Adam epsilon [D3 default]."""
+    batch_size: int = 256
+    """Transitions per gradient step [ALG 128–256]."""
+    n_steps: int = 10_000
+    """Gradient steps: ≈ 100 epochs of a 25k-transition dataset; ≈ 2 min for SARL on 2 cores [MEAS]."""
+    target_update_interval: int = 200
+    """Gradient steps between hard copies of the online net into the target net. Each copy is one
+    fitted-Q iteration, so the budget has to hold many more copies than the ≈ 40-step episodes are
+    long: 50 copies here (d3rlpy's 8000 is meant for millions of steps) [MEAS]."""
+    huber_delta: float = 1.0
+    """Threshold of the smooth-L1 TD loss [D3]."""
+    grad_clip_norm: float = 10.0
+    """Global gradient-norm clip [ALG]."""
+    head_dims: tuple[int, ...] = (150, 100, 100)
+    """Hidden sizes of the Q head, CrowdNav's mlp3 [CN]."""
+    sarl_mlp1_dims: tuple[int, ...] = (150, 100)
+    """SARL mlp1 [CN policy.config]."""
+    sarl_mlp2_dims: tuple[int, ...] = (100, 50)
+    """SARL mlp2 [CN]."""
+    sarl_attention_dims: tuple[int, ...] = (100, 100)
+    """SARL attention MLP hidden sizes (then a scalar score) [CN]."""
+    gcn_embed_dims: tuple[int, ...] = (64, 32)
+    """RGL w_r / w_h sizes; the last one is the node width X = latent_dim [CN: RGL gcn config]."""
+    gcn_layers: int = 2
+    """Graph-convolution layers [CN: RGL num_layer]."""
+    gcn_randn_init: bool = False
+    """Draw W_a, W_l from RGL's unscaled randn instead of the scaled default (see ``GCNEncoder``)."""
+    log_every: int = 100
+    """Gradient steps per logged metrics row (metrics are averaged over the interval)."""
+    checkpoint_every: int = 2_000
+    """Gradient steps between resumable checkpoints (multiple of ``log_every``)."""
+
+    def __post_init__(self) -> None:
+        if self.alpha < 0:
+            raise ValueError("alpha must be non-negative")
+        if not 0.0 < self.gamma <= 1.0:
+            raise ValueError("gamma must be in (0, 1]")
+        if self.lr <= 0 or self.batch_size < 1 or self.n_steps < 1 or self.target_update_interval < 1:
+            raise ValueError("lr, batch_size, n_steps and target_update_interval must be positive")
+        _check_cadence(self.log_every, self.checkpoint_every)
+
+
+@dataclass(frozen=True, kw_only=True, slots=True)
+class FlowConfig:
+    """Conditional NSF p(h | a) on the frozen policy latent, z-scored (paper §IV.D, ref. [23])."""
+
+    num_layers: int = 3
+    """Spline layers, separated by reverse permutations [ALG 3–5; the low end for time, MEAS]."""
+    hidden_features: int = 128
+    """MADE width per layer [ALG]."""
+    num_blocks: int = 2
+    """Residual blocks per MADE [nflows default]."""
+    num_bins: int = 8
+    """Rational-quadratic spline bins K [ALG]."""
+    tail_bound: float = 5.0
+    """Spline interval [−B, B] on the z-scored latent; linear (identity) tails outside [ALG]."""
+    context_dim: int = 16
+    """Size of the learned action embedding (one-hot 81 → 16) [ALG]."""
+    lr: float = 1e-3
+    """Initial Adam learning rate; cosine-decayed to ``lr_final`` over ``max_steps`` [ALG]."""
+    lr_final: float = 1e-4
+    """Final learning rate [ALG]."""
+    batch_size: int = 512
+    """Pairs per step [ALG]."""
+    max_steps: int = 1_000
+    """Step budget: ≈ 23 epochs of 22k training pairs, ≈ 1 min [ALG 20–50 epochs, MEAS]."""
+    eval_every: int = 100
+    """Steps between held-out NLL evaluations (and metric rows)."""
+    patience: int = 4
+    """Stop after this many evaluations without a held-out improvement; the best state is kept."""
+    heldout_fraction: float = 0.1
+    """Share of episodes held out for the NLL (episode-level split, at least one episode)."""
+    grad_clip_norm: float = 5.0
+    """Global gradient-norm clip [ALG]."""
+
+    def __post_init__(self) -> None:
+        if self.num_layers < 1 or self.hidden_features < 1 or self.num_bins < 2:
+            raise ValueError("num_layers, hidden_features must be positive and num_bins at least 2")
+        if self.tail_bound <= 0 or self.lr <= 0 or self.lr_final <= 0:
+            raise ValueError("tail_bound, lr and lr_final must be positive")
+        if not 0.0 < self.heldout_fraction < 1.0:
+            raise ValueError("heldout_fraction must be in (0, 1)")
+        if self.max_steps < 1 or self.eval_every < 1 or self.patience < 1 or self.batch_size < 1:
+            raise ValueError("max_steps, eval_every, patience and batch_size must be positive")
+
+
+@dataclass(frozen=True, kw_only=True, slots=True)
+class LDMConfig:
+    """Lyapunov density model G(h, a) on the frozen latent (paper §IV.D, eqs. 10–11; Kang et al. 2022).
+
+    loss = mean (G(h, a) − B)² + beta · mean[G(h, a_data) + logsumexp_a(−G(h, a))],
+    B = E at terminal steps, else max{E, G_targ(h', argmin_a' G(h', a'))}, E = clip(−log p(h, a)).
+    """
+
+    hidden_dims: tuple[int, ...] = (256, 256)
+    """Hidden sizes of the G MLP (ReLU, linear output) [ALG]."""
+    beta: float = 0.1
+    """Weight of the conservative term [P §IV.F]."""
+    gamma: float = 1.0
+    """Discount in Fisac's form B = (1 − γ)E + γ·max{E, G'}; 1.0 is the paper's undiscounted
+    backup [P eq. 11, LDM2]."""
+    lr: float = 3e-4
+    """Adam learning rate; [LDM2] uses 1e-4 for 150k steps, the budget here is 12k [MEAS]."""
+    batch_size: int = 1024
+    """Transitions per step [LDM2]."""
+    warm_start_steps: int = 2_000
+    """Steps regressing G(h, a_data) onto E (plus the beta term) before the backups start, so the
+    sticky-upward max backup starts from G ≈ E [ALG]."""
+    n_steps: int = 10_000
+    """Backup steps after the warm start [MEAS: ≈ 1 min together]."""
+    tau: float = 0.005
+    """Polyak rate of the target network per step [LDM2]."""
+    label_clip_sigmas: float = 5.0
+    """Labels are clipped to [min E − kσ, max E + kσ] over the flow's training pairs [ALG]."""
+    grad_clip_norm: float = 10.0
+    """Global gradient-norm clip."""
+    threshold_ks: tuple[float, ...] = (-1.5, -0.5, 0.0, 0.5)
+    """k values of δ = m + kσ whose fallback shares are reported [P §V.B, Fig. 4]."""
+    log_every: int = 100
+    """Steps per logged metrics row."""
+    checkpoint_every: int = 2_000
+    """Steps between resumable checkpoints (multiple of ``log_every``)."""
+
+    def __post_init__(self) -> None:
+        if self.beta < 0 or not 0.0 < self.gamma <= 1.0 or not 0.0 < self.tau <= 1.0:
+            raise ValueError("beta must be non-negative, gamma and tau in (0, 1]")
+        if self.lr <= 0 or self.batch_size < 1 or self.n_steps < 0 or self.warm_start_steps < 0:
+            raise ValueError("lr and batch_size must be positive, step counts non-negative")
+        if self.n_steps + self.warm_start_steps < 1:
+            raise ValueError("the LDM needs at least one step")
+        if self.label_clip_sigmas <= 0:
+            raise ValueError("label_clip_sigmas must be positive")
+        _check_cadence(self.log_every, self.checkpoint_every)
+
+    @property
+    def total_steps(self) -> int:
+        """Warm-start plus backup steps."""
+        return self.warm_start_steps + self.n_steps
