@@ -164,8 +164,7 @@ def test_mixed_human_counts_in_one_batch_equal_separate_runs():
     np.testing.assert_array_equal(obs.human_mask.sum(axis=1), [2, 5, 3])
     mixed = []
     while not env.done.all():
-        velocity, _ = controller(obs)
-        obs, _ = env.step(velocity)
+        obs, _ = env.step(controller(obs).velocity)
         mixed.append(obs.robot)
     mixed = np.stack(mixed, axis=1)
     for row, (cfg, seed) in enumerate(zip(cfgs, [10, 11, 12], strict=True)):

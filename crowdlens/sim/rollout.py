@@ -3,7 +3,8 @@
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -12,6 +13,7 @@ from crowdlens.config import SimConfig
 from crowdlens.sim.actions import quantize_to_action_velocities
 from crowdlens.sim.dynamics import Event
 from crowdlens.sim.env import CrowdEnv
+from crowdlens.sim.observe import JointObservation
 from crowdlens.sim.policies import RobotPolicy
 
 OUTCOMES: tuple[str, ...] = ("success", "collision", "timeout")
@@ -85,20 +87,100 @@ class EpisodeRecord:
         return int(np.count_nonzero((self.d_min < 0.2) & (self.d_min >= 0.0)))
 
 
-Controller = Callable[..., tuple[NDArray[np.float64], NDArray[np.int64]]]
+@dataclass(frozen=True, slots=True)
+class Command:
+    """What a controller tells the robot at one step, for B episodes.
+
+    Attributes:
+        velocity: (B, 2) commanded velocity (m/s, world frame).
+        action: (B,) executed action index, −1 for a continuous command.
+        trace: extra per-episode values to keep for every step (name → (B, ...) array),
+            e.g. a detector's score; returned by ``run_batch_traced``.
+    """
+
+    velocity: NDArray[np.float64]
+    action: NDArray[np.int64]
+    trace: dict[str, NDArray[Any]] = field(default_factory=dict)
+
+
+Controller = Callable[[JointObservation], Command]
 
 
 def policy_controller(policy: RobotPolicy, *, quantize: bool) -> Controller:
     """Wrap a velocity policy; with ``quantize`` it executes the nearest of the 81 actions."""
 
-    def control(obs):  # type: ignore[no-untyped-def]
+    def control(obs: JointObservation) -> Command:
         velocity = policy(obs)
         if quantize:
             actions, velocity = quantize_to_action_velocities(velocity, obs.robot[:, 7])
-            return velocity, actions
-        return velocity, np.full(obs.batch_size, -1, dtype=np.int64)
+            return Command(velocity, actions)
+        return Command(velocity, np.full(obs.batch_size, -1, dtype=np.int64))
 
     return control
+
+
+def run_batch_traced(
+    cfg: SimConfig,
+    controller: Controller,
+    episode_seeds: Sequence[int] | NDArray[np.integer],
+    *,
+    on_episode_end: Callable[[int], None] | None = None,
+) -> list[tuple[EpisodeRecord, dict[str, NDArray[Any]]]]:
+    """Run the episodes of ``episode_seeds`` together until all have ended.
+
+    Returns, per episode, its record and the controller's traces cut to the episode's T steps.
+    """
+    env = CrowdEnv(cfg)
+    obs = env.reset(episode_seeds)
+    state = env.state
+    batch = state.batch_size
+    robots, humans = [obs.robot], [obs.humans]
+    actions, velocities, rewards, events, d_mins = [], [], [], [], []
+    traces: dict[str, list[NDArray[Any]]] = {}
+    lengths = np.zeros(batch, dtype=np.int64)
+    while not env.done.all():
+        running = ~env.done
+        command = controller(obs)
+        obs, result = env.step(command.velocity)
+        lengths += running
+        robots.append(obs.robot)
+        humans.append(obs.humans)
+        actions.append(command.action)
+        velocities.append(result.robot_velocity)
+        rewards.append(result.reward)
+        events.append(result.event)
+        d_mins.append(result.d_min)
+        for name, values in command.trace.items():
+            traces.setdefault(name, []).append(values)
+        if on_episode_end is not None:
+            ended = int(np.count_nonzero(running & env.done))
+            if ended:
+                on_episode_end(ended)
+    robot_t, humans_t = np.stack(robots, axis=1), np.stack(humans, axis=1)  # (B, T+1, ...)
+    action_t, velocity_t = np.stack(actions, axis=1), np.stack(velocities, axis=1)
+    reward_t, event_t, dmin_t = np.stack(rewards, axis=1), np.stack(events, axis=1), np.stack(d_mins, axis=1)
+    trace_t = {name: np.stack(values, axis=1) for name, values in traces.items()}  # (B, T, ...)
+    out = []
+    for b in range(batch):
+        t = int(lengths[b])
+        n = int(state.active[b, 1:].sum())
+        record = EpisodeRecord(
+            episode_seed=int(env.episode_seeds[b]),
+            scenario=cfg.scenario,
+            robot=robot_t[b, : t + 1],
+            humans=humans_t[b, : t + 1, :n],
+            human_goals=state.goals[b, 1 : 1 + n],
+            human_v_pref=state.v_pref[b, 1 : 1 + n],
+            human_static=state.static[b, 1 : 1 + n],
+            actions=action_t[b, :t],
+            velocities=velocity_t[b, :t],
+            rewards=reward_t[b, :t],
+            events=event_t[b, :t],
+            d_min=dmin_t[b, :t],
+            dt=cfg.dt,
+        )
+        out.append((record, {name: values[b, :t] for name, values in trace_t.items()}))
+    return out
 
 
 def run_batch(
@@ -109,54 +191,7 @@ def run_batch(
     on_episode_end: Callable[[int], None] | None = None,
 ) -> list[EpisodeRecord]:
     """Run the episodes of ``episode_seeds`` together until all have ended."""
-    env = CrowdEnv(cfg)
-    obs = env.reset(episode_seeds)
-    state = env.state
-    batch = state.batch_size
-    robots, humans = [obs.robot], [obs.humans]
-    actions, velocities, rewards, events, d_mins = [], [], [], [], []
-    lengths = np.zeros(batch, dtype=np.int64)
-    while not env.done.all():
-        running = ~env.done
-        velocity, action = controller(obs)
-        obs, result = env.step(velocity)
-        lengths += running
-        robots.append(obs.robot)
-        humans.append(obs.humans)
-        actions.append(action)
-        velocities.append(result.robot_velocity)
-        rewards.append(result.reward)
-        events.append(result.event)
-        d_mins.append(result.d_min)
-        if on_episode_end is not None:
-            ended = int(np.count_nonzero(running & env.done))
-            if ended:
-                on_episode_end(ended)
-    robot_t, humans_t = np.stack(robots, axis=1), np.stack(humans, axis=1)  # (B, T+1, ...)
-    action_t, velocity_t = np.stack(actions, axis=1), np.stack(velocities, axis=1)
-    reward_t, event_t, dmin_t = np.stack(rewards, axis=1), np.stack(events, axis=1), np.stack(d_mins, axis=1)
-    records = []
-    for b in range(batch):
-        t = int(lengths[b])
-        n = int(state.active[b, 1:].sum())
-        records.append(
-            EpisodeRecord(
-                episode_seed=int(env.episode_seeds[b]),
-                scenario=cfg.scenario,
-                robot=robot_t[b, : t + 1],
-                humans=humans_t[b, : t + 1, :n],
-                human_goals=state.goals[b, 1 : 1 + n],
-                human_v_pref=state.v_pref[b, 1 : 1 + n],
-                human_static=state.static[b, 1 : 1 + n],
-                actions=action_t[b, :t],
-                velocities=velocity_t[b, :t],
-                rewards=reward_t[b, :t],
-                events=event_t[b, :t],
-                d_min=dmin_t[b, :t],
-                dt=cfg.dt,
-            )
-        )
-    return records
+    return [record for record, _ in run_batch_traced(cfg, controller, episode_seeds, on_episode_end=on_episode_end)]
 
 
 def run_episodes(
