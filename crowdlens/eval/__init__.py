@@ -1,0 +1,1 @@
+"""Evaluation: switching controllers, batched runs, metric tables."""

@@ -1,0 +1,415 @@
+"""Metric tables of an evaluation run: episodes and steps as Polars frames with declared schemas.
+
+``episodes.parquet`` holds one row per episode (:data:`EPISODES_SCHEMA`), ``steps.parquet`` one
+row per decision (:data:`STEPS_SCHEMA`) and ``summary.parquet`` one row per evaluated
+configuration (:data:`SUMMARY_SCHEMA`): the paper's Table I metrics SR, TR, CR, RT and CT
+(§V-B) plus the fallback share, the mean minimum separation and the discomfort frequency.
+Units: seconds, metres, milliseconds; G, δ in nats.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import polars as pl
+from numpy.typing import NDArray
+
+from crowdlens.eval.records import Controller, EvalEpisode
+from crowdlens.provenance import CrowdlensError, atomic_path
+from crowdlens.sim.dynamics import Event
+from crowdlens.sim.rollout import OUTCOMES
+
+METRICS_SCHEMA_VERSION = "1"
+"""Version of the episodes / steps / summary table schemas; bump on any column change."""
+SCHEMA_VERSION_KEY = "crowdlens.schema_version"
+MANIFEST_KEY = "crowdlens.manifest"
+"""Parquet key-value metadata keys: the schema version and the run manifest (JSON)."""
+
+OUTCOME = pl.Enum(list(OUTCOMES))
+# Enum categories in code order, so a Controller / Event code indexes its category.
+CONTROLLER = pl.Enum([c.name.lower() for c in sorted(Controller)])  # policy, fallback
+EVENT = pl.Enum([e.name.lower() for e in sorted(Event)])  # none, discomfort, collision, goal, timeout
+
+EPISODES_SCHEMA = pl.Schema(
+    {
+        "run_id": pl.String,
+        "method": pl.String,
+        "encoder": pl.String,  # null for rule-based methods
+        "scenario": pl.String,
+        "humans": pl.Int16,
+        "k": pl.Float32,  # δ = m + kσ; null unless the method has an LDM
+        "novelty_threshold": pl.Float32,  # null unless ESM-NE
+        "episode_seed": pl.Int64,
+        "outcome": OUTCOME,
+        "nav_time": pl.Float32,  # s, until the episode ended (whatever the outcome)
+        "path_length": pl.Float32,  # m travelled by the robot
+        "min_separation": pl.Float32,  # m, closest robot–human surface distance
+        "discomfort_steps": pl.Int32,  # steps with 0 ≤ d_min < 0.2 m
+        "fallback_steps": pl.Int32,  # decisions taken by the social-force fallback
+        "switches": pl.Int32,  # controller changes
+        "decision_ms_mean": pl.Float32,  # ms per single-state decision (batch 1)
+        "decision_ms_p95": pl.Float32,  # ms, 95th percentile over the episode's timed decisions
+        "steps": pl.Int32,
+        "recording": pl.String,  # .rrd path relative to the run directory, or null
+        "recording_id": pl.String,
+    }
+)
+"""Schema of ``episodes.parquet``: one row per episode."""
+
+STEPS_SCHEMA = pl.Schema(
+    {
+        "run_id": pl.String,
+        "episode_seed": pl.Int64,
+        "step": pl.Int32,
+        "time": pl.Float32,  # s, step · dt: when the decision is taken
+        "ldm_value": pl.Float32,  # G(h_t, π(s_t)), nats; null without LDM
+        "delta": pl.Float32,  # δ, nats; null without LDM
+        "novelty": pl.Float32,  # ensemble std of Q; null without ensemble
+        "novelty_threshold": pl.Float32,
+        "controller": CONTROLLER,
+        "action": pl.Int16,  # executed action index, −1 for a continuous command
+        "policy_action": pl.Int16,  # the learned policy's proposal, −1 for rule-based methods
+        "switch": pl.Boolean,  # controller differs from the previous step's (False at step 0)
+        "event": EVENT,
+        "d_min": pl.Float32,  # m, closest robot–human surface distance during the step
+    }
+)
+"""Schema of ``steps.parquet``: one row per decision of every episode."""
+
+GROUP_KEYS: tuple[str, ...] = ("run_id", "method", "encoder", "scenario", "humans", "k", "novelty_threshold")
+"""What identifies one evaluated configuration in a summary."""
+
+SUMMARY_SCHEMA = pl.Schema(
+    {
+        "run_id": pl.String,
+        "method": pl.String,
+        "encoder": pl.String,
+        "scenario": pl.String,
+        "humans": pl.Int16,
+        "k": pl.Float32,
+        "novelty_threshold": pl.Float32,
+        "episodes": pl.Int64,
+        "success_rate": pl.Float64,  # SR
+        "timeout_rate": pl.Float64,  # TR
+        "collision_rate": pl.Float64,  # CR
+        "nav_time": pl.Float64,  # RT, s: mean over successful episodes; null without success
+        "decision_ms": pl.Float64,  # CT, ms: mean of the episodes' mean decision time
+        "decision_ms_p95": pl.Float64,  # ms: mean of the episodes' 95th percentiles
+        "fallback_share": pl.Float64,  # share of all decisions taken by the fallback
+        "switches": pl.Float64,  # mean controller switches per episode
+        "min_separation": pl.Float64,  # m, mean of the episodes' minimum separation
+        "discomfort_freq": pl.Float64,  # share of all steps in discomfort (0 ≤ d_min < 0.2 m)
+    }
+)
+"""Schema of ``summary.parquet``: one row per evaluated configuration (:data:`GROUP_KEYS`).
+
+CT is the mean over episodes of each episode's mean decision latency (every episode times the
+same number of decisions, so this equals the mean over all timed decisions). The pooled 95th
+percentile would need every raw latency; ``decision_ms_p95`` is instead the mean of the
+per-episode 95th percentiles, the tail latency of a typical episode, which a single slow
+outlier episode moves by only 1/episodes.
+"""
+
+
+def episode_recording_id(run_id: str, scenario: str, method: str, episode_seed: int) -> str:
+    """The deterministic Rerun recording id of an episode: ``{run_id}-{scenario}-{method}-s{seed}``."""
+    return f"{run_id}-{scenario}-{method}-s{episode_seed}"
+
+
+def _latency_stats(decision_ms: NDArray[np.float64]) -> tuple[float | None, float | None]:
+    """Mean and 95th percentile (linear interpolation) of an episode's latencies (ms)."""
+    if decision_ms.size == 0:
+        return None, None
+    return float(decision_ms.mean()), float(np.percentile(decision_ms, 95))
+
+
+def _null_nan(value: float | None) -> float | None:
+    return None if value is None or not math.isfinite(value) else float(value)
+
+
+def episodes_frame(
+    episodes: Sequence[EvalEpisode],
+    *,
+    run_id: str,
+    encoder: str | None,
+    scenario: str,
+    humans: int,
+    k: float | None,
+    novelty_threshold: float | None,
+    recording_paths: Sequence[str | None] | None = None,
+) -> pl.DataFrame:
+    """One row per episode with :data:`EPISODES_SCHEMA`, sorted by episode_seed.
+
+    Args:
+        episodes: the run's episodes (one method, one configuration).
+        run_id: the run directory name, e.g. ``eval-<config_hash>-s<seed>``.
+        encoder: the policy's encoder (``att``, ``gcn``), None for rule-based methods.
+        scenario: scenario name.
+        humans: configured number of humans.
+        k: the LDM threshold factor of δ = m + kσ, None without LDM.
+        novelty_threshold: the ESM-NE novelty threshold, None when unused.
+        recording_paths: per episode (same order), its .rrd path relative to the run
+            directory or None; None for no recordings at all.
+
+    Returns:
+        The episodes table.
+
+    Raises:
+        ValueError: ``recording_paths`` does not match ``episodes`` in length.
+    """
+    if recording_paths is not None and len(recording_paths) != len(episodes):
+        raise ValueError(f"{len(recording_paths)} recording paths for {len(episodes)} episodes")
+    paths = recording_paths if recording_paths is not None else [None] * len(episodes)
+    rows: list[dict[str, Any]] = []
+    for ep, recording in zip(episodes, paths, strict=True):
+        rec = ep.record
+        ms_mean, ms_p95 = _latency_stats(ep.decision_ms)
+        rows.append(
+            {
+                "run_id": run_id,
+                "method": ep.method,
+                "encoder": encoder,
+                "scenario": scenario,
+                "humans": humans,
+                "k": _null_nan(k),
+                "novelty_threshold": _null_nan(novelty_threshold),
+                "episode_seed": rec.episode_seed,
+                "outcome": rec.outcome,
+                "nav_time": rec.nav_time,
+                "path_length": rec.path_length,
+                "min_separation": rec.min_separation,
+                "discomfort_steps": rec.discomfort_steps,
+                "fallback_steps": ep.fallback_steps,
+                "switches": int(ep.switches.size),
+                "decision_ms_mean": ms_mean,
+                "decision_ms_p95": ms_p95,
+                "steps": rec.length,
+                "recording": None if recording is None else str(recording),
+                "recording_id": episode_recording_id(run_id, scenario, ep.method, rec.episode_seed),
+            }
+        )
+    return pl.DataFrame(rows, schema=EPISODES_SCHEMA, orient="row").sort("episode_seed")
+
+
+def _nan_to_null(values: NDArray[np.floating]) -> pl.Series:
+    return pl.Series(values=np.asarray(values, dtype=np.float64), dtype=pl.Float64, nan_to_null=True)
+
+
+def steps_frame(episodes: Sequence[EvalEpisode], *, run_id: str) -> pl.DataFrame:
+    """One row per decision of every episode with :data:`STEPS_SCHEMA`, sorted by (episode_seed, step).
+
+    Args:
+        episodes: the run's episodes.
+        run_id: the run directory name (as in :func:`episodes_frame`).
+
+    Returns:
+        The steps table; NaN detector values (no LDM, no ensemble) become null.
+    """
+    if not episodes:
+        return STEPS_SCHEMA.to_frame()
+    lengths = np.array([ep.record.length for ep in episodes])
+    # Concatenate every episode's arrays first: one frame of Σ T rows instead of one per episode.
+    steps = np.concatenate([np.arange(n) for n in lengths])
+    switch = np.zeros(steps.size, dtype=bool)
+    offsets = np.concatenate([[0], np.cumsum(lengths)[:-1]])
+    switch[np.concatenate([ep.switches + off for ep, off in zip(episodes, offsets, strict=True)])] = True
+    controllers = np.array(CONTROLLER.categories.to_list())  # indexed by Controller code
+    events = np.array(EVENT.categories.to_list())  # indexed by Event code
+
+    def cat(field: Callable[[EvalEpisode], NDArray[Any]]) -> NDArray[Any]:
+        return np.concatenate([field(ep) for ep in episodes])
+
+    return (
+        pl.DataFrame(
+            {
+                "episode_seed": np.repeat([ep.record.episode_seed for ep in episodes], lengths),
+                "step": steps,
+                "time": steps * np.repeat([ep.record.dt for ep in episodes], lengths),
+                "ldm_value": _nan_to_null(cat(lambda ep: ep.ldm_value)),
+                "delta": _nan_to_null(cat(lambda ep: ep.delta)),
+                "novelty": _nan_to_null(cat(lambda ep: ep.novelty)),
+                "novelty_threshold": _nan_to_null(np.repeat([ep.novelty_threshold for ep in episodes], lengths)),
+                "controller": controllers[cat(lambda ep: ep.controller).astype(np.int64)],
+                "action": cat(lambda ep: ep.record.actions),
+                "policy_action": cat(lambda ep: ep.policy_action),
+                "switch": switch,
+                "event": events[cat(lambda ep: ep.record.events).astype(np.int64)],
+                "d_min": cat(lambda ep: ep.record.d_min),
+            }
+        )
+        .select(pl.lit(run_id).alias("run_id"), pl.all())
+        .cast(STEPS_SCHEMA)
+        .sort("episode_seed", "step")
+    )
+
+
+def summarize(episodes: pl.DataFrame | pl.LazyFrame) -> pl.DataFrame:
+    """The Table I summary, one row per configuration (:data:`GROUP_KEYS`), with :data:`SUMMARY_SCHEMA`.
+
+    Works on one run or on many concatenated (e.g. :func:`scan_runs`). Rows are sorted by
+    scenario, humans, method, encoder, k, novelty_threshold, run_id (nulls last), since
+    Polars 2 does not keep the order of groups.
+
+    Args:
+        episodes: rows with (at least) the :data:`EPISODES_SCHEMA` columns.
+
+    Returns:
+        The summary table.
+    """
+    outcome = pl.col("outcome").cast(pl.String)
+    summary = (
+        episodes.lazy()
+        .group_by(*GROUP_KEYS)
+        .agg(
+            pl.len().alias("episodes"),
+            (outcome == "success").mean().alias("success_rate"),
+            (outcome == "timeout").mean().alias("timeout_rate"),
+            (outcome == "collision").mean().alias("collision_rate"),
+            pl.col("nav_time").filter(outcome == "success").mean().alias("nav_time"),
+            pl.col("decision_ms_mean").mean().alias("decision_ms"),
+            pl.col("decision_ms_p95").mean().alias("decision_ms_p95"),
+            (pl.col("fallback_steps").sum() / pl.col("steps").sum()).alias("fallback_share"),
+            pl.col("switches").mean().alias("switches"),
+            pl.col("min_separation").mean().alias("min_separation"),
+            (pl.col("discomfort_steps").sum() / pl.col("steps").sum()).alias("discomfort_freq"),
+        )
+        .select(pl.col(name).cast(dtype) for name, dtype in SUMMARY_SCHEMA.items())
+        .sort("scenario", "humans", "method", "encoder", "k", "novelty_threshold", "run_id", nulls_last=True)
+    )
+    return summary.collect()
+
+
+# --- files ---------------------------------------------------------------------------------------
+
+
+def write_parquet_atomic(df: pl.DataFrame, path: str | Path, metadata: dict[str, str]) -> Path:
+    """Write ``df`` as zstd Parquet with provenance in the key-value metadata, atomically.
+
+    Args:
+        df: the table.
+        path: the final file; its directory is created if missing.
+        metadata: string key-value pairs, e.g. ``{MANIFEST_KEY: json.dumps(manifest)}``;
+            :data:`SCHEMA_VERSION_KEY` is added unless given.
+
+    Returns:
+        The final path.
+    """
+    final = Path(path)
+    with atomic_path(final) as tmp:
+        df.write_parquet(tmp, compression="zstd", metadata={SCHEMA_VERSION_KEY: METRICS_SCHEMA_VERSION, **metadata})
+    return final
+
+
+def read_parquet_metadata(path: str | Path) -> dict[str, str]:
+    """The key-value metadata of a Parquet file, without Arrow's own schema blob."""
+    return {k: v for k, v in pl.read_parquet_metadata(path).items() if k != "ARROW:schema"}
+
+
+def read_manifest(path: str | Path) -> dict[str, Any] | None:
+    """The run manifest stored in a Parquet file's metadata, or None if it has none."""
+    raw = read_parquet_metadata(path).get(MANIFEST_KEY)
+    return None if raw is None else dict(json.loads(raw))
+
+
+def scan_runs(directory: str | Path) -> pl.LazyFrame:
+    """Lazily scan every ``episodes.parquet`` under ``directory`` (recursively) as one table.
+
+    Columns follow :data:`EPISODES_SCHEMA` (columns missing from older files are null, unknown
+    ones are ignored) plus ``source_file``, the path each row was read from.
+
+    Args:
+        directory: a reports directory, one run directory, or a single episodes.parquet.
+
+    Raises:
+        CrowdlensError: no episodes.parquet was found.
+    """
+    root = Path(directory)
+    if root.is_file():
+        sources: list[Path] = [root]
+    else:
+        sources = sorted(root.rglob("episodes.parquet"))
+    if not sources:
+        raise CrowdlensError(f"no episodes.parquet under {root}; run `crowdlens eval` first or pass a run directory")
+    return pl.scan_parquet(
+        sources,
+        schema=EPISODES_SCHEMA,
+        missing_columns="insert",
+        extra_columns="ignore",
+        include_file_paths="source_file",
+    )
+
+
+def summary_table(directory: str | Path) -> pl.DataFrame:
+    """The summary of every run under ``directory`` (for ``crowdlens summary DIR``)."""
+    return summarize(scan_runs(directory))
+
+
+# --- printing ------------------------------------------------------------------------------------
+
+_COLUMNS: tuple[tuple[str, str, str], ...] = (
+    # (summary column, header, format) — headers carry the units.
+    ("scenario", "scenario", "s"),
+    ("humans", "humans", "d"),
+    ("method", "method", "s"),
+    ("encoder", "encoder", "s"),
+    ("k", "k", ".2f"),
+    ("novelty_threshold", "novelty_thr", ".3f"),
+    ("episodes", "episodes", "d"),
+    ("success_rate", "SR", ".3f"),
+    ("timeout_rate", "TR", ".3f"),
+    ("collision_rate", "CR", ".3f"),
+    ("nav_time", "RT[s]", ".2f"),
+    ("decision_ms", "CT[ms]", ".2f"),
+    ("decision_ms_p95", "CT95[ms]", ".2f"),
+    ("fallback_share", "fallback", ".3f"),
+)
+
+
+def _cell(value: Any, fmt: str) -> str:
+    if value is None or (isinstance(value, float) and not math.isfinite(value)):
+        return "-"
+    return format(value, fmt).replace(" ", "_")
+
+
+def format_summary(summary: pl.DataFrame) -> str:
+    """A fixed-width plain-text table of a summary, one line per configuration.
+
+    Cells never contain spaces (missing values are ``-``), so the output splits on
+    whitespace. A run_id column is included when the summary spans several runs.
+
+    Args:
+        summary: a :func:`summarize` result.
+
+    Returns:
+        Header line plus one line per row, newline-separated, without a trailing newline.
+    """
+    columns = list(_COLUMNS)
+    if summary.height and summary["run_id"].n_unique() > 1:
+        columns.insert(0, ("run_id", "run_id", "s"))
+    table = [[header for _, header, _ in columns]]
+    for row in summary.iter_rows(named=True):
+        table.append([_cell(row[name], fmt) for name, _, fmt in columns])
+    widths = [max(len(line[i]) for line in table) for i in range(len(columns))]
+    # Text columns align left, numbers right.
+    left = [fmt == "s" for _, _, fmt in columns]
+    return "\n".join(
+        "  ".join(
+            cell.ljust(w) if is_left else cell.rjust(w) for cell, w, is_left in zip(line, widths, left, strict=True)
+        ).rstrip()
+        for line in table
+    )
+
+
+def summary_records(summary: pl.DataFrame) -> list[dict[str, Any]]:
+    """The summary as JSON-ready dicts (column → value; null, NaN and ±inf → None)."""
+    records = summary.to_dicts()
+    for record in records:
+        for key, value in record.items():
+            if isinstance(value, float) and not math.isfinite(value):
+                record[key] = None
+    return records

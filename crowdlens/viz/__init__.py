@@ -1,0 +1,1 @@
+"""Visualization: reads results (episode records, tables) and writes Rerun recordings and plots."""
