@@ -8,8 +8,9 @@ from pathlib import Path
 import pytest
 
 PACKAGE = Path(__file__).resolve().parents[1] / "crowdlens"
-LAYERS = ["sim", "data", "models", "train", "eval", "viz"]
-# What each subpackage may import from crowdlens (imports flow one way: cli → eval/train → models/data → sim).
+LAYERS = ["sim", "data", "models", "train", "eval", "viz", "experiments"]
+# What each subpackage may import from crowdlens (imports flow one way:
+# cli → experiments → viz → eval → train → models/data → sim).
 ALLOWED = {
     "sim": {"sim", "config", "seeding", "provenance"},
     "data": {"data", "sim", "config", "seeding", "provenance"},
@@ -17,6 +18,7 @@ ALLOWED = {
     "train": {"train", "models", "data", "sim", "config", "seeding", "provenance"},
     "eval": {"eval", "train", "models", "data", "sim", "config", "seeding", "provenance"},
     "viz": {"viz", "eval", "train", "models", "data", "sim", "config", "seeding", "provenance"},
+    "experiments": {"experiments", "viz", "eval", "train", "models", "data", "sim", "config", "seeding", "provenance"},
 }
 
 

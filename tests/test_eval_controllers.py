@@ -1,0 +1,100 @@
+"""Switching controllers: δ = ±∞ limits, the ensemble rule, CT timing and the run loop."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from crowdlens.config import SimConfig
+from crowdlens.eval.controllers import LDMGate, LearnedController, RuleController
+from crowdlens.eval.records import Controller
+from crowdlens.eval.runner import run_method
+from crowdlens.models.ldm import LDMNetwork
+from crowdlens.seeding import episode_seeds
+from crowdlens.sim.policies import SocialForcePolicy
+from crowdlens.sim.summary import make_policy
+from crowdlens.train.config import CQLConfig
+from crowdlens.train.cql import build_q_network
+
+SIM = SimConfig(n_humans=3)
+SEEDS = episode_seeds(500, 12)
+
+
+@pytest.fixture(scope="module")
+def nets():
+    torch.manual_seed(0)
+    q = build_q_network("sarl", CQLConfig()).eval()
+    ldm = LDMNetwork(latent_dim=q.latent_dim, n_actions=81, hidden_dims=(32, 32)).eval()
+    members = [build_q_network("sarl", CQLConfig()).eval() for _ in range(3)]
+    return q, ldm, members
+
+
+def _run(controller, method="x", **kw):
+    return run_method(SIM, method, controller, SEEDS, ct_samples=2, **kw).episodes
+
+
+def _same(a, b):
+    for ea, eb in zip(a, b, strict=True):
+        np.testing.assert_array_equal(ea.record.robot, eb.record.robot)
+        np.testing.assert_array_equal(ea.record.events, eb.record.events)
+
+
+def test_delta_plus_infinity_is_vanilla_cql_and_minus_infinity_is_force(nets):
+    q, ldm, _ = nets
+    force = SocialForcePolicy(dt=SIM.dt)
+    cql = _run(LearnedController(policies=[q], fallback=force))
+    never = _run(LearnedController(policies=[q], fallback=force, gate=LDMGate(network=ldm, m=0.0, sigma=1.0, k=math.inf)))
+    always = _run(LearnedController(policies=[q], fallback=force, gate=LDMGate(network=ldm, m=0.0, sigma=1.0, k=-math.inf)))
+    pure_force = _run(RuleController(make_policy("force", SIM)))
+    _same(never, cql)
+    _same(always, pure_force)
+    assert all(ep.fallback_steps == 0 for ep in never)
+    assert all(ep.fallback_steps == ep.record.length for ep in always)
+    assert all(np.all(ep.record.actions == -1) for ep in always)
+    # G and δ are traced at every step; δ = +∞ everywhere.
+    assert all(np.isfinite(ep.ldm_value).all() and np.isinf(ep.delta).all() for ep in never)
+
+
+def test_a_finite_threshold_switches_and_the_trace_is_consistent(nets):
+    q, ldm, _ = nets
+    force = SocialForcePolicy(dt=SIM.dt)
+    probe = _run(LearnedController(policies=[q], fallback=force, gate=LDMGate(network=ldm, m=0.0, sigma=1.0, k=math.inf)))
+    median = float(np.median(np.concatenate([ep.ldm_value for ep in probe])))
+    mixed = _run(LearnedController(policies=[q], fallback=force, gate=LDMGate(network=ldm, m=median, sigma=1.0, k=0.0)))
+    fired = np.concatenate([ep.controller for ep in mixed]) == Controller.FALLBACK
+    assert 0 < fired.mean() < 1
+    for ep in mixed:
+        np.testing.assert_array_equal(ep.controller == Controller.FALLBACK, ep.ldm_value >= ep.delta)
+        np.testing.assert_array_equal(ep.record.actions[ep.controller == Controller.POLICY], ep.policy_action[ep.controller == Controller.POLICY])
+
+
+def test_ensemble_picks_the_max_mean_advantage_and_gates_on_novelty(nets):
+    _, _, members = nets
+    force = SocialForcePolicy(dt=SIM.dt)
+    controller = LearnedController(policies=members, fallback=force)
+    from crowdlens.sim.env import CrowdEnv
+    from crowdlens.eval.controllers import observation_tensors
+
+    obs = CrowdEnv(SIM).reset(SEEDS[:4])
+    command = controller(obs)
+    ego, mask = observation_tensors(obs)
+    with torch.no_grad():
+        q = torch.stack([m(ego, mask).q for m in members])
+    advantage = q - (torch.softmax(q, 2) * q).sum(2, keepdim=True)
+    expected = advantage.mean(0).argmax(1).numpy()
+    np.testing.assert_array_equal(command.trace["policy_action"], expected)
+    spread = q[:, np.arange(4), expected].std(0).numpy()
+    np.testing.assert_allclose(command.trace["novelty"], spread, rtol=1e-6)
+    gated = LearnedController(policies=members, fallback=force, novelty_threshold=float(np.median(spread)))(obs)
+    np.testing.assert_array_equal(gated.trace["controller"] == Controller.FALLBACK, spread >= np.median(spread))
+
+
+def test_ct_is_timed_per_episode_at_batch_one(nets):
+    q, _, _ = nets
+    episodes = _run(LearnedController(policies=[q], fallback=SocialForcePolicy(dt=SIM.dt)))
+    for ep in episodes:
+        assert ep.decision_ms.shape == (min(2, ep.record.length),)
+        assert np.all(ep.decision_ms > 0)
