@@ -133,6 +133,179 @@ def _fmt(value: float | None, unit: str) -> str:
     return "n/a" if value is None else f"{value:.2f} {unit}"
 
 
+# --------------------------------------------------------------------------- generate, data (datasets)
+
+
+class ExportFormat(str, enum.Enum):
+    minari = "minari"
+    d3rlpy = "d3rlpy"
+
+
+class ObservationKind(str, enum.Enum):
+    ego = "ego"
+    joint = "joint"
+
+
+def _mib(n_bytes: int) -> str:
+    return f"{n_bytes / 2**20:.1f} MiB"
+
+
+def _is_interrupt(exc: BaseException | None) -> bool:
+    # numba turns a KeyboardInterrupt raised inside a kernel into a SystemError with it as context
+    while exc is not None:
+        if isinstance(exc, KeyboardInterrupt):
+            return True
+        exc = exc.__cause__ or exc.__context__
+    return False
+
+
+@contextmanager
+def _interrupts_as_errors(path: Any) -> Iterator[None]:
+    """Ctrl-C or SIGTERM while writing: the atomic writer drops its temporary; report it in one line."""
+    import signal
+
+    def terminate(signum: int, frame: Any) -> None:
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGTERM, terminate)
+    try:
+        yield
+    except BaseException as exc:
+        if _is_interrupt(exc):
+            raise CrowdlensError(f"interrupted; nothing written to {path}") from None
+        raise
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+@app.command()
+@user_errors
+def generate(
+    scenario: Annotated[
+        ScenarioName | None, typer.Option(case_sensitive=False, help="Scenario of paper §V.A [default: the preset's].")
+    ] = None,
+    humans: Annotated[int | None, typer.Option(min=1, help="Number of humans [default: the preset's].")] = None,
+    episodes: Annotated[int | None, typer.Option(min=1, help="Number of episodes [default: 500, the paper's].")] = None,
+    seed: Annotated[int | None, typer.Option(min=0, help="Root seed: episode i uses seed + i [default: 0].")] = None,
+    expert: Annotated[
+        PolicyName | None,
+        typer.Option(case_sensitive=False, help="Robot expert, quantized to the 81 actions [default: orca]."),
+    ] = None,
+    preset: Annotated[
+        PresetName, typer.Option(case_sensitive=False, help="Simulator defaults: paper or crowdnav.")
+    ] = PresetName.paper,
+    robot_visible: Annotated[
+        bool | None,
+        typer.Option("--robot-visible/--robot-invisible", help="Do humans see the robot? [default: the preset's]"),
+    ] = None,
+    human_quantization: Annotated[
+        bool | None,
+        typer.Option(
+            "--human-quantization/--no-human-quantization", help="Quantize human actions to 81 (§V.B) [default: on]."
+        ),
+    ] = None,
+    viz_topics: Annotated[
+        bool | None, typer.Option("--viz-topics/--no-viz-topics", help="Write the /viz/* viewer topics [default: on].")
+    ] = None,
+    out: Annotated[
+        str | None, typer.Option(help="Output .mcap [default: datasets/generate-<scenario><N>-<hash>-s<seed>.mcap].")
+    ] = None,
+    workers: Annotated[
+        int, typer.Option(min=1, help="Processes to spread each batch over (1 is usually fastest).")
+    ] = 1,
+    batch_size: Annotated[int, typer.Option(min=1, help="Episodes stepped together and written per batch.")] = 1024,
+    json_output: Annotated[bool, typer.Option("--json", help="Print one JSON object instead of a summary.")] = False,
+) -> None:
+    """Generate ORCA demonstrations (paper §V.B) into an MCAP dataset, atomically."""
+    from crowdlens.data.generate import default_output_path, generate_config, generate_dataset
+
+    cfg = generate_config(
+        preset=preset.value,
+        scenario=scenario.value if scenario else None,
+        n_humans=humans,
+        robot_visible=robot_visible,
+        human_action_quantization=human_quantization,
+        expert=expert.value if expert else None,
+        episodes=episodes,
+        seed=seed,
+        viz_topics=viz_topics,
+    )
+    path = out if out is not None else default_output_path(cfg)
+    label = f"generate {cfg.sim.scenario} × {cfg.sim.n_humans} humans ({cfg.expert})"
+    try:
+        with _interrupts_as_errors(path), progress_bar(label, cfg.episodes) as advance:
+            report = generate_dataset(path, cfg, workers=workers, batch_size=batch_size, on_episode_end=advance)
+    except OSError as exc:
+        raise CrowdlensError(f"{path}: cannot write ({exc.strerror or exc})") from None
+    if json_output:
+        typer.echo(json.dumps(report.to_dict()))
+        return
+    rates = "  ".join(f"{k} {v / report.episodes:.3f}" for k, v in report.outcomes.items())
+    typer.echo(
+        f"wrote {report.path}: {report.episodes} episodes, {report.transitions} transitions, "
+        f"{_mib(report.size_bytes)}\n  {rates}  mean length {report.mean_length:.1f} steps\n"
+        f"  simulate {report.simulate_s:.2f} s, write {report.write_s:.2f} s; sha256 {report.file_sha256[:16]}"
+    )
+
+
+data_app = typer.Typer(name="data", help="Inspect, validate and export MCAP datasets.", no_args_is_help=True)
+app.add_typer(data_app, name="data")
+
+
+@data_app.command("info")
+@user_errors
+def data_info(
+    file: Annotated[str, typer.Argument(help="A crowdlens .mcap dataset.")],
+    json_output: Annotated[bool, typer.Option("--json", help="Print one JSON object.")] = False,
+) -> None:
+    """Episodes, transitions, outcome rates, mean length, frequent actions, config and provenance."""
+    from crowdlens.data.inspect import dataset_summary, format_summary
+
+    info = dataset_summary(file)
+    if json_output:
+        typer.echo(json.dumps(info, sort_keys=True))
+        return
+    typer.echo(format_summary(info))
+
+
+@data_app.command("validate")
+@user_errors
+def data_validate(file: Annotated[str, typer.Argument(help="A crowdlens .mcap dataset.")]) -> None:
+    """Check schema, step continuity and episode closure; exit 1 with the first problem found."""
+    from crowdlens.data.inspect import validate_dataset
+
+    report = validate_dataset(file)
+    typer.echo(
+        f"{report.path}: ok ({report.episodes} episodes, {report.transitions} transitions, content hash verified)"
+    )
+
+
+@data_app.command("export")
+@user_errors
+def data_export(
+    file: Annotated[list[str], typer.Argument(help="One or more crowdlens .mcap datasets (or directories of them).")],
+    fmt: Annotated[ExportFormat, typer.Option("--format", case_sensitive=False, help="Target format.")],
+    out: Annotated[str, typer.Option(help="Output directory (Minari: its MINARI_DATASETS_PATH).")],
+    observation: Annotated[
+        ObservationKind,
+        typer.Option(case_sensitive=False, help="ego: N×13 ego-centric rows; joint: raw world-frame state."),
+    ] = ObservationKind.ego,
+    dataset_id: Annotated[
+        str | None, typer.Option(help="Minari dataset id [default: crowdlens/<file stem>-v0].")
+    ] = None,
+) -> None:
+    """Hand the transitions to Minari or d3rlpy (needs the crowdlens[minari] / crowdlens[d3rlpy] extra)."""
+    from crowdlens.data.export import export
+
+    kind = observation.value
+    report = export(fmt.value, file, out, observation=kind, dataset_id=dataset_id)  # type: ignore[arg-type]
+    what = f" id {report.dataset_id}" if report.dataset_id else ""
+    typer.echo(
+        f"wrote {report.format} dataset {report.path}{what}: {report.episodes} episodes, "
+        f"{report.transitions} transitions, observation {report.observation} ({report.observation_dim} values)"
+    )
+
+
 def main() -> None:
     """Console entry point: usage errors print one line and exit 2, user errors exit 1."""
     try:

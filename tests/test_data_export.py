@@ -1,0 +1,106 @@
+"""``crowdlens data export``: Minari and d3rlpy get the same transitions (optional extras)."""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from crowdlens.cli import app
+from crowdlens.data.export import d3rlpy_arrays, observations, split_episodes
+from crowdlens.data.generate import GenerateConfig, generate_config, generate_dataset
+from crowdlens.data.loader import load_transitions
+from crowdlens.sim.observe import EGO_DIM, ego_rows
+
+runner = CliRunner()
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    """8 episodes, half of them cut by a short time limit so both flags occur."""
+    sim = dataclasses.replace(generate_config().sim, time_limit=4.0, n_humans=3)
+    path = tmp_path_factory.mktemp("export") / "mixed.mcap"
+    generate_dataset(path, GenerateConfig(sim=sim, episodes=8, viz_topics=False))
+    arrays = load_transitions(path)
+    assert arrays.timeout.any() and arrays.terminal.any()
+    return path, arrays
+
+
+def test_observations_are_flat_ego_rows_or_the_joint_state(dataset):
+    _, arrays = dataset
+    ego = observations(arrays.robot, arrays.humans, arrays.human_mask, "ego")
+    assert ego.shape == (len(arrays), 3 * EGO_DIM) and ego.dtype == np.float32
+    np.testing.assert_allclose(ego[:, :EGO_DIM], ego_rows(arrays.robot, arrays.humans)[:, 0], rtol=1e-6)
+    joint = observations(arrays.robot, arrays.humans, arrays.human_mask, "joint")
+    np.testing.assert_array_equal(joint[:, :9], arrays.robot)
+    np.testing.assert_array_equal(joint[:, 9:].reshape(-1, 3, 5), arrays.humans)
+    mask = arrays.human_mask.copy()
+    mask[:, 2] = False  # a padding human gives zero features
+    assert (observations(arrays.robot, arrays.humans, mask, "ego")[:, 2 * EGO_DIM :] == 0).all()
+
+
+def test_d3rlpy_arrays_keep_every_transition_of_timed_out_episodes(dataset):
+    _, arrays = dataset
+    episodes = split_episodes(arrays, "joint")
+    flat = d3rlpy_arrays(episodes)
+    timed_out = sum(1 for t in episodes.truncations if t[-1])
+    assert len(flat["observations"]) == len(arrays) + timed_out
+    assert flat["timeouts"].sum() == timed_out and flat["terminals"].sum() == len(episodes.ids) - timed_out
+    assert (flat["timeouts"] * flat["terminals"] == 0).all()
+
+
+def test_missing_extra_is_one_line(dataset, tmp_path, monkeypatch):
+    path, _ = dataset
+    real_import_module = importlib.import_module
+
+    def no_optional(name, *args, **kwargs):  # type: ignore[no-untyped-def]
+        if name.split(".")[0] in ("minari", "d3rlpy"):
+            raise ImportError(name)
+        return real_import_module(name, *args, **kwargs)
+
+    monkeypatch.setattr(importlib, "import_module", no_optional)
+    for fmt in ("minari", "d3rlpy"):
+        result = runner.invoke(app, ["data", "export", str(path), "--format", fmt, "--out", str(tmp_path)])
+        assert result.exit_code == 1
+        assert f"crowdlens[{fmt}]" in result.output and len(result.output.strip().splitlines()) == 1
+
+
+def test_minari_export_round_trips(dataset, tmp_path, monkeypatch):
+    minari = pytest.importorskip("minari")
+    path, arrays = dataset
+    result = runner.invoke(app, ["data", "export", str(path), "--format", "minari", "--out", str(tmp_path)])
+    assert result.exit_code == 0, result.output
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path))
+    loaded = minari.load_dataset("crowdlens/mixed-v0")
+    episodes = list(loaded.iterate_episodes())
+    assert loaded.total_episodes == len(episodes) == 8 and loaded.total_steps == len(arrays)
+    expected = split_episodes(arrays, "ego")
+    for got, obs, actions, trunc in zip(
+        episodes, expected.observations, expected.actions, expected.truncations, strict=True
+    ):
+        np.testing.assert_array_equal(got.observations, obs)
+        np.testing.assert_array_equal(got.actions, actions)
+        assert got.truncations[-1] == trunc[-1] and got.terminations[-1] != trunc[-1]
+    again = runner.invoke(app, ["data", "export", str(path), "--format", "minari", "--out", str(tmp_path)])
+    assert again.exit_code == 1 and "exists" in again.output
+
+
+def test_d3rlpy_export_round_trips(dataset, tmp_path):
+    d3rlpy = pytest.importorskip("d3rlpy")
+    path, arrays = dataset
+    result = runner.invoke(
+        app, ["data", "export", str(path), "--format", "d3rlpy", "--out", str(tmp_path), "--observation", "joint"]
+    )
+    assert result.exit_code == 0, result.output
+    with open(tmp_path / "mixed.h5", "rb") as f:
+        buffer = d3rlpy.dataset.ReplayBuffer.load(f, d3rlpy.dataset.InfiniteBuffer())
+    assert len(buffer.episodes) == 8 and buffer.transition_count == len(arrays)
+    first = buffer.episodes[0]
+    rows = arrays.episode == arrays.episode[0]
+    np.testing.assert_array_equal(
+        first.observations[: rows.sum()], observations(arrays.robot, arrays.humans, arrays.human_mask, "joint")[rows]
+    )
+    np.testing.assert_array_equal(first.actions[: rows.sum(), 0], arrays.action[rows])

@@ -1,0 +1,251 @@
+"""Dataset files: byte-identical reruns, atomic writes, one-line errors, ``data info`` / ``data validate``."""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from crowdlens.cli import app
+from crowdlens.data.generate import dataset_metadata, expert_controller, generate_config, generate_dataset, simulate
+from crowdlens.data.loader import load_transitions, read_info
+from crowdlens.data.mcap_io import DatasetWriter, dt_ns, encode_episode, encode_transitions
+from crowdlens.data.schema import (
+    DATASET_SCHEMA_VERSION,
+    EPISODE_SCHEMA,
+    EPISODE_TOPIC,
+    METADATA_NAME,
+    TRANSITION_SCHEMA,
+    TRANSITION_TOPIC,
+)
+from crowdlens.provenance import CrowdlensError
+
+ROOT = Path(__file__).resolve().parents[1]
+runner = CliRunner()
+
+
+def _generate(out: Path, *args: str) -> None:
+    result = runner.invoke(app, ["generate", "--episodes", "6", "--humans", "3", "--out", str(out), *args])
+    assert result.exit_code == 0, result.output
+
+
+def test_the_same_command_twice_gives_byte_identical_files(tmp_path):
+    a, b, c = tmp_path / "a.mcap", tmp_path / "b.mcap", tmp_path / "c.mcap"
+    _generate(a, "--seed", "3")
+    _generate(b, "--seed", "3")
+    _generate(c, "--seed", "4")
+    assert a.read_bytes() == b.read_bytes()
+    assert read_info(a).content_sha256 != read_info(c).content_sha256
+
+
+def test_generate_json_and_data_info_report_the_counts(tmp_path):
+    out = tmp_path / "d.mcap"
+    result = runner.invoke(
+        app, ["generate", "--episodes", "8", "--humans", "2", "--out", str(out), "--json", "--no-viz-topics"]
+    )
+    assert result.exit_code == 0, result.output
+    made = json.loads(result.stdout)
+    info = runner.invoke(app, ["data", "info", str(out), "--json"])
+    assert info.exit_code == 0, info.output
+    summary = json.loads(info.stdout)
+    assert summary["episodes"] == made["episodes"] == 8
+    assert summary["transitions"] == made["transitions"] == len(load_transitions(out))
+    assert sum(summary["outcome_rates"].values()) == pytest.approx(1.0)
+    assert summary["mean_length"] == pytest.approx(made["transitions"] / 8)
+    assert summary["config"]["sim"]["n_humans"] == 2 and summary["config"]["viz_topics"] is False
+    assert set(summary["topics"]) == {TRANSITION_TOPIC, EPISODE_TOPIC}
+    assert summary["provenance"]["schema_version"] == str(DATASET_SCHEMA_VERSION)
+    assert 1 <= len(summary["top_actions"]) <= 5
+    text = runner.invoke(app, ["data", "info", str(out)])
+    assert text.exit_code == 0 and "episodes     8" in text.stdout
+    ok = runner.invoke(app, ["data", "validate", str(out)])
+    assert ok.exit_code == 0 and "ok (8 episodes" in ok.stdout
+
+
+def test_an_interrupted_generate_leaves_no_file(tmp_path):
+    cfg = generate_config(episodes=6, viz_topics=True)
+    expert = expert_controller(cfg)
+    calls = {"n": 0}
+
+    def failing(obs):  # type: ignore[no-untyped-def]
+        calls["n"] += 1
+        if calls["n"] > 40:  # the first batch is written, the second fails mid-way
+            raise RuntimeError("simulated crash")
+        return expert(obs)
+
+    out = tmp_path / "sub" / "crash.mcap"
+    with pytest.raises(RuntimeError, match="simulated crash"):
+        generate_dataset(out, cfg, batch_size=3, controller=failing)
+    assert calls["n"] > 40
+    assert list(out.parent.iterdir()) == []  # neither the final file nor a temporary
+
+
+def test_a_terminated_generate_process_leaves_no_file(tmp_path):
+    out = tmp_path / "big.mcap"
+    cmd = [
+        sys.executable,
+        str(ROOT / "cli.py"),
+        "generate",
+        "--episodes",
+        "5000",
+        "--batch-size",
+        "250",
+        "--out",
+        str(out),
+    ]
+    proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True, cwd=ROOT)
+    time.sleep(2.0)
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode != 0 and not out.exists()
+    assert [p.name for p in tmp_path.iterdir()] == []  # the temporary is gone too (unless killed before start-up)
+    assert "Traceback" not in err
+
+
+# --------------------------------------------------------------------------- errors
+
+
+def _write(path: Path, records, *, metadata=None, drop=None) -> None:
+    """A small file through the writer's low-level API; ``drop`` removes (episode index, step) messages."""
+    with open(path, "wb") as stream:
+        writer = DatasetWriter(stream, viz_topics=False)
+        for k, record in enumerate(records):
+            start = writer.next_start_ns
+            payloads = encode_transitions(record, record.episode_seed)
+            for t, payload in enumerate(payloads):
+                if drop is not None and (k, t) in drop:
+                    continue
+                writer.add(TRANSITION_TOPIC, payload, start + t * dt_ns(record.dt))
+            end = start + record.length * dt_ns(record.dt)
+            writer.add(EPISODE_TOPIC, encode_episode(record, record.episode_seed), end)
+            writer.end_episode(end)
+        writer.finish(metadata if metadata is not None else dataset_metadata(generate_config(episodes=len(records))))
+
+
+@pytest.fixture(scope="module")
+def records():
+    cfg = generate_config(episodes=3, n_humans=2)
+    return simulate(cfg, cfg.episode_seeds)
+
+
+@pytest.fixture(scope="module")
+def bad_files(tmp_path_factory, records):
+    root = tmp_path_factory.mktemp("bad")
+    good = root / "good.mcap"
+    _write(good, records)
+    data = good.read_bytes()
+    (root / "truncated.mcap").write_bytes(data[: len(data) // 2])
+    (root / "not_mcap.mcap").write_text("episode,step\n0,0\n")
+    _foreign(root / "newer.mcap", TRANSITION_SCHEMA, schema_version=DATASET_SCHEMA_VERSION + 1)
+    _foreign(root / "foreign.mcap", "acme.Trajectory", schema_version=DATASET_SCHEMA_VERSION)
+    _write(root / "bare_meta.mcap", records, metadata={})
+    _foreign(root / "no_meta.mcap", TRANSITION_SCHEMA, schema_version=None)
+    return root
+
+
+def _foreign(path: Path, transition_schema: str, *, schema_version: int | None) -> None:
+    """An MCAP file that claims to be a crowdlens dataset but has another schema or version."""
+    from mcap.writer import Writer
+
+    with open(path, "wb") as stream:
+        writer = Writer(stream)
+        writer.start()
+        for topic, schema in ((TRANSITION_TOPIC, transition_schema), (EPISODE_TOPIC, EPISODE_SCHEMA)):
+            channel = writer.register_channel(topic, "protobuf", writer.register_schema(schema, "protobuf", b""))
+            writer.add_message(channel, 0, b"", 0)
+        if schema_version is not None:
+            writer.add_metadata(METADATA_NAME, {"schema_version": str(schema_version), "episodes": "1"})
+        writer.finish()
+
+
+CASES = {
+    "missing.mcap": "no such file",
+    "truncated.mcap": "truncated MCAP file",
+    "not_mcap.mcap": "not an MCAP file",
+    "newer.mcap": "newer than this crowdlens reads",
+    "foreign.mcap": "expected protobuf crowdlens.v1.Transition",
+}
+
+
+@pytest.mark.parametrize("name", sorted(CASES))
+def test_bad_files_give_one_line_and_exit_1(bad_files, name):
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "cli.py"), "data", "info", str(bad_files / name)],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+    )
+    assert proc.returncode == 1, proc.stderr
+    lines = [line for line in proc.stderr.splitlines() if line.strip()]
+    assert len(lines) == 1 and lines[0].startswith("crowdlens: error:"), proc.stderr
+    assert CASES[name] in lines[0].replace(str(bad_files / name), "FILE") and "Traceback" not in proc.stderr
+
+
+@pytest.mark.parametrize("name", sorted(CASES))
+def test_the_loader_refuses_bad_files(bad_files, name):
+    with pytest.raises(CrowdlensError) as err:
+        load_transitions(bad_files / name)
+    assert CASES[name] in str(err.value).replace(str(bad_files / name), "FILE")
+
+
+def test_validate_accepts_a_good_file_and_the_loader_reads_it(bad_files, records):
+    result = runner.invoke(app, ["data", "validate", str(bad_files / "good.mcap")])
+    assert result.exit_code == 0, result.output
+    assert len(load_transitions(bad_files / "good.mcap")) == sum(r.length for r in records)
+
+
+def test_a_file_without_crowdlens_metadata_is_refused(bad_files):
+    result = runner.invoke(app, ["data", "validate", str(bad_files / "no_meta.mcap")])
+    assert result.exit_code == 1 and f"no '{METADATA_NAME}' metadata" in result.output
+    result = runner.invoke(app, ["data", "validate", str(bad_files / "bare_meta.mcap")])
+    assert result.exit_code == 1 and "metadata lacks 'config'" in result.output
+
+
+@pytest.mark.parametrize(
+    ("drop", "message"),
+    [
+        ({(1, 4)}, "episode 1: step 5 follows step 3 (gap)"),
+        ({(2, "final")}, "episode 2: not closed"),
+    ],
+)
+def test_validate_catches_a_corrupted_episode(tmp_path, records, drop, message):
+    drop = {(k, records[k].length if t == "final" else t) for k, t in drop}
+    path = tmp_path / "corrupt.mcap"
+    _write(path, records, drop=drop)
+    result = runner.invoke(app, ["data", "validate", str(path)])
+    assert result.exit_code == 1
+    lines = [line for line in result.output.splitlines() if line.strip()]
+    assert len(lines) == 1 and message in lines[0], result.output
+    with pytest.raises(CrowdlensError, match="crowdlens data validate"):
+        load_transitions(path)
+
+
+def test_validate_catches_a_content_hash_mismatch(tmp_path, records):
+    path = tmp_path / "edited.mcap"
+    metadata = dataset_metadata(generate_config(episodes=3))
+    _write(path, records, metadata=metadata)
+    with open(path, "rb") as f:
+        data = f.read()
+    # flip the hash in the metadata record (same length, so the file stays well formed)
+    info = read_info(path)
+    digest = info.content_sha256.encode()
+    flipped = data.replace(digest, digest[::-1])
+    assert flipped != data
+    path.write_bytes(flipped)
+    result = runner.invoke(app, ["data", "validate", str(path)])
+    assert result.exit_code == 1 and "content hash mismatch" in result.output
+
+
+def test_counts_in_metadata_match_what_was_written(tmp_path, records):
+    path = tmp_path / "n.mcap"
+    _write(path, records)
+    info = read_info(path)
+    assert info.episodes == 3 and info.transitions == sum(r.length for r in records)
+    assert np.isclose(info.dt, 0.25)
