@@ -207,6 +207,9 @@ def generate(
     viz_topics: Annotated[
         bool | None, typer.Option("--viz-topics/--no-viz-topics", help="Write the /viz/* viewer topics [default: on].")
     ] = None,
+    safety_space: Annotated[
+        float | None, typer.Option(min=0.0, help="Extra clearance of the ORCA expert, m [default: 0.1].")
+    ] = None,
     out: Annotated[
         str | None, typer.Option(help="Output .mcap [default: datasets/generate-<scenario><N>-<hash>-s<seed>.mcap].")
     ] = None,
@@ -229,6 +232,7 @@ def generate(
         episodes=episodes,
         seed=seed,
         viz_topics=viz_topics,
+        expert_safety_space=safety_space,
     )
     path = out if out is not None else default_output_path(cfg)
     label = f"generate {cfg.sim.scenario} × {cfg.sim.n_humans} humans ({cfg.expert})"

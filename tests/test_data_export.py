@@ -21,7 +21,7 @@ runner = CliRunner()
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory):
     """8 episodes, half of them cut by a short time limit so both flags occur."""
-    sim = dataclasses.replace(generate_config().sim, time_limit=4.0, n_humans=3)
+    sim = dataclasses.replace(generate_config().sim, time_limit=9.0, n_humans=3)
     path = tmp_path_factory.mktemp("export") / "mixed.mcap"
     generate_dataset(path, GenerateConfig(sim=sim, episodes=8, viz_topics=False))
     arrays = load_transitions(path)

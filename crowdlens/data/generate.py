@@ -55,6 +55,13 @@ class GenerateConfig:
     """The simulator; ``sim.human_action_quantization`` is the humans' quantization flag."""
     expert: Expert = "orca"
     """Robot expert, ``orca`` or ``force``; its velocity is always quantized to the 81 actions."""
+    expert_safety_space: float = 0.1
+    """Extra clearance (m) of the ORCA expert. The paper does not give one. With both robot and
+    human actions quantized, ORCA's tight passes (0.04 m mean minimum separation) turn into
+    contact: 500 demonstrations of 4-human circle crossing collide in 35 % of episodes with
+    0 m, 8 % with 0.05 m, 1.8 % with 0.1 m (success 98 %), 1.8 % with 0.15 m (measured). 0.1 m
+    keeps an expert that mostly succeeds — the data still holds some failures — and stays
+    close to CrowdNav's ORCA (CrowdNav's imitation-learning demos use 0.15 m)."""
     episodes: int = 500
     """Number of episodes (paper: 500)."""
     seed: int = 0
@@ -69,6 +76,8 @@ class GenerateConfig:
             raise ValueError("episodes must be at least 1")
         if self.seed < 0:
             raise ValueError("seed must be non-negative")
+        if self.expert_safety_space < 0:
+            raise ValueError("expert_safety_space must be non-negative")
 
     @property
     def episode_seeds(self) -> NDArray[np.int64]:
@@ -86,6 +95,7 @@ def generate_config(
     episodes: int | None = None,
     seed: int | None = None,
     viz_topics: bool | None = None,
+    expert_safety_space: float | None = None,
 ) -> GenerateConfig:
     """A GenerateConfig from a preset and overrides; None keeps the dataclass default."""
     sim = demonstration_sim_config(
@@ -95,7 +105,13 @@ def generate_config(
         robot_visible=robot_visible,
         human_action_quantization=human_action_quantization,
     )
-    options = {"expert": expert, "episodes": episodes, "seed": seed, "viz_topics": viz_topics}
+    options = {
+        "expert": expert,
+        "episodes": episodes,
+        "seed": seed,
+        "viz_topics": viz_topics,
+        "expert_safety_space": expert_safety_space,
+    }
     return GenerateConfig(sim=sim, **{k: v for k, v in options.items() if v is not None})
 
 
@@ -130,7 +146,7 @@ def dataset_metadata(cfg: GenerateConfig) -> dict[str, str]:
 
 def expert_controller(cfg: GenerateConfig) -> Controller:
     """The expert with quantized execution: it returns the 81-action velocities and their indices."""
-    return policy_controller(make_policy(cfg.expert, cfg.sim), quantize=True)
+    return policy_controller(make_policy(cfg.expert, cfg.sim, safety_space=cfg.expert_safety_space), quantize=True)
 
 
 def _simulate_part(cfg: GenerateConfig, seeds: NDArray[np.int64]) -> list[EpisodeRecord]:

@@ -11,10 +11,10 @@ from crowdlens.sim.policies import OrcaExpert, RobotPolicy, SocialForcePolicy
 from crowdlens.sim.rollout import EpisodeRecord, policy_controller, run_episodes
 
 
-def make_policy(name: str, cfg: SimConfig) -> RobotPolicy:
-    """A rule-based robot policy by name: ``orca`` or ``force``."""
+def make_policy(name: str, cfg: SimConfig, *, safety_space: float = 0.0) -> RobotPolicy:
+    """A rule-based robot policy by name: ``orca`` (with ``safety_space`` in m) or ``force``."""
     if name == "orca":
-        return OrcaExpert(dt=cfg.dt, orca=cfg.orca)
+        return OrcaExpert(dt=cfg.dt, orca=cfg.orca, safety_space=safety_space)
     if name == "force":
         return SocialForcePolicy(dt=cfg.dt)
     raise ValueError(f"unknown policy {name!r}")
