@@ -310,6 +310,157 @@ def data_export(
     )
 
 
+# --------------------------------------------------------------------------- evaluate, sweep, summary
+
+
+class MethodName(str, enum.Enum):
+    cql = "cql"
+    cql_ldm = "cql-ldm"
+    cql_esm = "cql-esm"
+    cql_esm_ne = "cql-esm-ne"
+    force = "force"
+    orca = "orca"
+
+
+class RecordChoice(str, enum.Enum):
+    all = "all"
+    failures = "failures"
+    none = "none"
+
+
+def _csv(text: str, cast: Callable[[str], Any], option: str) -> list[Any]:
+    try:
+        return [cast(item.strip()) for item in text.split(",") if item.strip()]
+    except ValueError:
+        raise typer.BadParameter(f"expected a comma-separated list, got {text!r}", param_hint=option) from None
+
+
+def _eval_base(method: str, scenario: str, humans: int, episodes: int, seed: int | None, k: float | None,
+               novelty: float | None, record: str, steps: bool, latents: bool, preset: str,
+               robot_visible: bool | None) -> Any:  # fmt: skip
+    from crowdlens.config import sim_config_from_preset
+    from crowdlens.experiments.evaluate import EvalConfig
+
+    sim = sim_config_from_preset(preset, scenario=scenario, n_humans=humans, robot_visible=robot_visible)
+    options = {"seed": seed, "k": k}
+    return EvalConfig(
+        method=method, sim=sim, episodes=episodes, novelty_threshold=novelty, record=record,  # type: ignore[arg-type]
+        save_steps=steps, save_latents=latents, **{key: v for key, v in options.items() if v is not None},
+    )  # fmt: skip
+
+
+def _paths(policy: str | None, ldm: str | None, ensemble: str | None) -> Any:
+    from pathlib import Path
+
+    from crowdlens.experiments.evaluate import Checkpoints
+
+    return Checkpoints(
+        policy=Path(policy) if policy else None, ldm=Path(ldm) if ldm else None, ensemble=Path(ensemble) if ensemble else None
+    )
+
+
+PolicyOpt = Annotated[str | None, typer.Option(help="Policy checkpoint (cql, cql-ldm).")]
+LdmOpt = Annotated[str | None, typer.Option(help="LDM checkpoint built on --policy (cql-ldm).")]
+EnsembleOpt = Annotated[str | None, typer.Option(help="Ensemble checkpoint (cql-esm, cql-esm-ne).")]
+EpisodesOpt = Annotated[int, typer.Option(min=1, help="Episodes per run.")]
+EvalSeedOpt = Annotated[int | None, typer.Option(min=0, help="Root seed of the test episodes [default: 100000].")]
+RecordOpt = Annotated[RecordChoice, typer.Option(case_sensitive=False, help="Episodes that get a Rerun recording.")]
+StepsOpt = Annotated[bool, typer.Option("--steps", help="Also write steps.parquet (G, δ, novelty, controller per step).")]
+LatentsOpt = Annotated[bool, typer.Option("--latents", help="Also write the latents and trajectories of recorded episodes.")]
+VisibleOpt = Annotated[bool | None, typer.Option("--robot-visible/--robot-invisible", help="Do humans see the robot?")]
+
+
+@app.command()
+@user_errors
+def evaluate(
+    method: Annotated[MethodName, typer.Option(case_sensitive=False, help="Method to evaluate.")],
+    out: Annotated[str, typer.Option(help="Run directory to create, e.g. runs/eval/NAME.")],
+    scenario: Annotated[ScenarioName, typer.Option(case_sensitive=False)] = ScenarioName.circle,
+    humans: Annotated[int, typer.Option(min=1)] = 4,
+    episodes: EpisodesOpt = 500,
+    seed: EvalSeedOpt = None,
+    policy: PolicyOpt = None,
+    ldm: LdmOpt = None,
+    ensemble: EnsembleOpt = None,
+    k: Annotated[float | None, typer.Option(help="cql-ldm: δ = m + kσ [default: −0.5].")] = None,
+    novelty: Annotated[float | None, typer.Option(help="cql-esm-ne: novelty threshold.")] = None,
+    record: RecordOpt = RecordChoice.all,
+    steps: StepsOpt = False,
+    latents: LatentsOpt = False,
+    preset: Annotated[PresetName, typer.Option(case_sensitive=False)] = PresetName.paper,
+    robot_visible: VisibleOpt = None,
+    json_output: Annotated[bool, typer.Option("--json", help="Print the summary as JSON.")] = False,
+) -> None:
+    """Evaluate one method: every episode to episodes.parquet and a Rerun recording; print SR/TR/CR/RT/CT."""
+    from crowdlens.eval.metrics import format_summary, summary_records
+    from crowdlens.experiments.evaluate import evaluate as run_evaluation
+
+    cfg = _eval_base(method.value, scenario.value, humans, episodes, seed, k, novelty, record.value, steps, latents,
+                     preset.value, robot_visible)  # fmt: skip
+    with progress_bar(f"evaluate {cfg.method} on {cfg.sim.scenario} × {cfg.sim.n_humans}", cfg.episodes) as advance:
+        outcome = run_evaluation(cfg, _paths(policy, ldm, ensemble), out, k_given=k is not None, on_episode_end=advance)
+    if json_output:
+        typer.echo(json.dumps(summary_records(outcome.summary)[0]))
+        return
+    typer.echo(format_summary(outcome.summary))
+    typer.echo(f"wrote {outcome.out_dir}  (open the recordings: rerun {outcome.out_dir}/recordings)", err=True)
+
+
+@app.command()
+@user_errors
+def sweep(
+    out: Annotated[str, typer.Option(help="Directory of the grid; one subdirectory per cell.")],
+    methods: Annotated[str, typer.Option(help="Comma-separated methods.")] = "cql,cql-ldm,force",
+    scenarios: Annotated[str, typer.Option(help="Comma-separated scenarios.")] = "circle",
+    humans: Annotated[str, typer.Option(help="Comma-separated crowd sizes.")] = "4",
+    k: Annotated[str, typer.Option(help="Comma-separated LDM k values (cql-ldm cells).")] = "-0.5",
+    novelty: Annotated[str, typer.Option(help="Comma-separated novelty thresholds (cql-esm-ne cells).")] = "",
+    episodes: EpisodesOpt = 500,
+    seed: EvalSeedOpt = None,
+    policy: PolicyOpt = None,
+    ldm: LdmOpt = None,
+    ensemble: EnsembleOpt = None,
+    record: RecordOpt = RecordChoice.all,
+    steps: StepsOpt = False,
+) -> None:
+    """Evaluate a grid of cells (resumable: finished cells are skipped), then print the summary."""
+    from crowdlens.eval.controllers import METHODS
+    from crowdlens.eval.metrics import format_summary, summary_table
+    from crowdlens.experiments.sweep import grid, run_sweep
+
+    method_list = _csv(methods, str, "--methods")
+    unknown = [m for m in method_list if m not in METHODS]
+    if unknown:
+        raise typer.BadParameter(f"unknown method {unknown[0]!r}; choose from {', '.join(METHODS)}", param_hint="--methods")
+    scenario_list = _csv(scenarios, str, "--scenarios")
+    bad = [s for s in scenario_list if s not in {c.value for c in ScenarioName}]
+    if bad:
+        raise typer.BadParameter(f"unknown scenario {bad[0]!r}", param_hint="--scenarios")
+    human_list = _csv(humans, int, "--humans")
+    if any(n < 1 for n in human_list):
+        raise typer.BadParameter("crowd sizes must be at least 1", param_hint="--humans")
+    base = _eval_base(method_list[0], scenario_list[0], human_list[0], episodes, seed, None, None, record.value, steps,
+                      False, "paper", None)  # fmt: skip
+    cells = grid(base, methods=method_list, scenarios=scenario_list, humans=human_list,
+                 ks=_csv(k, float, "--k"), novelties=_csv(novelty, float, "--novelty"))  # fmt: skip
+    with progress_bar("sweep", len(cells)) as advance:
+        run_sweep(cells, _paths(policy, ldm, ensemble), out, on_cell=lambda cell, skipped: advance(1))
+    typer.echo(format_summary(summary_table(out)))
+
+
+@app.command()
+@user_errors
+def summary(
+    directory: Annotated[str, typer.Argument(help="A run directory, a sweep directory or a reproduce directory.")],
+    json_output: Annotated[bool, typer.Option("--json", help="Print a JSON list of rows.")] = False,
+) -> None:
+    """One table over every evaluation run under DIRECTORY (Polars lazy scan of the Parquet files)."""
+    from crowdlens.eval.metrics import format_summary, summary_records, summary_table
+
+    table = summary_table(directory)
+    typer.echo(json.dumps(summary_records(table)) if json_output else format_summary(table))
+
+
 def main() -> None:
     """Console entry point: usage errors print one line and exit 2, user errors exit 1."""
     try:
