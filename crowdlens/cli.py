@@ -461,6 +461,221 @@ def summary(
     typer.echo(json.dumps(summary_records(table)) if json_output else format_summary(table))
 
 
+# --------------------------------------------------------------------------- train
+
+train_app = typer.Typer(name="train", help="Train the policy, ensemble, flow and LDM from MCAP datasets.", no_args_is_help=True)
+app.add_typer(train_app, name="train")
+
+
+class EncoderName(str, enum.Enum):
+    sarl = "sarl"
+    gcn = "gcn"
+
+
+DatasetOpt = Annotated[list[str], typer.Option("--dataset", help="MCAP dataset file or directory (repeatable).")]
+TrainOutOpt = Annotated[str, typer.Option(help="Run directory for the checkpoint, metrics.parquet and train.rrd.")]
+TrainSeedOpt = Annotated[int, typer.Option(min=0, help="Training seed.")]
+SetOpt = Annotated[list[str] | None, typer.Option("--set", help="Override a hyperparameter, e.g. --set n_steps=2000 (repeatable).")]
+ResumeOpt = Annotated[bool, typer.Option("--resume", help="Continue an interrupted run from its last checkpoint.")]
+ThreadsOpt = Annotated[int, typer.Option(min=1, help="torch threads.")]
+
+
+def _training_data(datasets: list[str]) -> tuple[Any, dict[str, Any]]:
+    from crowdlens.data.loader import load_dataset
+
+    data = load_dataset(datasets)
+    return data, {"dataset_hashes": data.inputs}
+
+
+def _print_training(result: Any) -> None:
+    summary = result.summary()
+    width = max(len(key) for key in summary)
+    for key, value in summary.items():
+        typer.echo(f"{key:<{width}}  {value:.6g}" if isinstance(value, float) else f"{key:<{width}}  {value}")
+
+
+@train_app.command("policy")
+@user_errors
+def train_policy_command(
+    dataset: DatasetOpt,
+    out: TrainOutOpt,
+    encoder: Annotated[EncoderName, typer.Option(case_sensitive=False, help="State encoder.")] = EncoderName.sarl,
+    seed: TrainSeedOpt = 0,
+    set_: SetOpt = None,
+    resume: ResumeOpt = False,
+    threads: ThreadsOpt = 2,
+) -> None:
+    """Discrete CQL (paper eq. 6) on the SARL or GCN encoder → policy.safetensors."""
+    from crowdlens.experiments.overrides import apply_overrides
+    from crowdlens.train.config import CQLConfig
+    from crowdlens.train.cql import train_policy
+
+    cfg = apply_overrides(CQLConfig(), set_ or [])
+    data, provenance = _training_data(dataset)
+    result = train_policy(data.transitions, cfg, encoder=encoder.value, seed=seed, out_dir=out, resume=resume,
+                          threads=threads, **provenance)  # fmt: skip
+    _print_training(result)
+
+
+@train_app.command("ensemble")
+@user_errors
+def train_ensemble_command(
+    dataset: DatasetOpt,
+    out: TrainOutOpt,
+    members: Annotated[int, typer.Option(min=2, help="Ensemble size (paper: 4).")] = 4,
+    encoder: Annotated[EncoderName, typer.Option(case_sensitive=False, help="State encoder.")] = EncoderName.sarl,
+    seed: Annotated[int, typer.Option(min=0, help="Member k uses seed + k.")] = 100,
+    set_: SetOpt = None,
+    resume: ResumeOpt = False,
+    threads: ThreadsOpt = 2,
+) -> None:
+    """Several CQL policies from different seeds (the paper's ESM baseline) → ensemble.safetensors."""
+    from crowdlens.experiments.overrides import apply_overrides
+    from crowdlens.train.config import CQLConfig
+    from crowdlens.train.cql import train_ensemble
+
+    cfg = apply_overrides(CQLConfig(), set_ or [])
+    data, provenance = _training_data(dataset)
+    result = train_ensemble(data.transitions, cfg, encoder=encoder.value, seed=seed, members=members, out_dir=out,
+                            resume=resume, threads=threads, **provenance)  # fmt: skip
+    _print_training(result)
+
+
+@train_app.command("flow")
+@user_errors
+def train_flow_command(
+    policy: Annotated[str, typer.Option(help="Policy checkpoint whose frozen latent the flow models.")],
+    dataset: DatasetOpt,
+    out: TrainOutOpt,
+    seed: TrainSeedOpt = 0,
+    set_: SetOpt = None,
+    resume: ResumeOpt = False,
+    threads: ThreadsOpt = 2,
+) -> None:
+    """Conditional neural spline flow of the latent given the action → flow.safetensors (E, m, σ)."""
+    from crowdlens.experiments.overrides import apply_overrides
+    from crowdlens.train.config import FlowConfig
+    from crowdlens.train.flow import train_flow
+
+    cfg = apply_overrides(FlowConfig(), set_ or [])
+    data, provenance = _training_data(dataset)
+    result = train_flow(policy, data.transitions, cfg, seed=seed, out_dir=out, resume=resume, threads=threads, **provenance)
+    _print_training(result)
+
+
+@train_app.command("ldm")
+@user_errors
+def train_ldm_command(
+    policy: Annotated[str, typer.Option(help="Policy checkpoint (the flow's parent).")],
+    flow: Annotated[str, typer.Option(help="Flow checkpoint built on --policy.")],
+    dataset: DatasetOpt,
+    out: TrainOutOpt,
+    seed: TrainSeedOpt = 0,
+    set_: SetOpt = None,
+    resume: ResumeOpt = False,
+    threads: ThreadsOpt = 2,
+) -> None:
+    """Lyapunov density model G(h, ·) with the CQL-style loss → ldm.safetensors (δ = m + kσ)."""
+    from crowdlens.experiments.overrides import apply_overrides
+    from crowdlens.train.config import LDMConfig
+    from crowdlens.train.ldm import train_ldm
+
+    cfg = apply_overrides(LDMConfig(), set_ or [])
+    data, provenance = _training_data(dataset)
+    result = train_ldm(policy, flow, data.transitions, cfg, seed=seed, out_dir=out, resume=resume, threads=threads, **provenance)
+    _print_training(result)
+
+
+# --------------------------------------------------------------------------- quickstart, reproduce, report
+
+
+@contextmanager
+def _stage_display(total_label: str) -> Iterator[Callable[[str, int, int, bool], None]]:
+    """One progress display over a whole pipeline: a bar of stages with the current one named."""
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    console = Console(stderr=True)
+    with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                  console=console, transient=False, disable=not console.is_terminal) as progress:  # fmt: skip
+        task = progress.add_task(total_label, total=None)
+
+        def on_stage(name: str, index: int, total: int, skipped: bool) -> None:
+            progress.update(task, total=total, completed=index, description=f"{total_label}: {name}{' (done)' if skipped else ''}")
+            if not console.is_terminal:
+                typer.echo(f"[{index + 1}/{total}] {name}{' — already done' if skipped else ''}", err=True)
+
+        yield on_stage
+        progress.update(task, completed=progress.tasks[0].total or 0)
+
+
+def _closing_lines(root: Any, readme: Any) -> None:
+    typer.echo(f"report      {readme}")
+    typer.echo(f"tables      {root}/eval/*/episodes.parquet, summary.parquet")
+    typer.echo(f"recordings  rerun {root}/eval/<cell>/recordings")
+    typer.echo(f"query       python -c \"import polars as pl; print(pl.read_parquet('{root}/eval/*/summary.parquet'))\"")
+    typer.echo(f"summary     crowdlens summary {root}/eval")
+
+
+@app.command()
+@user_errors
+def quickstart(
+    out: Annotated[str, typer.Option(help="Run directory.")] = "runs/quickstart",
+    tiny: Annotated[bool, typer.Option("--tiny", help="A seconds-long smoke run (tests).", hidden=True)] = False,
+) -> None:
+    """The main job: small dataset, brief training, evaluate cql / cql-ldm / force, write a report (≤ 5 min)."""
+    from crowdlens.experiments.pipeline import Pipeline, quickstart_config
+
+    pipeline = Pipeline(quickstart_config(tiny=tiny), out)
+    with _stage_display("quickstart") as on_stage:
+        readme = pipeline.run(on_stage=on_stage)
+    _closing_lines(pipeline.root, readme)
+
+
+@app.command()
+@user_errors
+def reproduce(
+    out: Annotated[str, typer.Option(help="Run directory (resumable).")] = "runs/paper",
+    episodes: Annotated[int, typer.Option(min=1, help="Test episodes per cell.")] = 500,
+    record: RecordOpt = RecordChoice.failures,
+) -> None:
+    """The paper's protocol (§V): dataset, SARL/GCN policies, ensemble, flows, LDMs, every table and figure."""
+    import dataclasses
+
+    from crowdlens.experiments.pipeline import Pipeline, PipelineConfig
+
+    cfg = dataclasses.replace(PipelineConfig(), eval_episodes=episodes, record=record.value)
+    pipeline = Pipeline(cfg, out)
+    with _stage_display("reproduce") as on_stage:
+        readme = pipeline.run(on_stage=on_stage)
+    _closing_lines(pipeline.root, readme)
+
+
+@app.command()
+@user_errors
+def report(
+    directory: Annotated[str, typer.Argument(help="A reproduce or quickstart run directory.")],
+    out: Annotated[str, typer.Option(help="Report directory, e.g. reports/NAME.")],
+    discussion: Annotated[str | None, typer.Option(help="Markdown file whose text becomes the Discussion section.")] = None,
+) -> None:
+    """A Markdown report with our numbers beside the paper's, the figures as PNG, commands and provenance."""
+    from pathlib import Path
+
+    from crowdlens.experiments.pipeline import run_cells
+    from crowdlens.viz.report import build_report
+
+    root = Path(directory)
+    if not root.is_dir():
+        raise CrowdlensError(f"{root} is not a run directory")
+    text = None
+    if discussion is not None:
+        try:
+            text = Path(discussion).read_text()
+        except OSError as exc:
+            raise CrowdlensError(f"cannot read {discussion}: {exc.strerror or exc}") from None
+    typer.echo(build_report(root, out, cells=run_cells(root), discussion=text))
+
+
 def main() -> None:
     """Console entry point: usage errors print one line and exit 2, user errors exit 1."""
     try:

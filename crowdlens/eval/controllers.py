@@ -58,6 +58,18 @@ class LDMGate:
         return self.m + self.k * self.sigma
 
 
+def ensemble_choice(q: Tensor) -> tuple[Tensor, Tensor]:
+    """The ensemble's action and novelty from the members' Q-values ``q`` (K, B, A).
+
+    Returns the action (B,) maximising the mean advantage Q_k − Σ softmax(Q_k)·Q_k, and the
+    novelty (B,): the std over members of Q_k at that action.
+    """
+    baseline = (torch.softmax(q, dim=2) * q).sum(dim=2, keepdim=True)  # (K, B, 1)
+    action = (q - baseline).mean(dim=0).argmax(dim=1)
+    spread = q.gather(2, action[None, :, None].expand(q.shape[0], -1, 1))[..., 0].std(dim=0)
+    return action, spread
+
+
 def _nan(batch: int) -> NDArray[np.float64]:
     return np.full(batch, np.nan)
 
@@ -98,10 +110,7 @@ class LearnedController:
         else:
             outs = [policy(ego, mask) for policy in self.policies]
             latent = outs[0].latent
-            q = torch.stack([o.q for o in outs])  # (K, B, 81)
-            baseline = (torch.softmax(q, dim=2) * q).sum(dim=2, keepdim=True)  # (K, B, 1)
-            proposal = (q - baseline).mean(dim=0).argmax(dim=1)
-            spread = q.gather(2, proposal[None, :, None].expand(q.shape[0], -1, 1))[..., 0].std(dim=0)
+            proposal, spread = ensemble_choice(torch.stack([o.q for o in outs]))  # members' Q: (K, B, 81)
             novelty = spread.double().numpy()
             fires = torch.zeros(batch, dtype=torch.bool)
             if self.novelty_threshold is not None:

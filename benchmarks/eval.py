@@ -1,0 +1,93 @@
+"""Evaluation throughput and decision latency (CT).
+
+    python benchmarks/eval.py [--run runs/quickstart] [--episodes 500] [--json]
+
+Measures, on 4-human circle crossing:
+
+* wall time of ``crowdlens evaluate --method cql-ldm --episodes 500`` with every episode
+  recorded (bar: ≤ 30 s), split into model loading, batched rollout, CT timing, recordings
+  and tables;
+* CT, the latency of one decision for one state at batch 1, mean and p95 over the run's
+  sampled states, for cql-ldm (bar ≤ 1.0 ms; paper 1.8 ms), cql (≤ 0.7 ms; paper 1.3 ms)
+  and force (≤ 0.1 ms; paper 0.2 ms).
+
+The models come from a quickstart or reproduce run directory (``--run``); without one, a
+seconds-long tiny pipeline is trained first (its near-random policy makes long episodes, a
+pessimistic case for the rollout time).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import tempfile
+import time
+from pathlib import Path
+
+import polars as pl
+
+from crowdlens.config import SimConfig
+from crowdlens.experiments.evaluate import Checkpoints, EvalConfig, evaluate
+from crowdlens.experiments.pipeline import Pipeline, quickstart_config
+
+
+def models(run: Path | None, scratch: Path) -> Path:
+    if run is not None and (run / "models" / "sarl-ldm" / "ldm.safetensors").exists():
+        return run
+    root = scratch / "tiny"
+    Pipeline(quickstart_config(tiny=True), root).run(report=False)
+    return root
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--run", type=Path, default=Path("runs/quickstart"))
+    parser.add_argument("--episodes", type=int, default=500)
+    parser.add_argument("--json", action="store_true")
+    args = parser.parse_args()
+    with tempfile.TemporaryDirectory() as tmp:
+        scratch = Path(tmp)
+        root = models(args.run, scratch)
+        policy = root / "models" / "sarl" / "policy.safetensors"
+        ldm = root / "models" / "sarl-ldm" / "ldm.safetensors"
+        results = []
+        for method, paths in (
+            ("cql-ldm", Checkpoints(policy=policy, ldm=ldm)),
+            ("cql", Checkpoints(policy=policy)),
+            ("force", Checkpoints()),
+        ):
+            cfg = EvalConfig(method=method, sim=SimConfig(n_humans=4), episodes=args.episodes, record="all")
+            start = time.perf_counter()
+            outcome = evaluate(cfg, paths, scratch / f"eval-{method}")
+            wall = time.perf_counter() - start
+            summary = outcome.summary.row(0, named=True)
+            episodes = pl.read_parquet(scratch / f"eval-{method}" / "episodes.parquet")
+            size = sum(p.stat().st_size for p in (scratch / f"eval-{method}" / "recordings").glob("*.rrd"))
+            results.append(
+                {
+                    "method": method,
+                    "episodes": args.episodes,
+                    "wall_s": round(wall, 2),
+                    **{k: round(v, 2) for k, v in outcome.timings.items()},
+                    "ct_mean_ms": round(summary["decision_ms"], 3),
+                    "ct_p95_ms": round(summary["decision_ms_p95"], 3),
+                    "mean_steps": round(float(episodes["steps"].mean()), 1),
+                    "kib_per_recording": round(size / 1024 / args.episodes, 1),
+                    "models": str(root if root != scratch / "tiny" else "tiny pipeline"),
+                }
+            )
+    if args.json:
+        print(json.dumps(results))
+        return
+    for r in results:
+        print(
+            f"{r['method']:8s} {r['episodes']} episodes in {r['wall_s']:6.2f} s wall "
+            f"(load {r['load_s']:.2f}, rollout {r['rollout_s']:.2f}, CT timing {r['ct_timing_s']:.2f}, "
+            f"recordings {r['recordings_s']:.2f}, tables {r['tables_s']:.2f}); mean {r['mean_steps']} steps; "
+            f"CT {r['ct_mean_ms']:.3f} ms (p95 {r['ct_p95_ms']:.3f}); {r['kib_per_recording']} KiB/recording"
+        )
+    print(f"models: {results[0]['models']}")
+
+
+if __name__ == "__main__":
+    main()
