@@ -16,6 +16,7 @@ and std held as buffers, so log p(h | a) = log p(z | a) − Σ_d log s_d.
 
 from __future__ import annotations
 
+import torch
 from nflows.distributions import StandardNormal
 from nflows.flows import Flow
 from nflows.transforms import (
@@ -24,7 +25,6 @@ from nflows.transforms import (
     ReversePermutation,
     Transform,
 )
-import torch
 from torch import Tensor, nn
 
 

@@ -44,7 +44,8 @@ class CQLConfig:
     batch_size: int = 256
     """Transitions per gradient step [ALG 128–256]."""
     n_steps: int = 10_000
-    """Gradient steps: ≈ 100 epochs of a 25k-transition dataset; ≈ 2 min for SARL on 2 cores [MEAS]."""
+    """Gradient steps: ≈ 100 epochs of a 25k-transition dataset; ≈ 130 s for SARL and ≈ 80 s
+    for the GCN on 2 idle cores [MEAS]."""
     target_update_interval: int = 200
     """Gradient steps between hard copies of the online net into the target net. Each copy is one
     fitted-Q iteration, so the budget has to hold many more copies than the ≈ 40-step episodes are
@@ -66,7 +67,8 @@ class CQLConfig:
     gcn_layers: int = 2
     """Graph-convolution layers [CN: RGL num_layer]."""
     gcn_randn_init: bool = False
-    """Draw W_a, W_l from RGL's unscaled randn instead of the scaled default (see ``GCNEncoder``)."""
+    """Draw W_a, W_l from RGL's unscaled randn instead of the scaled default: randn trained less
+    stably in our 10k-step runs (rising TD loss and gradient norm; see ``GCNEncoder``) [MEAS]."""
     log_every: int = 100
     """Gradient steps per logged metrics row (metrics are averaged over the interval)."""
     checkpoint_every: int = 2_000
@@ -104,8 +106,11 @@ class FlowConfig:
     """Final learning rate [ALG]."""
     batch_size: int = 512
     """Pairs per step [ALG]."""
-    max_steps: int = 1_000
-    """Step budget: ≈ 23 epochs of 22k training pairs, ≈ 1 min [ALG 20–50 epochs, MEAS]."""
+    max_steps: int = 700
+    """Step budget: ≈ 16 epochs of 22k training pairs. The spline evaluation and the MADE output
+    layer (D·(3K − 1) outputs), not the hidden width, dominate the cost (≈ 100 ms per 512-pair
+    step for D = 56 on 2 cores): ≈ 75–100 s for a SARL latent, ≈ 45–60 s for a GCN latent
+    [ALG: 20–50 epochs; MEAS]."""
     eval_every: int = 100
     """Steps between held-out NLL evaluations (and metric rows)."""
     patience: int = 4
@@ -114,8 +119,17 @@ class FlowConfig:
     """Share of episodes held out for the NLL (episode-level split, at least one episode)."""
     grad_clip_norm: float = 5.0
     """Global gradient-norm clip [ALG]."""
+    min_std: float = 1e-3
+    """Floor of the standardization std (latent units). Some latent features are constant over
+    the data (the robot's radius, v_pref and heading in SARL's h; dead units in the GCN's), and
+    an unfloored z-score would divide by zero."""
+    jitter: float = 0.01
+    """Std of Gaussian noise added to the standardized training latents, so the flow cannot
+    collapse onto constant features (its NLL would diverge there) [MEAS]."""
 
     def __post_init__(self) -> None:
+        if self.min_std <= 0 or self.jitter < 0:
+            raise ValueError("min_std must be positive and jitter non-negative")
         if self.num_layers < 1 or self.hidden_features < 1 or self.num_bins < 2:
             raise ValueError("num_layers, hidden_features must be positive and num_bins at least 2")
         if self.tail_bound <= 0 or self.lr <= 0 or self.lr_final <= 0:
@@ -142,14 +156,15 @@ class LDMConfig:
     """Discount in Fisac's form B = (1 − γ)E + γ·max{E, G'}; 1.0 is the paper's undiscounted
     backup [P eq. 11, LDM2]."""
     lr: float = 3e-4
-    """Adam learning rate; [LDM2] uses 1e-4 for 150k steps, the budget here is 12k [MEAS]."""
-    batch_size: int = 1024
-    """Transitions per step [LDM2]."""
+    """Adam learning rate; [LDM2] uses 1e-4 for 150k steps, the budget here is 10k [MEAS]."""
+    batch_size: int = 256
+    """Transitions per step; [LDM2] uses 1024, a quarter of that fits the ≈ 1 min budget [MEAS]."""
     warm_start_steps: int = 2_000
     """Steps regressing G(h, a_data) onto E (plus the beta term) before the backups start, so the
     sticky-upward max backup starts from G ≈ E [ALG]."""
-    n_steps: int = 10_000
-    """Backup steps after the warm start [MEAS: ≈ 1 min together]."""
+    n_steps: int = 8_000
+    """Backup steps after the warm start (≈ 100 epochs of 25k transitions in total; ≈ 40 s
+    together with the warm start on 2 cores) [MEAS]."""
     tau: float = 0.005
     """Polyak rate of the target network per step [LDM2]."""
     label_clip_sigmas: float = 5.0

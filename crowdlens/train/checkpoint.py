@@ -1,0 +1,281 @@
+"""Checkpoints: one safetensors file of weights whose metadata holds the JSON description.
+
+A checkpoint (kind ``policy`` / ``ensemble`` / ``flow`` / ``ldm``) is a single ``.safetensors``
+file; its metadata key ``crowdlens/checkpoint`` holds sorted-key JSON with the schema version,
+kind, crowdlens and torch versions, the resolved training config, the model dimensions, the
+dataset hashes, the parents (a flow names the sha256 of its policy file, an LDM its policy's and
+its flow's), seed, steps and the statistics the model needs at run time (standardization,
+m and σ of the energy). Loaders rebuild the model from that JSON; nothing is ever unpickled.
+The identity of a checkpoint is the sha256 of its file.
+
+Resumable training state is a directory of ``state.safetensors`` (module weights + JSON with
+the step and the metrics so far) and ``optimizer-<step>.pt`` (the optimizer's state dict, read
+back with ``torch.load(weights_only=True)``). The state file is written last and names its
+optimizer file, so an interrupted save leaves the previous state intact.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import shutil
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+from safetensors import SafetensorError, safe_open
+from safetensors.torch import save_file
+from torch import Tensor, nn
+
+from crowdlens import __version__
+from crowdlens.provenance import CrowdlensError, atomic_path, file_sha256
+
+logger = logging.getLogger(__name__)
+
+CHECKPOINT_SCHEMA_VERSION = 1
+"""Bumped whenever the tensor names or the JSON layout change; other versions are refused."""
+METADATA_KEY = "crowdlens/checkpoint"
+CHECKPOINT_KINDS: tuple[str, ...] = ("policy", "ensemble", "flow", "ldm")
+STATE_FILE = "state.safetensors"
+
+
+@dataclass(frozen=True, slots=True)
+class Checkpoint:
+    """A checkpoint read from disk.
+
+    Attributes:
+        path: the file.
+        kind: ``policy``, ``ensemble``, ``flow`` or ``ldm``.
+        meta: the JSON description (see the module docstring).
+        sha256: hex sha256 of the file (the checkpoint's identity).
+        tensors: name → tensor.
+    """
+
+    path: Path
+    kind: str
+    meta: dict[str, Any]
+    sha256: str
+    tensors: dict[str, Tensor] = field(repr=False)
+
+    def parent_record(self) -> dict[str, str]:
+        """How a child checkpoint names this one."""
+        return {"kind": self.kind, "sha256": self.sha256, "file": self.path.name}
+
+
+def module_tensors(module: nn.Module, prefix: str = "") -> dict[str, Tensor]:
+    """The module's state dict as contiguous, unshared tensors, names prefixed with ``prefix``."""
+    return {prefix + name: value.detach().clone().contiguous() for name, value in module.state_dict().items()}
+
+
+def load_module_tensors(module: nn.Module, tensors: Mapping[str, Tensor], prefix: str = "") -> None:
+    """Load the tensors under ``prefix`` into ``module`` (every key must match).
+
+    Raises:
+        CrowdlensError: missing or unexpected tensors (the file does not fit the rebuilt model).
+    """
+    state = {name[len(prefix) :]: value for name, value in tensors.items() if name.startswith(prefix)}
+    try:
+        module.load_state_dict(state, strict=True)
+    except RuntimeError as error:
+        first = str(error).strip().splitlines()[0]
+        raise CrowdlensError(f"checkpoint weights do not fit the model its config describes: {first}") from error
+
+
+RESERVED_META_KEYS = frozenset(
+    {"schema_version", "kind", "crowdlens_version", "torch_version", "config", "config_hash", "model", "parents",
+     "datasets", "seed", "steps", "members", "energy_stats", "label_clip", "standardization", "log_prior"}
+)  # fmt: skip
+"""Metadata fields a caller's ``extra_meta`` may not replace (the loaders depend on them)."""
+
+
+def check_extra_meta(extra: Mapping[str, Any] | None) -> dict[str, Any]:
+    """``extra`` as a dict, after refusing reserved keys and values that are not JSON.
+
+    Raises:
+        ValueError: a reserved key, or a value json cannot encode.
+    """
+    extra = dict(extra or {})
+    clash = sorted(RESERVED_META_KEYS & set(extra))
+    if clash:
+        raise ValueError(f"extra_meta may not set {clash}")
+    json.dumps(extra)
+    return extra
+
+
+def save_checkpoint(path: str | Path, *, kind: str, tensors: Mapping[str, Tensor], meta: Mapping[str, Any]) -> str:
+    """Write a checkpoint atomically and return its sha256.
+
+    Args:
+        path: destination ``.safetensors`` file.
+        kind: one of ``CHECKPOINT_KINDS``.
+        tensors: the weights.
+        meta: kind-specific JSON fields (config, model dims, parents, stats …).
+    """
+    if kind not in CHECKPOINT_KINDS:
+        raise ValueError(f"unknown checkpoint kind {kind!r}")
+    header = {
+        **meta,
+        "schema_version": CHECKPOINT_SCHEMA_VERSION,
+        "kind": kind,
+        "crowdlens_version": __version__,
+        "torch_version": torch.__version__,
+    }
+    text = json.dumps(header, sort_keys=True)
+    with atomic_path(path) as tmp:
+        save_file(dict(tensors), str(tmp), metadata={METADATA_KEY: text})
+    return file_sha256(path)
+
+
+def read_checkpoint(path: str | Path, *, kind: str | None = None) -> Checkpoint:
+    """Read and validate a checkpoint.
+
+    Args:
+        path: a ``.safetensors`` checkpoint, or a training run directory holding ``<kind>.safetensors``.
+        kind: the expected kind, or None for any.
+
+    Raises:
+        CrowdlensError: no such file, not a crowdlens checkpoint, another schema version, or
+            another kind.
+    """
+    file = Path(path)
+    if file.is_dir():
+        candidate = file / f"{kind}.safetensors" if kind else None
+        if candidate is None or not candidate.is_file():
+            raise CrowdlensError(f"{file} is a directory, not a checkpoint; pass the .safetensors file")
+        file = candidate
+    if not file.is_file():
+        raise CrowdlensError(f"no checkpoint at {file}")
+    try:
+        with safe_open(str(file), framework="pt") as handle:
+            metadata = handle.metadata() or {}
+            tensors = {name: handle.get_tensor(name) for name in handle.keys()}  # noqa: SIM118
+    except (SafetensorError, OSError, ValueError) as error:
+        raise CrowdlensError(f"{file} is not a crowdlens checkpoint (not a readable safetensors file)") from error
+    if METADATA_KEY not in metadata:
+        raise CrowdlensError(f"{file} is a safetensors file but not a crowdlens checkpoint (no {METADATA_KEY} key)")
+    try:
+        meta = json.loads(metadata[METADATA_KEY])
+    except json.JSONDecodeError as error:
+        raise CrowdlensError(f"{file}: the crowdlens metadata is not valid JSON") from error
+    version = meta.get("schema_version")
+    if version != CHECKPOINT_SCHEMA_VERSION:
+        raise CrowdlensError(
+            f"{file} has checkpoint schema version {version}; this crowdlens reads version "
+            f"{CHECKPOINT_SCHEMA_VERSION}: retrain it with this version"
+        )
+    found = meta.get("kind")
+    if kind is not None and found != kind:
+        raise CrowdlensError(f"{file} is a {found} checkpoint, expected a {kind} checkpoint")
+    if meta.get("crowdlens_version") != __version__:
+        logger.warning("%s was written by crowdlens %s (this is %s)", file, meta.get("crowdlens_version"), __version__)
+    return Checkpoint(path=file, kind=str(found), meta=meta, sha256=file_sha256(file), tensors=tensors)
+
+
+def require_parent(child: Checkpoint, role: str, parent: Checkpoint) -> None:
+    """Refuse ``child`` unless it was built on exactly ``parent`` (its ``role`` parent).
+
+    Raises:
+        CrowdlensError: the recorded parent's sha256 differs from the given file's.
+    """
+    recorded = child.meta.get("parents", {}).get(role)
+    if recorded is None:
+        raise CrowdlensError(f"{child.path} records no {role} parent")
+    if recorded.get("sha256") != parent.sha256:
+        raise CrowdlensError(
+            f"{child.path} was built on {role} {recorded.get('file')} (sha256 {recorded.get('sha256', '')[:12]}), "
+            f"not on {parent.path} (sha256 {parent.sha256[:12]}): retrain it or pass its own {role}"
+        )
+
+
+# --------------------------------------------------------------------------- resumable state
+
+
+def run_fingerprint(**parts: Any) -> str:
+    """sha256 (16 hex) of the sorted-key JSON of whatever identifies a training run."""
+    text = json.dumps(parts, sort_keys=True, default=str)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+@dataclass(frozen=True, slots=True)
+class ResumeState:
+    """The training state at a checkpoint step.
+
+    Attributes:
+        step: gradient steps completed.
+        tensors: module weights (prefixed by module name).
+        optimizer: the optimizer's state dict.
+        rows: metric rows (step, name, value) logged so far.
+        extra: loop-specific JSON (e.g. early-stopping counters).
+    """
+
+    step: int
+    tensors: dict[str, Tensor]
+    optimizer: dict[str, Any]
+    rows: list[tuple[int, str, float]]
+    extra: dict[str, Any]
+
+
+def save_resume_state(
+    directory: str | Path,
+    *,
+    fingerprint: str,
+    step: int,
+    tensors: Mapping[str, Tensor],
+    optimizer: Mapping[str, Any],
+    rows: list[tuple[int, str, float]],
+    extra: Mapping[str, Any] | None = None,
+) -> None:
+    """Write the resumable state of a run at ``step`` (atomically replacing the previous one)."""
+    root = Path(directory)
+    root.mkdir(parents=True, exist_ok=True)
+    optimizer_name = f"optimizer-{step}.pt"
+    with atomic_path(root / optimizer_name) as tmp:
+        torch.save(dict(optimizer), tmp)
+    header = {
+        "fingerprint": fingerprint,
+        "step": step,
+        "optimizer_file": optimizer_name,
+        "rows": rows,
+        "extra": dict(extra or {}),
+        "schema_version": CHECKPOINT_SCHEMA_VERSION,
+    }
+    with atomic_path(root / STATE_FILE) as tmp:
+        save_file(dict(tensors), str(tmp), metadata={METADATA_KEY: json.dumps(header, sort_keys=True)})
+    for old in root.glob("optimizer-*.pt"):
+        if old.name != optimizer_name:
+            old.unlink(missing_ok=True)
+
+
+def load_resume_state(directory: str | Path, *, fingerprint: str) -> ResumeState | None:
+    """The saved state of this run, or None when there is none.
+
+    Raises:
+        CrowdlensError: the state belongs to another run (config, seed, data or parents differ)
+            or is unreadable.
+    """
+    root = Path(directory)
+    state_file = root / STATE_FILE
+    if not state_file.is_file():
+        return None
+    try:
+        with safe_open(str(state_file), framework="pt") as handle:
+            header = json.loads((handle.metadata() or {})[METADATA_KEY])
+            tensors = {name: handle.get_tensor(name) for name in handle.keys()}  # noqa: SIM118
+        optimizer = torch.load(root / header["optimizer_file"], weights_only=True)
+    except (SafetensorError, OSError, KeyError, ValueError, RuntimeError) as error:
+        raise CrowdlensError(f"the resume state in {root} is unreadable; delete it or run without --resume") from error
+    if header.get("fingerprint") != fingerprint or header.get("schema_version") != CHECKPOINT_SCHEMA_VERSION:
+        raise CrowdlensError(
+            f"the resume state in {root} belongs to another run (config, seed, data or parents differ); "
+            "delete it or run without --resume"
+        )
+    rows = [(int(s), str(n), float(v)) for s, n, v in header["rows"]]
+    return ResumeState(step=int(header["step"]), tensors=tensors, optimizer=optimizer, rows=rows, extra=header["extra"])
+
+
+def clear_resume_state(directory: str | Path) -> None:
+    """Remove a run's resume directory (after the final checkpoint is written)."""
+    shutil.rmtree(directory, ignore_errors=True)

@@ -1,0 +1,167 @@
+"""CQL: the loss by hand, learning a known best action, the conservative term, resume, ensembles."""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Mapping
+from pathlib import Path
+
+import numpy as np
+import polars as pl
+import pytest
+import torch
+
+from crowdlens.data.transitions import TransitionArrays
+from crowdlens.train.checkpoint import read_checkpoint
+from crowdlens.train.config import CQLConfig
+from crowdlens.train.cql import (
+    cql_loss,
+    dataset_q_values,
+    load_ensemble,
+    load_policy,
+    train_ensemble,
+    train_policy,
+)
+from crowdlens.train.features import synthetic_transitions, transition_tensors
+
+TINY = CQLConfig(
+    n_steps=60, batch_size=32, log_every=10, checkpoint_every=20, target_update_interval=10,
+    head_dims=(16,), sarl_mlp1_dims=(16, 8), sarl_mlp2_dims=(8, 4), sarl_attention_dims=(8,), gcn_embed_dims=(8, 8),
+)  # fmt: skip
+GOOD, BAD = 5, 40
+QUIET = {"progress": False, "threads": 1}
+
+
+def bandit(n: int, seed: int) -> TransitionArrays:
+    """One-step episodes: action GOOD earns 1, action BAD earns 0; every other action is absent."""
+    rng = np.random.default_rng(seed)
+    robot = np.zeros((n, 9), dtype=np.float32)
+    robot[:, :2] = rng.uniform(-3, 3, (n, 2))
+    robot[:, 4], robot[:, 7] = 0.3, 1.0
+    robot[:, 5:7] = rng.uniform(-3, 3, (n, 2))
+    humans = np.concatenate([rng.uniform(-3, 3, (n, 2, 4)), np.full((n, 2, 1), 0.3)], axis=-1).astype(np.float32)
+    action = np.where(np.arange(n) % 2 == 0, GOOD, BAD).astype(np.int64)
+    return TransitionArrays(
+        robot=robot, humans=humans, human_mask=np.ones((n, 2), bool), action=action,
+        reward=(action == GOOD).astype(np.float32), next_robot=robot.copy(), next_humans=humans.copy(),
+        next_human_mask=np.ones((n, 2), bool), terminal=np.ones(n, bool), timeout=np.zeros(n, bool),
+        episode=np.arange(n, dtype=np.int64), step=np.zeros(n, dtype=np.int64), dt=0.25,
+    )  # fmt: skip
+
+
+def test_cql_loss_by_hand() -> None:
+    q = torch.tensor([[1.0, 2.0, 3.0], [0.0, 0.0, 0.0]], requires_grad=True)
+    action = torch.tensor([2, 0])
+    target = torch.tensor([3.5, 2.0])
+    terms = cql_loss(q, action, target, alpha=0.5, huber_delta=1.0)
+    lse = torch.logsumexp(q.detach(), dim=1)
+    gap = float(((lse - torch.tensor([3.0, 0.0])).mean()))
+    td = (0.5 * 0.5**2 + (2.0 - 0.5)) / 2  # Huber: quadratic below 1, linear above
+    assert float(terms.td_loss.detach()) == pytest.approx(td)
+    assert float(terms.gap.detach()) == pytest.approx(gap)
+    assert float(terms.loss.detach()) == pytest.approx(td + 0.5 * gap)
+    terms.loss.backward()
+    assert q.grad is not None
+    # The conservative gradient lowers every non-data action.
+    assert torch.all(q.grad[0, :2] > 0) and torch.all(q.grad[1, 1:] > 0)
+
+
+@pytest.mark.parametrize("encoder", ["sarl", "gcn"])
+def test_greedy_policy_picks_the_known_best_action(tmp_path: Path, encoder: str) -> None:
+    data = bandit(256, seed=0)
+    cfg = dataclasses.replace(TINY, n_steps=300, lr=3e-3, batch_size=64, checkpoint_every=100)
+    result = train_policy(data, cfg, encoder=encoder, seed=0, out_dir=tmp_path, dataset_hashes={}, **QUIET)
+    net = load_policy(result.checkpoint).net
+    tensors = transition_tensors(data, cfg.gamma)
+    q = dataset_q_values(net, tensors.obs, tensors.mask)
+    assert (q.argmax(dim=1) == GOOD).float().mean() > 0.95
+    assert float(q[:, GOOD].mean()) == pytest.approx(1.0, abs=0.15)
+
+
+def test_conservative_term_lowers_absent_actions(tmp_path: Path) -> None:
+    data = bandit(256, seed=1)
+    tensors = transition_tensors(data, 0.9)
+    absent = torch.ones(81, dtype=torch.bool)
+    absent[[GOOD, BAD]] = False
+    means = {}
+    for alpha in (0.0, 0.1):
+        cfg = dataclasses.replace(TINY, alpha=alpha, n_steps=300, lr=3e-3, batch_size=64, checkpoint_every=100)
+        result = train_policy(data, cfg, seed=0, out_dir=tmp_path / f"a{alpha}", dataset_hashes={}, **QUIET)
+        q = dataset_q_values(load_policy(result.checkpoint).net, tensors.obs, tensors.mask)
+        means[alpha] = float(q[:, absent].mean())
+    assert means[0.1] < means[0.0] - 0.1
+
+
+class Interrupt(Exception):
+    pass
+
+
+class InterruptAt:
+    """A sink that raises when the run reaches ``step`` (simulates Ctrl-C)."""
+
+    def __init__(self, step: int) -> None:
+        self.step = step
+
+    def write(self, step: int, metrics: Mapping[str, float]) -> None:
+        if step >= self.step:
+            raise Interrupt
+
+    def close(self) -> None:
+        return None
+
+
+def test_resume_equals_uninterrupted(tmp_path: Path) -> None:
+    data = synthetic_transitions(10, max_steps=20, seed=3)
+    full = train_policy(data, TINY, seed=4, out_dir=tmp_path / "full", dataset_hashes={"d": "x"}, **QUIET)
+    with pytest.raises(Interrupt):
+        train_policy(data, TINY, seed=4, out_dir=tmp_path / "cut", dataset_hashes={"d": "x"}, **QUIET,
+                     sinks=[InterruptAt(50)])  # fmt: skip
+    assert (tmp_path / "cut" / "resume" / "state.safetensors").is_file()
+    resumed = train_policy(data, TINY, seed=4, out_dir=tmp_path / "cut", dataset_hashes={"d": "x"}, **QUIET,
+                           resume=True)  # fmt: skip
+    a, b = read_checkpoint(full.checkpoint), read_checkpoint(resumed.checkpoint)
+    assert a.tensors.keys() == b.tensors.keys()
+    assert all(torch.equal(a.tensors[k], b.tensors[k]) for k in a.tensors)
+    assert pl.read_parquet(full.metrics_path).equals(pl.read_parquet(resumed.metrics_path))
+    assert not (tmp_path / "cut" / "resume").exists()
+    assert resumed.recording_path.stat().st_size > 0
+
+
+def test_resume_refuses_state_of_another_run(tmp_path: Path) -> None:
+    from crowdlens.provenance import CrowdlensError
+
+    data = synthetic_transitions(10, max_steps=20, seed=3)
+    with pytest.raises(Interrupt):
+        train_policy(data, TINY, seed=4, out_dir=tmp_path, dataset_hashes={}, **QUIET, sinks=[InterruptAt(30)])
+    with pytest.raises(CrowdlensError, match="another run"):
+        train_policy(data, dataclasses.replace(TINY, alpha=1.0), seed=4, out_dir=tmp_path, dataset_hashes={},
+                     **QUIET, resume=True)  # fmt: skip
+
+
+def test_ensemble_members_and_artifact(tmp_path: Path) -> None:
+    data = synthetic_transitions(10, max_steps=20, seed=5)
+    cfg = dataclasses.replace(TINY, n_steps=20)
+    result = train_ensemble(data, cfg, seed=7, members=2, out_dir=tmp_path / "ens", dataset_hashes={}, **QUIET)
+    single = train_policy(data, cfg, seed=7, out_dir=tmp_path / "single", dataset_hashes={}, **QUIET)
+    ensemble = load_ensemble(result.checkpoint)
+    assert ensemble.seeds == (7, 8)
+    tensors = transition_tensors(data, cfg.gamma)
+    q0, q1 = (dataset_q_values(m, tensors.obs, tensors.mask) for m in ensemble.members)
+    assert not torch.equal(q0, q1)
+    torch.testing.assert_close(q0, dataset_q_values(load_policy(single.checkpoint).net, tensors.obs, tensors.mask))
+    # resume=True reuses finished members instead of retraining them.
+    again = train_ensemble(data, cfg, seed=7, members=2, out_dir=tmp_path / "ens", dataset_hashes={}, **QUIET,
+                           resume=True)  # fmt: skip
+    assert all(m.wall_time_s == 0.0 for m in again.members)
+    assert again.sha256 == result.sha256
+
+
+def test_parallel_ensemble_equals_serial(tmp_path: Path) -> None:
+    data = synthetic_transitions(8, max_steps=20, seed=6)
+    cfg = dataclasses.replace(TINY, n_steps=20)
+    serial = train_ensemble(data, cfg, seed=2, members=2, out_dir=tmp_path / "serial", dataset_hashes={}, **QUIET)
+    parallel = train_ensemble(
+        data, cfg, seed=2, members=2, out_dir=tmp_path / "parallel", dataset_hashes={}, workers=2, **QUIET
+    )
+    a, b = read_checkpoint(serial.checkpoint).tensors, read_checkpoint(parallel.checkpoint).tensors
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)

@@ -1,0 +1,214 @@
+"""The policy → flow → LDM pipeline on a tiny dataset: artifacts, checkpoint round trips, refusals."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import polars as pl
+import pytest
+import torch
+from safetensors.torch import save_file
+
+from crowdlens.data.transitions import TransitionArrays
+from crowdlens.provenance import CrowdlensError
+from crowdlens.train.checkpoint import METADATA_KEY, read_checkpoint, save_checkpoint
+from crowdlens.train.config import CQLConfig, FlowConfig, LDMConfig
+from crowdlens.train.cql import PolicyTrainResult, dataset_latents, dataset_q_values, load_policy, train_policy
+from crowdlens.train.features import episode_split, synthetic_transitions, transition_tensors
+from crowdlens.train.flow import FlowTrainResult, dataset_energies, load_flow, train_flow
+from crowdlens.train.ldm import load_ldm, train_ldm
+
+CQL = CQLConfig(
+    n_steps=40, batch_size=32, log_every=10, checkpoint_every=20, target_update_interval=10,
+    head_dims=(16,), sarl_mlp1_dims=(16, 8), sarl_mlp2_dims=(8, 4), sarl_attention_dims=(8,), gcn_embed_dims=(8, 8),
+)  # fmt: skip
+FLOW = FlowConfig(
+    num_layers=2, hidden_features=16, context_dim=4, batch_size=64, max_steps=30, eval_every=10, patience=2
+)
+LDM = LDMConfig(hidden_dims=(16,), batch_size=64, warm_start_steps=20, n_steps=40, log_every=10, checkpoint_every=20)
+HASHES = {"tiny.mcap": "ab" * 32}
+QUIET = {"progress": False, "threads": 1}
+
+
+@pytest.fixture(scope="module")
+def data() -> TransitionArrays:
+    return synthetic_transitions(16, max_steps=20, seed=11)
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory: pytest.TempPathFactory, data: TransitionArrays) -> dict[str, object]:
+    root = tmp_path_factory.mktemp("pipeline")
+    policy = train_policy(data, CQL, encoder="sarl", seed=0, out_dir=root / "policy", dataset_hashes=HASHES,
+                          **QUIET)  # fmt: skip
+    other = train_policy(data, CQL, encoder="gcn", seed=1, out_dir=root / "other", dataset_hashes=HASHES,
+                         **QUIET)  # fmt: skip
+    flow = train_flow(policy.checkpoint, data, FLOW, seed=0, out_dir=root / "flow", dataset_hashes=HASHES,
+                      **QUIET)  # fmt: skip
+    other_flow = train_flow(other.checkpoint, data, FLOW, seed=0, out_dir=root / "other_flow", dataset_hashes=HASHES,
+                            **QUIET)  # fmt: skip
+    ldm = train_ldm(policy.checkpoint, flow.checkpoint, data, LDM, seed=0, out_dir=root / "ldm", dataset_hashes=HASHES,
+                    **QUIET)  # fmt: skip
+    return {"root": root, "policy": policy, "other": other, "flow": flow, "other_flow": other_flow, "ldm": ldm}
+
+
+def test_artifacts_and_metrics(run: dict[str, object]) -> None:
+    policy = run["policy"]
+    assert isinstance(policy, PolicyTrainResult)
+    frame = pl.read_parquet(policy.metrics_path)
+    assert frame.columns == ["step", "name", "value"]
+    names = set(frame["name"])
+    for name in ("train/cql/td_loss", "train/cql/cql_term", "train/cql/q_data", "train/cql/logsumexp", "train/cql/gap"):
+        assert name in names
+    assert frame["step"].max() == CQL.n_steps
+    manifest = json.loads(pl.read_parquet_metadata(policy.metrics_path)["crowdlens/manifest"])
+    assert manifest["kind"] == "policy" and manifest["inputs"] == HASHES
+    assert policy.recording_path.read_bytes()[:4] == b"RRF2"
+    meta = read_checkpoint(policy.checkpoint).meta
+    assert meta["kind"] == "policy" and meta["model"]["latent_dim"] == 6 + 4 and meta["datasets"] == HASHES
+    assert meta["dataset_episode_seeds"] == [[0, 16]]  # synthetic episodes are numbered 0…15
+    ldm = run["ldm"]
+    assert set(ldm.fallback_shares) == {-1.5, -0.5, 0.0, 0.5}
+    assert all(0.0 <= v <= 1.0 for v in ldm.fallback_shares.values())
+    ldm_names = set(pl.read_parquet(ldm.metrics_path)["name"])
+    assert {"train/ldm/td_error", "final/ldm/fallback_share_k-0.5"} <= ldm_names
+    for result in (policy, run["flow"], ldm):
+        summary = result.summary()
+        assert summary["wall_time_s"] >= 0 and "checkpoint" in summary
+
+
+def test_policy_round_trip_gives_identical_outputs(run: dict[str, object], data: TransitionArrays) -> None:
+    policy = run["policy"]
+    assert isinstance(policy, PolicyTrainResult)
+    net = load_policy(policy.checkpoint).net
+    tensors = transition_tensors(data, CQL.gamma)
+    q = dataset_q_values(net, tensors.obs, tensors.mask)
+    q_data = q.gather(1, tensors.action.unsqueeze(1)).squeeze(1)
+    assert float(q_data.mean()) == policy.final_metrics["final/q_data"]
+    again = dataset_q_values(load_policy(policy.checkpoint.parent).net, tensors.obs, tensors.mask)  # the run dir
+    assert torch.equal(q, again)
+
+
+def test_flow_round_trip_and_split(run: dict[str, object], data: TransitionArrays) -> None:
+    policy, flow = run["policy"], run["flow"]
+    assert isinstance(policy, PolicyTrainResult) and isinstance(flow, FlowTrainResult)
+    loaded = load_flow(flow.checkpoint, policy=policy.checkpoint)
+    tensors = transition_tensors(data, CQL.gamma)
+    latents = dataset_latents(load_policy(policy.checkpoint).net, tensors.obs, tensors.mask)
+    energies = dataset_energies(loaded.flow, latents, tensors.action)
+    train_mask, held_mask = episode_split(tensors.episode, FLOW.heldout_fraction, seed=0)
+    assert float(energies[train_mask].double().mean()) == pytest.approx(loaded.stats.m, rel=1e-6)
+    meta = loaded.checkpoint.meta
+    assert meta["heldout_episodes"] == sorted(set(tensors.episode[held_mask].tolist()))
+    assert len(meta["standardization"]["mean"]) == latents.shape[1]
+    torch.testing.assert_close(loaded.flow.latent_mean, torch.tensor(meta["standardization"]["mean"]))
+    assert math.isfinite(flow.heldout_nll) and 0 < flow.best_step <= flow.steps <= FLOW.max_steps
+
+
+def test_ldm_round_trip(run: dict[str, object]) -> None:
+    ldm, policy, flow = run["ldm"], run["policy"], run["flow"]
+    loaded = load_ldm(ldm.checkpoint, policy=policy.checkpoint, flow=flow.checkpoint)
+    assert loaded.stats == flow.stats
+    assert loaded.threshold(-0.5) == pytest.approx(flow.stats.m - 0.5 * flow.stats.sigma)
+    lo, hi = loaded.label_clip
+    assert lo < flow.stats.e_min and hi > flow.stats.e_max
+
+
+def test_mismatched_parents_are_refused(run: dict[str, object], data: TransitionArrays) -> None:
+    policy, other, flow, other_flow = run["policy"], run["other"], run["flow"], run["other_flow"]
+    with pytest.raises(CrowdlensError, match="was built on policy"):
+        load_flow(flow.checkpoint, policy=other.checkpoint)
+    with pytest.raises(CrowdlensError, match="was built on policy"):
+        load_ldm(run["ldm"].checkpoint, policy=other.checkpoint)
+    with pytest.raises(CrowdlensError, match="was built on flow"):
+        load_ldm(run["ldm"].checkpoint, policy=policy.checkpoint, flow=other_flow.checkpoint)
+    with pytest.raises(CrowdlensError, match="was built on policy"):
+        train_ldm(policy.checkpoint, other_flow.checkpoint, data, LDM, out_dir=run["root"] / "bad", dataset_hashes={},
+                  **QUIET)  # fmt: skip
+
+
+def test_wrong_kind_schema_and_non_checkpoints_are_refused(run: dict[str, object], tmp_path: Path) -> None:
+    policy = run["policy"]
+    with pytest.raises(CrowdlensError, match="is a policy checkpoint, expected a flow"):
+        load_flow(policy.checkpoint, policy=policy.checkpoint)
+    ckpt = read_checkpoint(policy.checkpoint)
+    meta = dict(ckpt.meta, schema_version=999)
+    future = tmp_path / "future.safetensors"
+    save_file(ckpt.tensors, str(future), metadata={METADATA_KEY: json.dumps(meta)})
+    with pytest.raises(CrowdlensError, match="schema version 999"):
+        load_policy(future)
+    text = tmp_path / "notes.safetensors"
+    text.write_text("not a checkpoint")
+    with pytest.raises(CrowdlensError, match="not a crowdlens checkpoint"):
+        load_policy(text)
+    bare = tmp_path / "bare.safetensors"
+    save_file({"x": torch.zeros(2)}, str(bare))
+    with pytest.raises(CrowdlensError, match="not a crowdlens checkpoint"):
+        load_policy(bare)
+    with pytest.raises(CrowdlensError, match="is a directory"):
+        read_checkpoint(tmp_path)
+    with pytest.raises(CrowdlensError, match="no checkpoint"):
+        load_policy(tmp_path / "missing.safetensors")
+    # A well-formed checkpoint whose weights do not fit its config.
+    wrong = tmp_path / "wrong.safetensors"
+    save_checkpoint(wrong, kind="policy", tensors={"q.bogus": torch.zeros(1)}, meta={k: v for k, v in ckpt.meta.items()
+                    if k not in ("schema_version", "kind")})  # fmt: skip
+    with pytest.raises(CrowdlensError, match="do not fit"):
+        load_policy(wrong)
+
+
+class Stop(Exception):
+    pass
+
+
+class StopAt:
+    """A sink that interrupts the run when it reaches ``step``."""
+
+    def __init__(self, step: int) -> None:
+        self.step = step
+
+    def write(self, step: int, metrics: object) -> None:
+        if step >= self.step:
+            raise Stop
+
+    def close(self) -> None:
+        return None
+
+
+def test_flow_resume_equals_uninterrupted(run: dict[str, object], data: TransitionArrays) -> None:
+    policy, root = run["policy"], run["root"]
+    cfg = FlowConfig(num_layers=2, hidden_features=16, context_dim=4, batch_size=64, max_steps=40, eval_every=10,
+                     patience=100)  # fmt: skip
+    kwargs = {"seed": 5, "dataset_hashes": HASHES, **QUIET}
+    with pytest.raises(Stop):
+        train_flow(policy.checkpoint, data, cfg, out_dir=root / "flow_cut", sinks=[StopAt(30)], **kwargs)
+    resumed = train_flow(policy.checkpoint, data, cfg, out_dir=root / "flow_cut", resume=True, **kwargs)
+    full = train_flow(policy.checkpoint, data, cfg, out_dir=root / "flow_full", **kwargs)
+    a, b = read_checkpoint(full.checkpoint).tensors, read_checkpoint(resumed.checkpoint).tensors
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    assert pl.read_parquet(full.metrics_path).equals(pl.read_parquet(resumed.metrics_path))
+    assert resumed.stats == full.stats
+
+
+def test_ldm_resume_equals_uninterrupted(run: dict[str, object], data: TransitionArrays) -> None:
+    policy, flow, root = run["policy"], run["flow"], run["root"]
+    kwargs = {"seed": 3, "dataset_hashes": HASHES, **QUIET}
+    with pytest.raises(Stop):
+        train_ldm(policy.checkpoint, flow.checkpoint, data, LDM, out_dir=root / "ldm_cut", sinks=[StopAt(50)], **kwargs)
+    resumed = train_ldm(policy.checkpoint, flow.checkpoint, data, LDM, out_dir=root / "ldm_cut", resume=True, **kwargs)
+    full = train_ldm(policy.checkpoint, flow.checkpoint, data, LDM, out_dir=root / "ldm_full", **kwargs)
+    a, b = read_checkpoint(full.checkpoint).tensors, read_checkpoint(resumed.checkpoint).tensors
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    assert pl.read_parquet(full.metrics_path).equals(pl.read_parquet(resumed.metrics_path))
+
+
+def test_extra_meta_reaches_the_checkpoint(tmp_path: Path, data: TransitionArrays) -> None:
+    cfg = CQLConfig(n_steps=10, batch_size=16, log_every=10, checkpoint_every=10, head_dims=(8,),
+                    sarl_mlp1_dims=(8, 8), sarl_mlp2_dims=(8, 4), sarl_attention_dims=(8,))  # fmt: skip
+    extra = {"dataset_episode_seeds": [[100, 116]], "note": "x"}
+    result = train_policy(data, cfg, out_dir=tmp_path, dataset_hashes=HASHES, extra_meta=extra, **QUIET)
+    meta = read_checkpoint(result.checkpoint).meta
+    assert meta["dataset_episode_seeds"] == [[100, 116]] and meta["note"] == "x"
+    with pytest.raises(ValueError, match="may not set"):
+        train_policy(data, cfg, out_dir=tmp_path, dataset_hashes=HASHES, extra_meta={"config": {}}, **QUIET)
