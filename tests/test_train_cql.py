@@ -38,7 +38,9 @@ def bandit(n: int, seed: int) -> TransitionArrays:
     robot = np.zeros((n, 9), dtype=np.float32)
     robot[:, :2] = rng.uniform(-3, 3, (n, 2))
     robot[:, 4], robot[:, 7] = 0.3, 1.0
-    robot[:, 5:7] = rng.uniform(-3, 3, (n, 2))
+    # Goals straight along +x: the goal frame is the world frame, so action indices coincide.
+    robot[:, 5] = robot[:, 0] + rng.uniform(1, 3, n)
+    robot[:, 6] = robot[:, 1]
     humans = np.concatenate([rng.uniform(-3, 3, (n, 2, 4)), np.full((n, 2, 1), 0.3)], axis=-1).astype(np.float32)
     action = np.where(np.arange(n) % 2 == 0, GOOD, BAD).astype(np.int64)
     return TransitionArrays(

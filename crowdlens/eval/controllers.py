@@ -28,8 +28,8 @@ from torch import Tensor
 from crowdlens.eval.records import Controller
 from crowdlens.models.ldm import LDMNetwork
 from crowdlens.models.q_network import QNetwork
-from crowdlens.sim.actions import action_velocities
-from crowdlens.sim.observe import JointObservation, ego_rows
+from crowdlens.sim.actions import goal_frame_velocities
+from crowdlens.sim.observe import JointObservation, ego_rows, goal_heading
 from crowdlens.sim.policies import RobotPolicy
 from crowdlens.sim.rollout import Command
 
@@ -117,7 +117,8 @@ class LearnedController:
                 fires = spread >= self.novelty_threshold
         policy_action = proposal.numpy().astype(np.int64)
         fallback_mask = fires.numpy()
-        velocity = action_velocities(policy_action, obs.robot[:, 7])
+        # The networks choose goal-frame actions (see crowdlens.sim.actions); the robot executes world velocities.
+        velocity = goal_frame_velocities(policy_action, obs.robot[:, 7], goal_heading(obs.robot))
         action = policy_action.copy()
         if fallback_mask.any():
             velocity[fallback_mask] = self.fallback(obs)[fallback_mask]

@@ -247,7 +247,7 @@ class Pipeline:
                 f"crowdlens train ensemble --members {cfg.ensemble_members} --dataset {data} --encoder sarl "
                 f"--seed {cfg.ensemble_seed} --out {out.parent}{cql_set}",
                 lambda out=out: train_ensemble(self.dataset().transitions, cfg.cql, encoder="sarl", seed=cfg.ensemble_seed,  # type: ignore[misc]
-                                               members=cfg.ensemble_members, out_dir=out.parent, **self._train_kwargs()),
+                                               members=cfg.ensemble_members, out_dir=out.parent, workers=2, **self._train_kwargs()),
             ))  # fmt: skip
         for enc in self.ldm_encoders:
             policy, flow, ldm = self.model(enc, "policy"), self.model(f"{enc}-flow", "flow"), self.model(f"{enc}-ldm", "ldm")

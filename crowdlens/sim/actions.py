@@ -53,3 +53,32 @@ def quantize_to_action_velocities(
     """The nearest action indices and their velocities, (…,) and (…, 2)."""
     actions = quantize_velocities(velocities, v_pref)
     return actions, action_velocities(actions, v_pref)
+
+
+# --------------------------------------------------------------------------- goal frame
+#
+# The ego-centric state (``crowdlens.sim.observe.ego_rows``) keeps no world orientation, so a
+# Q-network on it cannot tell which world heading points at the goal. Learned policies
+# therefore choose among the same 81 actions laid out in the *goal frame*: heading jπ/8 is
+# measured from the robot→goal direction (as the ego frame's x axis is).
+
+
+def rotate(velocities: NDArray[np.floating], angle: NDArray[np.floating] | float) -> NDArray[np.float64]:
+    """Rotate (…, 2) vectors counter-clockwise by ``angle`` (…,) radians."""
+    cos, sin = np.cos(angle), np.sin(angle)
+    vx, vy = velocities[..., 0], velocities[..., 1]
+    return np.stack([vx * cos - vy * sin, vx * sin + vy * cos], axis=-1)
+
+
+def goal_frame_velocities(
+    actions: NDArray[np.integer], v_pref: NDArray[np.floating] | float, goal_heading: NDArray[np.floating] | float
+) -> NDArray[np.float64]:
+    """World-frame velocities (…, 2) of goal-frame action indices (…,)."""
+    return rotate(action_velocities(actions, v_pref), goal_heading)
+
+
+def goal_frame_actions(
+    velocities: NDArray[np.floating], v_pref: NDArray[np.floating] | float, goal_heading: NDArray[np.floating] | float
+) -> NDArray[np.int64]:
+    """The goal-frame action (…,) nearest to each world-frame velocity (…, 2)."""
+    return quantize_velocities(rotate(np.asarray(velocities, dtype=np.float64), -np.asarray(goal_heading)), v_pref)

@@ -42,6 +42,12 @@ class JointObservation:
         return int(self.robot.shape[0])
 
 
+def goal_heading(robot: NDArray[np.floating]) -> NDArray[np.float64]:
+    """(…,) world angle (rad) of the robot→goal direction: the ego frame's x axis."""
+    robot = np.asarray(robot, dtype=np.float64)
+    return np.arctan2(robot[..., 6] - robot[..., 1], robot[..., 5] - robot[..., 0])
+
+
 def ego_rows(robot: NDArray[np.floating], humans: NDArray[np.floating]) -> NDArray[np.floating]:
     """CrowdNav's ``rotate``: (…, 9) robot states and (…, N, 5) humans → (…, N, 13) ego rows.
 

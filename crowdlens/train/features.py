@@ -20,8 +20,8 @@ from torch import Tensor
 from crowdlens.data.transitions import TransitionArrays
 from crowdlens.provenance import CrowdlensError
 from crowdlens.seeding import named_rng
-from crowdlens.sim.actions import N_ACTIONS, action_velocities, quantize_velocities
-from crowdlens.sim.observe import EGO_DIM, SELF_DIM, ego_rows
+from crowdlens.sim.actions import N_ACTIONS, action_velocities, goal_frame_actions, quantize_velocities
+from crowdlens.sim.observe import EGO_DIM, SELF_DIM, ego_rows, goal_heading
 
 HUMAN_DIM = EGO_DIM - SELF_DIM
 """Human features per ego row (7)."""
@@ -42,7 +42,8 @@ class TransitionTensors:
         mask: (M, N) bool, True for real humans at t.
         next_obs: (M, N, 13) float32 ego rows of s_{t+1}.
         next_mask: (M, N) bool.
-        action: (M,) int64 action index.
+        action: (M,) int64 goal-frame action index (the dataset's world-frame action, re-expressed
+            in the robot→goal frame the ego rows use; see ``crowdlens.sim.actions``).
         reward: (M,) float32.
         terminal: (M,) bool, collision or goal (no bootstrap); timeouts are not terminal.
         discount: (M,) float32 per-step discount γ^(dt·v_pref).
@@ -97,9 +98,13 @@ def transition_tensors(transitions: TransitionArrays, gamma: float) -> Transitio
         raise CrowdlensError("the dataset holds no transitions")
     if transitions.humans.ndim != 3 or transitions.humans.shape[1] == 0:
         raise CrowdlensError("the dataset has no human slots; the encoders need at least one row per state")
-    action = np.asarray(transitions.action, dtype=np.int64)
-    if action.min() < 0 or action.max() >= N_ACTIONS:
+    world_action = np.asarray(transitions.action, dtype=np.int64)
+    if world_action.min() < 0 or world_action.max() >= N_ACTIONS:
         raise CrowdlensError(f"the dataset holds action indices outside [0, {N_ACTIONS})")
+    # Datasets record world-frame actions; the networks see the goal frame (sim.actions).
+    v_pref_f = transitions.robot[:, 7].astype(np.float64)
+    heading = goal_heading(transitions.robot)
+    action = goal_frame_actions(action_velocities(world_action, v_pref_f), v_pref_f, heading)
     for name, robot, humans, mask in (
         ("state", transitions.robot, transitions.humans, transitions.human_mask),
         ("next state", transitions.next_robot, transitions.next_humans, transitions.next_human_mask),
