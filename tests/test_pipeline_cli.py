@@ -1,0 +1,120 @@
+"""End to end through the CLI: tiny quickstart, evaluate's outputs and refusals, sweep, summary, report."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import polars as pl
+import pytest
+from typer.testing import CliRunner
+
+from crowdlens.cli import app
+
+ROOT = Path(__file__).resolve().parents[1]
+runner = CliRunner()
+
+
+@pytest.fixture(scope="module")
+def quick(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("qs") / "run"
+    result = runner.invoke(app, ["quickstart", "--tiny", "--out", str(out)])
+    assert result.exit_code == 0, result.output
+    assert "report" in result.stdout and "rerun" in result.stdout
+    return out
+
+
+def _cli(*args: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, str(ROOT / "cli.py"), *args], capture_output=True, text=True, cwd=ROOT)
+
+
+def test_quickstart_produces_report_tables_and_readable_recordings(quick):
+    from crowdlens.viz.rerun_log import read_episode_recording
+
+    assert (quick / "report" / "README.md").read_text().startswith("# crowdlens")
+    assert list((quick / "report").glob("*.png"))
+    ledger = json.loads((quick / "reproduce.json").read_text())
+    assert [s["name"] for s in ledger["stages"]][:2] == ["generate", "train sarl policy"]
+    for cell in ("sarl-cql_circle4", "sarl-cql-ldm_circle4_k-0.5", "force_circle4"):
+        episodes = pl.read_parquet(quick / "eval" / cell / "episodes.parquet")
+        assert episodes.height == 6
+        for rel in episodes["recording"].drop_nulls():
+            rec = read_episode_recording(quick / "eval" / cell / rel)
+            assert rec.application_id == "crowdlens" and rec.steps.height > 0
+
+
+def test_recordings_hold_every_step_of_steps_parquet(quick):
+    from crowdlens.viz.rerun_log import read_episode_steps
+
+    cell = quick / "eval" / "sarl-cql-ldm_circle4_k-0.5"
+    steps = pl.read_parquet(cell / "steps.parquet")
+    episodes = pl.read_parquet(cell / "episodes.parquet")
+    assert episodes["recording"].null_count() == 0
+    for row in episodes.iter_rows(named=True):
+        recorded = read_episode_steps(cell / row["recording"])
+        table = steps.filter(pl.col("episode_seed") == row["episode_seed"]).sort("step")
+        assert recorded.height == table.height == row["steps"]
+        np.testing.assert_allclose(recorded["ldm_value"].to_numpy(), table["ldm_value"].to_numpy(), rtol=1e-6)
+        np.testing.assert_allclose(recorded["delta"].to_numpy(), table["delta"].to_numpy(), rtol=1e-6)
+        assert recorded["switch"].to_list() == table["switch"].to_list()
+        assert recorded["controller"].cast(pl.String).to_list() == table["controller"].cast(pl.String).to_list()
+
+
+def test_evaluate_refusals_leave_nothing_behind(quick, tmp_path):
+    policy = quick / "models" / "sarl" / "policy.safetensors"
+    ldm = quick / "models" / "sarl-ldm" / "ldm.safetensors"
+    # a second policy, so that the LDM's parent differs
+    other = tmp_path / "other"
+    trained = runner.invoke(app, ["train", "policy", "--dataset", str(quick / "data" / "circle4.mcap"), "--seed", "9",
+                                  "--out", str(other), "--set", "n_steps=20", "--set", "log_every=10",
+                                  "--set", "checkpoint_every=20", "--set", "batch_size=16"])  # fmt: skip
+    assert trained.exit_code == 0, trained.output
+    cases = [
+        (["--method", "cql", "--policy", str(tmp_path / "missing.safetensors")], 1, "no checkpoint"),
+        (["--method", "cql-ldm", "--policy", str(other / "policy.safetensors"), "--ldm", str(ldm)], 1, "was built on"),
+        (["--method", "cql", "--policy", str(policy), "--k", "-0.5"], 1, "--k"),
+        (["--method", "cql", "--policy", str(policy), "--seed", "0"], 1, "overlap"),
+        (["--method", "sarl"], 2, "method"),
+        (["--method", "cql-ldm", "--policy", str(policy)], 1, "--ldm"),
+    ]
+    for args, code, needle in cases:
+        out = tmp_path / "eval-run"
+        proc = _cli("evaluate", *args, "--episodes", "3", "--out", str(out))
+        lines = [line for line in proc.stderr.splitlines() if line.strip()]
+        assert proc.returncode == code, (args, proc.stderr)
+        assert len(lines) == 1 and needle in lines[0], (args, proc.stderr)
+        assert not out.exists() and not list(tmp_path.glob(".eval-run*")), args
+
+
+def test_sweep_is_resumable_and_summary_reads_every_cell(quick, tmp_path):
+    policy = quick / "models" / "sarl" / "policy.safetensors"
+    ldm = quick / "models" / "sarl-ldm" / "ldm.safetensors"
+    out = tmp_path / "grid"
+    args = ["sweep", "--methods", "cql-ldm,force", "--humans", "3", "--k", "-1,1", "--episodes", "3",
+            "--policy", str(policy), "--ldm", str(ldm), "--record", "none", "--out", str(out)]  # fmt: skip
+    first = runner.invoke(app, args)
+    assert first.exit_code == 0, first.output
+    cells = sorted(p.name for p in out.iterdir())
+    assert cells == ["cql-ldm_circle3_k+1.00", "cql-ldm_circle3_k-1.00", "force_circle3"]
+    # interrupt one cell: remove it and leave a staging leftover; the rerun redoes only that one
+    stamp = (out / "force_circle3" / "episodes.parquet").stat().st_mtime_ns
+    shutil.rmtree(out / "cql-ldm_circle3_k+1.00")
+    (out / ".cql-ldm_circle3_k+1.00.x.part").mkdir()
+    again = runner.invoke(app, args)
+    assert again.exit_code == 0, again.output
+    assert (out / "force_circle3" / "episodes.parquet").stat().st_mtime_ns == stamp
+    assert sorted(p.name for p in out.iterdir()) == cells
+    table = json.loads(runner.invoke(app, ["summary", str(out), "--json"]).stdout)
+    assert sorted(row["run_id"] for row in table) == cells
+    assert {row["k"] for row in table if row["method"] == "cql-ldm"} == {-1.0, 1.0}
+
+
+def test_report_command_rebuilds_a_report(quick, tmp_path):
+    result = runner.invoke(app, ["report", str(quick), "--out", str(tmp_path / "rep")])
+    assert result.exit_code == 0, result.output
+    text = (tmp_path / "rep" / "README.md").read_text()
+    assert "Table I" in text and "Provenance" in text
