@@ -68,15 +68,16 @@ def test_a_finite_threshold_switches_and_the_trace_is_consistent(nets):
     assert 0 < fired.mean() < 1
     for ep in mixed:
         np.testing.assert_array_equal(ep.controller == Controller.FALLBACK, ep.ldm_value >= ep.delta)
-        np.testing.assert_array_equal(ep.record.actions[ep.controller == Controller.POLICY], ep.policy_action[ep.controller == Controller.POLICY])
+        policy_steps = ep.controller == Controller.POLICY
+        np.testing.assert_array_equal(ep.record.actions[policy_steps], ep.policy_action[policy_steps])
 
 
 def test_ensemble_picks_the_max_mean_advantage_and_gates_on_novelty(nets):
     _, _, members = nets
     force = SocialForcePolicy(dt=SIM.dt)
     controller = LearnedController(policies=members, fallback=force)
-    from crowdlens.sim.env import CrowdEnv
     from crowdlens.eval.controllers import observation_tensors
+    from crowdlens.sim.env import CrowdEnv
 
     obs = CrowdEnv(SIM).reset(SEEDS[:4])
     command = controller(obs)

@@ -191,7 +191,7 @@ def _latents_frame(episodes: Sequence[EvalEpisode], recorded: Sequence[bool]) ->
             rows_step.append(np.arange(t, dtype=np.int32))
             rows_h.append(ep.latents)
     if not rows_h:
-        return pl.DataFrame({"episode_seed": [], "step": [], "latent": []}, schema={"episode_seed": pl.Int64, "step": pl.Int32, "latent": pl.List(pl.Float32)})
+        return pl.DataFrame(schema={"episode_seed": pl.Int64, "step": pl.Int32, "latent": pl.List(pl.Float32)})
     latents = np.concatenate(rows_h)
     return pl.DataFrame(
         {
@@ -226,7 +226,10 @@ def _trajectories_frame(episodes: Sequence[EvalEpisode], recorded: Sequence[bool
                 }
             )
         )
-    schema = {"episode_seed": pl.Int64, "step": pl.Int32, "agent": pl.Int16, "x": pl.Float32, "y": pl.Float32, "radius": pl.Float32, "fallback": pl.Boolean}
+    schema = {
+        "episode_seed": pl.Int64, "step": pl.Int32, "agent": pl.Int16,
+        "x": pl.Float32, "y": pl.Float32, "radius": pl.Float32, "fallback": pl.Boolean,
+    }  # fmt: skip
     return pl.concat(frames) if frames else pl.DataFrame(schema=schema)
 
 

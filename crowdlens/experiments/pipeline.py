@@ -357,7 +357,8 @@ class Pipeline:
             ledger.extra["novelty_thresholds"] = self.novelty_thresholds()
         ledger.extra["dataset"] = {"path": str(self.data_path), "sha256": self.dataset().inputs}
         ledger.extra["models"] = {
-            path.parent.name: {"path": str(path), "sha256": file_sha256(path)} for path in sorted((self.root / "models").glob("*/*.safetensors"))
+            path.parent.name: {"path": str(path), "sha256": file_sha256(path)}
+            for path in sorted((self.root / "models").glob("*/*.safetensors"))
         }
         ledger.save()
         if not report:

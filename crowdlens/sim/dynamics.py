@@ -31,7 +31,6 @@ from crowdlens.sim.actions import quantize_to_action_velocities
 from crowdlens.sim.orca import orca_velocities
 from crowdlens.sim.state import CrowdState
 
-
 EVENT_NONE, EVENT_DISCOMFORT, EVENT_COLLISION, EVENT_GOAL, EVENT_TIMEOUT = 0, 1, 2, 3, 4
 
 
