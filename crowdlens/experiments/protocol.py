@@ -8,7 +8,7 @@ the cells it does not find.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from crowdlens.eval.cells import Cell
 
 SCENARIOS = ("circle", "street", "static")
 HUMAN_COUNTS = (4, 6, 8)
@@ -24,29 +24,6 @@ depends on its Q-networks; quantiles of the training-data novelty (ThriftyDAgger
 calibration) carry over to any ensemble. The absolute value of each cell is recorded in its
 tables (``novelty_threshold``).
 """
-
-
-@dataclass(frozen=True, slots=True)
-class Cell:
-    """One evaluation run of the protocol.
-
-    Attributes:
-        name: directory name under ``eval/``.
-        method: ``cql``, ``cql-ldm``, ``cql-esm``, ``cql-esm-ne``, ``force`` or ``orca``.
-        encoder: ``sarl``, ``gcn`` or None for rule-based methods.
-        scenario: ``circle``, ``street`` or ``static``.
-        humans: crowd size.
-        k: LDM threshold coefficient (``cql-ldm``), else None.
-        novelty_quantile: ESM-NE threshold as a training-novelty quantile, else None.
-    """
-
-    name: str
-    method: str
-    encoder: str | None
-    scenario: str
-    humans: int
-    k: float | None = None
-    novelty_quantile: float | None = None
 
 
 def _cell(method: str, encoder: str | None, scenario: str, humans: int, k: float | None = None, q: float | None = None) -> Cell:

@@ -34,7 +34,7 @@ import tempfile
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any
 
 import numpy as np
 import polars as pl
@@ -42,6 +42,7 @@ from matplotlib.figure import Figure
 from numpy.typing import NDArray
 
 from crowdlens import __version__
+from crowdlens.eval.cells import Cell
 from crowdlens.eval.metrics import SUMMARY_SCHEMA, scan_runs, summarize
 from crowdlens.provenance import CrowdlensError
 from crowdlens.viz import paper, plots
@@ -64,38 +65,6 @@ TABLE3_TSNE_PNG = "table3_latents.png"
 
 
 # --- cells and their results ---------------------------------------------------------------------
-
-
-class CellSpec(Protocol):
-    """What the report needs of a protocol cell (``crowdlens.experiments.protocol.Cell`` fits)."""
-
-    @property
-    def name(self) -> str: ...
-    @property
-    def method(self) -> str: ...
-    @property
-    def encoder(self) -> str | None: ...
-    @property
-    def scenario(self) -> str: ...
-    @property
-    def humans(self) -> int: ...
-    @property
-    def k(self) -> float | None: ...
-    @property
-    def novelty_quantile(self) -> float | None: ...
-
-
-@dataclass(frozen=True, slots=True)
-class FoundCell:
-    """A cell inferred from an evaluated directory (when the caller passes no protocol)."""
-
-    name: str
-    method: str
-    encoder: str | None
-    scenario: str
-    humans: int
-    k: float | None = None
-    novelty_quantile: float | None = None
 
 
 @dataclass(frozen=True, kw_only=True, slots=True)
@@ -140,7 +109,7 @@ def _same(a: float | None, b: float | None) -> bool:
     return (a is None and b is None) or (a is not None and b is not None and abs(a - b) <= K_TOLERANCE)
 
 
-def find_cell(cells: Sequence[CellSpec], key: paper.Key) -> CellSpec | None:
+def find_cell(cells: Sequence[Cell], key: paper.Key) -> Cell | None:
     """The first cell with ``key`` = (method, encoder, scenario, humans, k), or None."""
     method, encoder, scenario, humans, k = key
     for cell in cells:
@@ -158,12 +127,12 @@ def _quantile_of(threshold: float | None, thresholds: Mapping[float, float]) -> 
     return None
 
 
-def infer_cells(summary: pl.DataFrame, novelty_thresholds: Mapping[float, float]) -> list[FoundCell]:
+def infer_cells(summary: pl.DataFrame, novelty_thresholds: Mapping[float, float]) -> list[Cell]:
     """One cell per summary row; an ESM-NE cell's quantile is looked up in ``novelty_thresholds``."""
     cells = []
     for row in summary.iter_rows(named=True):
         cells.append(
-            FoundCell(
+            Cell(
                 name=row["run_id"],
                 method=row["method"],
                 encoder=row["encoder"],
@@ -217,7 +186,7 @@ class Compared:
     """None when the cell was not run."""
 
 
-def compare(rows: Sequence[paper.PaperRow], cells: Sequence[CellSpec], results: Mapping[str, Metrics]) -> list[Compared]:
+def compare(rows: Sequence[paper.PaperRow], cells: Sequence[Cell], results: Mapping[str, Metrics]) -> list[Compared]:
     out = []
     for row in rows:
         cell = find_cell(cells, row.key)
@@ -398,7 +367,7 @@ class SettingResult:
     ours: Metrics | None
 
 
-def fig3_results(cells: Sequence[CellSpec], results: Mapping[str, Metrics]) -> list[SettingResult]:
+def fig3_results(cells: Sequence[Cell], results: Mapping[str, Metrics]) -> list[SettingResult]:
     """The 9 settings × 3 methods of Fig. 3, scenario-major."""
     out = []
     for scenario, _ in paper.FIG3_SCENARIOS:
@@ -546,7 +515,7 @@ def _esm_label(quantile: float | None, threshold: float | None) -> str:
 
 
 def tradeoff(
-    cells: Sequence[CellSpec], results: Mapping[str, Metrics], humans: int, novelty_thresholds: Mapping[float, float]
+    cells: Sequence[Cell], results: Mapping[str, Metrics], humans: int, novelty_thresholds: Mapping[float, float]
 ) -> Tradeoff:
     """The LDM and ESM-NE sweeps at ``humans`` (circle crossing, attention encoder) with Force and CQL."""
     ldm, esm = [], []
@@ -834,7 +803,7 @@ def novelty_thresholds_of(reproduce: Mapping[str, Any] | None) -> dict[float, fl
     return out
 
 
-def cells_section(cells: Sequence[CellSpec], results: Mapping[str, Metrics], manifests: Mapping[str, Mapping[str, Any]]) -> str:
+def cells_section(cells: Sequence[Cell], results: Mapping[str, Metrics], manifests: Mapping[str, Mapping[str, Any]]) -> str:
     """Every expected cell with its status, plus evaluated directories the layout does not name."""
     expected = {c.name for c in cells}
     rows = []
@@ -944,7 +913,7 @@ def _seeds(frame: pl.DataFrame | None) -> set[int]:
     return set() if frame is None or "episode_seed" not in frame.columns else {int(s) for s in frame["episode_seed"].unique()}
 
 
-def table3_section(run: Path, cells: Sequence[CellSpec], staging: Path, tsne_seed: int) -> tuple[str, dict[str, Any]]:
+def table3_section(run: Path, cells: Sequence[Cell], staging: Path, tsne_seed: int) -> tuple[str, dict[str, Any]]:
     """Pick the episode, draw its trajectories and the t-SNE of its latents; the Markdown and numbers."""
     found = [find_cell(cells, key) for key in paper.TABLE_III_KEYS]
     if found[0] is None or found[1] is None:
@@ -1066,7 +1035,7 @@ def build_report(
     run_dir: str | Path,
     out_dir: str | Path,
     *,
-    cells: Sequence[CellSpec] | None = None,
+    cells: Sequence[Cell] | None = None,
     discussion: str | None = None,
     tsne_seed: int = 0,
 ) -> Path:
@@ -1092,7 +1061,7 @@ def build_report(
     _check_out_dir(final)
     data = load_run(run)
     thresholds = novelty_thresholds_of(data.reproduce)
-    layout: list[CellSpec] = list(cells) if cells is not None else list(infer_cells(data.summary, thresholds))
+    layout: list[Cell] = list(cells) if cells is not None else list(infer_cells(data.summary, thresholds))
     results = results_by_cell(data.summary)
 
     final.parent.mkdir(parents=True, exist_ok=True)
