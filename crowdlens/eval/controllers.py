@@ -29,9 +29,10 @@ from crowdlens.eval.records import Controller
 from crowdlens.models.ldm import LDMNetwork
 from crowdlens.models.q_network import QNetwork
 from crowdlens.sim.actions import goal_frame_velocities
-from crowdlens.sim.observe import JointObservation, ego_rows, goal_heading
+from crowdlens.sim.observe import JointObservation, goal_heading
 from crowdlens.sim.policies import RobotPolicy
 from crowdlens.sim.rollout import Command
+from crowdlens.train.features import ego_tensor
 
 METHODS: tuple[str, ...] = ("cql", "cql-ldm", "cql-esm", "cql-esm-ne", "force", "orca")
 LEARNED = frozenset({"cql", "cql-ldm", "cql-esm", "cql-esm-ne"})
@@ -39,9 +40,7 @@ LEARNED = frozenset({"cql", "cql-ldm", "cql-esm", "cql-esm-ne"})
 
 def observation_tensors(obs: JointObservation) -> tuple[Tensor, Tensor]:
     """Ego rows (B, N, 13) float32 with padding rows zeroed, and the mask (B, N) bool."""
-    rows = ego_rows(obs.robot.astype(np.float32), obs.humans.astype(np.float32))
-    rows[~obs.human_mask] = 0.0
-    return torch.from_numpy(rows), torch.from_numpy(obs.human_mask)
+    return ego_tensor(obs.robot, obs.humans, obs.human_mask), torch.from_numpy(obs.human_mask)
 
 
 @dataclass(frozen=True, slots=True)

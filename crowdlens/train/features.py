@@ -78,6 +78,14 @@ class TransitionTensors:
         )
 
 
+def ego_tensor(robot: NDArray[np.floating], humans: NDArray[np.floating], mask: NDArray[np.bool_]) -> Tensor:
+    """Ego rows (…, N, 13) float32 of world-frame states, padding rows zeroed (the networks' input)."""
+    rows = ego_rows(robot.astype(np.float32), humans.astype(np.float32))
+    # Padding rows are garbage after the transform; zero them so nothing non-finite survives.
+    rows = np.where(mask[..., None], rows, 0.0).astype(np.float32)
+    return torch.from_numpy(np.ascontiguousarray(rows))
+
+
 def transition_tensors(transitions: TransitionArrays, gamma: float) -> TransitionTensors:
     """Ego rows, masks and per-step discounts of every transition.
 
@@ -114,16 +122,10 @@ def transition_tensors(transitions: TransitionArrays, gamma: float) -> Transitio
     v_pref = transitions.robot[:, 7].astype(np.float64)
     discount = np.power(gamma, transitions.dt * v_pref).astype(np.float32)
 
-    def ego(robot: NDArray[np.float32], humans: NDArray[np.float32], mask: NDArray[np.bool_]) -> Tensor:
-        rows = ego_rows(robot.astype(np.float32), humans.astype(np.float32))
-        # Padding rows are garbage after the transform; zero them so nothing non-finite survives.
-        rows = np.where(mask[..., None], rows, 0.0).astype(np.float32)
-        return torch.from_numpy(np.ascontiguousarray(rows))
-
     return TransitionTensors(
-        obs=ego(transitions.robot, transitions.humans, transitions.human_mask),
+        obs=ego_tensor(transitions.robot, transitions.humans, transitions.human_mask),
         mask=torch.from_numpy(np.ascontiguousarray(transitions.human_mask, dtype=np.bool_)),
-        next_obs=ego(transitions.next_robot, transitions.next_humans, transitions.next_human_mask),
+        next_obs=ego_tensor(transitions.next_robot, transitions.next_humans, transitions.next_human_mask),
         next_mask=torch.from_numpy(np.ascontiguousarray(transitions.next_human_mask, dtype=np.bool_)),
         action=torch.from_numpy(action.copy()),
         reward=torch.from_numpy(np.asarray(transitions.reward, dtype=np.float32).copy()),
