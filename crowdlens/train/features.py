@@ -17,6 +17,7 @@ import torch
 from numpy.typing import NDArray
 from torch import Tensor
 
+from crowdlens.data.loader import EPISODE_FILE_STRIDE
 from crowdlens.data.transitions import TransitionArrays
 from crowdlens.provenance import CrowdlensError
 from crowdlens.seeding import named_rng
@@ -189,7 +190,8 @@ def episode_ranges(episode: NDArray[np.integer] | Tensor) -> list[list[int]]:
     Checkpoints record them so an evaluation can refuse test seeds the model was trained on.
     """
     values = episode.numpy() if isinstance(episode, Tensor) else np.asarray(episode)
-    unique = np.unique(values.astype(np.int64))
+    # A multi-file load offsets file i's ids by i·EPISODE_FILE_STRIDE; the seed is the remainder.
+    unique = np.unique(values.astype(np.int64) % EPISODE_FILE_STRIDE)
     ranges: list[list[int]] = []
     for value in unique.tolist():
         if ranges and ranges[-1][1] == value:
