@@ -201,14 +201,3 @@ def test_ldm_resume_equals_uninterrupted(run: dict[str, object], data: Transitio
     a, b = read_checkpoint(full.checkpoint).tensors, read_checkpoint(resumed.checkpoint).tensors
     assert all(torch.equal(a[k], b[k]) for k in a)
     assert pl.read_parquet(full.metrics_path).equals(pl.read_parquet(resumed.metrics_path))
-
-
-def test_extra_meta_reaches_the_checkpoint(tmp_path: Path, data: TransitionArrays) -> None:
-    cfg = CQLConfig(n_steps=10, batch_size=16, log_every=10, checkpoint_every=10, head_dims=(8,),
-                    sarl_mlp1_dims=(8, 8), sarl_mlp2_dims=(8, 4), sarl_attention_dims=(8,))  # fmt: skip
-    extra = {"dataset_episode_seeds": [[100, 116]], "note": "x"}
-    result = train_policy(data, cfg, out_dir=tmp_path, dataset_hashes=HASHES, extra_meta=extra, **QUIET)
-    meta = read_checkpoint(result.checkpoint).meta
-    assert meta["dataset_episode_seeds"] == [[100, 116]] and meta["note"] == "x"
-    with pytest.raises(ValueError, match="may not set"):
-        train_policy(data, cfg, out_dir=tmp_path, dataset_hashes=HASHES, extra_meta={"config": {}}, **QUIET)

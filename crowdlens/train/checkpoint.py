@@ -84,27 +84,6 @@ def load_module_tensors(module: nn.Module, tensors: Mapping[str, Tensor], prefix
         raise CrowdlensError(f"checkpoint weights do not fit the model its config describes: {first}") from error
 
 
-RESERVED_META_KEYS = frozenset(
-    {"schema_version", "kind", "crowdlens_version", "torch_version", "config", "config_hash", "model", "parents",
-     "datasets", "seed", "steps", "members", "energy_stats", "label_clip", "standardization", "log_prior"}
-)  # fmt: skip
-"""Metadata fields a caller's ``extra_meta`` may not replace (the loaders depend on them)."""
-
-
-def check_extra_meta(extra: Mapping[str, Any] | None) -> dict[str, Any]:
-    """``extra`` as a dict, after refusing reserved keys and values that are not JSON.
-
-    Raises:
-        ValueError: a reserved key, or a value json cannot encode.
-    """
-    extra = dict(extra or {})
-    clash = sorted(RESERVED_META_KEYS & set(extra))
-    if clash:
-        raise ValueError(f"extra_meta may not set {clash}")
-    json.dumps(extra)
-    return extra
-
-
 def save_checkpoint(path: str | Path, *, kind: str, tensors: Mapping[str, Tensor], meta: Mapping[str, Any]) -> str:
     """Write a checkpoint atomically and return its sha256.
 

@@ -43,7 +43,6 @@ from crowdlens.provenance import CrowdlensError, build_manifest
 from crowdlens.sim.actions import N_ACTIONS
 from crowdlens.train.checkpoint import (
     Checkpoint,
-    check_extra_meta,
     clear_resume_state,
     load_module_tensors,
     load_resume_state,
@@ -393,7 +392,6 @@ def train_policy(
     progress: bool = True,
     sinks: Sequence[MetricSink] = (),
     threads: int | None = None,
-    extra_meta: Mapping[str, Any] | None = None,
 ) -> PolicyTrainResult:
     """Train one DQN with CQL and write ``policy.safetensors``, ``metrics.parquet`` and ``train.rrd``.
 
@@ -408,8 +406,6 @@ def train_policy(
         progress: show a progress bar on stderr.
         sinks: extra metric sinks (the parquet and rerun sinks are always attached).
         threads: ``torch.set_num_threads`` for the run (None: leave it).
-        extra_meta: further JSON fields for the checkpoint metadata; they override the computed
-            ones (e.g. ``dataset_episode_seeds``, by default the merged ranges of the data's episode ids).
 
     Returns:
         The summary (checkpoint path, final metrics, wall time, time per phase).
@@ -421,7 +417,7 @@ def train_policy(
         data = transition_tensors(transitions, cfg.gamma)
         return _train_policy_on(
             data, cfg, encoder=encoder, seed=seed, out_dir=Path(out_dir), dataset_hashes=dict(dataset_hashes),
-            resume=resume, progress=progress, sinks=sinks, extra_meta=check_extra_meta(extra_meta),
+            resume=resume, progress=progress, sinks=sinks,
         )  # fmt: skip
 
 
@@ -436,7 +432,6 @@ def _train_policy_on(
     resume: bool,
     progress: bool,
     sinks: Sequence[MetricSink],
-    extra_meta: dict[str, Any],
     description: str | None = None,
 ) -> PolicyTrainResult:
     start_time = time.perf_counter()
@@ -530,7 +525,7 @@ def _train_policy_on(
             meta={
                 "config": cfg_dict, "config_hash": config_hash(cfg), "model": _model_meta(net, encoder),
                 "datasets": dataset_hashes, "dataset_episode_seeds": episode_ranges(data.episode), "parents": {},
-                "seed": seed, "steps": cfg.n_steps, "final_metrics": final, "manifest": manifest, **extra_meta,
+                "seed": seed, "steps": cfg.n_steps, "final_metrics": final, "manifest": manifest,
             },
         )  # fmt: skip
         log.close()
@@ -552,14 +547,13 @@ def _member_worker(
     out_dir: Path,
     dataset_hashes: dict[str, str],
     resume: bool,
-    extra_meta: dict[str, Any],
 ) -> PolicyTrainResult:
     """One ensemble member in a worker process (one torch thread)."""
     with torch_threads(1):
         data = transition_tensors(transitions, cfg.gamma)
         return _train_policy_on(
             data, cfg, encoder=encoder, seed=seed, out_dir=out_dir, dataset_hashes=dataset_hashes, resume=resume,
-            progress=False, sinks=(), extra_meta=extra_meta,
+            progress=False, sinks=(),
         )  # fmt: skip
 
 
@@ -577,7 +571,6 @@ def train_ensemble(
     sinks: Sequence[MetricSink] = (),
     threads: int | None = None,
     workers: int = 1,
-    extra_meta: Mapping[str, Any] | None = None,
 ) -> EnsembleTrainResult:
     """Train ``members`` policies with seeds seed + 0 … seed + members − 1 into ``ensemble.safetensors``.
 
@@ -586,8 +579,8 @@ def train_ensemble(
     ``resume=True`` a member whose checkpoint already exists is reused, not retrained.
 
     Args:
-        transitions, cfg, encoder, seed, out_dir, dataset_hashes, resume, progress, threads, extra_meta:
-            as in ``train_policy`` (``extra_meta`` goes into every member and the ensemble file).
+        transitions, cfg, encoder, seed, out_dir, dataset_hashes, resume, progress, threads:
+            as in ``train_policy``.
         members: ensemble size (the paper: 4).
         sinks: extra sinks for every member (serial mode only).
         workers: members trained concurrently in worker processes with one torch thread each
@@ -606,7 +599,6 @@ def train_ensemble(
     start_time = time.perf_counter()
     out = Path(out_dir)
     hashes = dict(dataset_hashes)
-    extra = check_extra_meta(extra_meta)
     seeds = [seed + k for k in range(members)]
     results: dict[int, PolicyTrainResult] = {}
 
@@ -639,7 +631,7 @@ def train_ensemble(
             for k in todo:
                 results[k] = _train_policy_on(
                     data, cfg, encoder=encoder, seed=seeds[k], out_dir=out / f"member{k}", dataset_hashes=hashes,
-                    resume=resume, progress=progress, sinks=sinks, extra_meta=extra,
+                    resume=resume, progress=progress, sinks=sinks,
                     description=f"cql {encoder} member {k + 1}/{members}",
                 )  # fmt: skip
         else:
@@ -650,7 +642,7 @@ def train_ensemble(
             ):
                 futures = {
                     pool.submit(
-                        _member_worker, transitions, cfg, encoder, seeds[k], out / f"member{k}", hashes, resume, extra
+                        _member_worker, transitions, cfg, encoder, seeds[k], out / f"member{k}", hashes, resume
                     ): k
                     for k in todo
                 }
@@ -676,7 +668,7 @@ def train_ensemble(
         meta={
             "config": to_dict(cfg), "config_hash": config_hash(cfg), "model": model, "datasets": hashes, "parents": {},
             "dataset_episode_seeds": episode_ranges(transitions.episode), "seed": seed, "steps": cfg.n_steps,
-            "manifest": manifest, **extra,
+            "manifest": manifest,
             "members": [
                 {"seed": r.seed, "sha256": r.sha256, "file": f"member{k}/policy.safetensors",
                  "final_metrics": r.final_metrics}

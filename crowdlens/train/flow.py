@@ -42,7 +42,6 @@ from crowdlens.provenance import CrowdlensError, build_manifest
 from crowdlens.sim.actions import N_ACTIONS
 from crowdlens.train.checkpoint import (
     Checkpoint,
-    check_extra_meta,
     clear_resume_state,
     load_module_tensors,
     load_resume_state,
@@ -262,7 +261,6 @@ def train_flow(
     progress: bool = True,
     sinks: Sequence[MetricSink] = (),
     threads: int | None = None,
-    extra_meta: Mapping[str, Any] | None = None,
 ) -> FlowTrainResult:
     """Fit the flow on the frozen policy's latents; write ``flow.safetensors`` and the metrics.
 
@@ -277,7 +275,6 @@ def train_flow(
         progress: progress bar on stderr.
         sinks: extra metric sinks.
         threads: ``torch.set_num_threads`` for the run.
-        extra_meta: further JSON fields for the checkpoint metadata (override the computed ones).
 
     Raises:
         CrowdlensError: bad checkpoint, dataset or resume state.
@@ -286,7 +283,7 @@ def train_flow(
         policy = policy_from_checkpoint(read_checkpoint(policy_checkpoint, kind="policy"))
         return _train_flow(
             policy, transitions, cfg, seed=seed, out_dir=Path(out_dir), dataset_hashes=dict(dataset_hashes),
-            resume=resume, progress=progress, sinks=sinks, extra_meta=check_extra_meta(extra_meta),
+            resume=resume, progress=progress, sinks=sinks,
         )  # fmt: skip
 
 
@@ -301,7 +298,6 @@ def _train_flow(
     resume: bool,
     progress: bool,
     sinks: Sequence[MetricSink],
-    extra_meta: dict[str, Any],
 ) -> FlowTrainResult:
     start_time = time.perf_counter()
     timer = PhaseTimer()
@@ -449,7 +445,7 @@ def _train_flow(
                 "standardization": {"mean": mean.tolist(), "std": std.tolist()},
                 "log_prior": log_prior.tolist(),
                 "heldout_episodes": sorted(int(e) for e in torch.unique(data.episode[held_mask]).tolist()),
-                "final_metrics": final, "manifest": manifest, **extra_meta,
+                "final_metrics": final, "manifest": manifest,
             },
         )  # fmt: skip
         log.close()

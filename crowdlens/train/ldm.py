@@ -41,7 +41,6 @@ from crowdlens.provenance import CrowdlensError, build_manifest
 from crowdlens.sim.actions import N_ACTIONS
 from crowdlens.train.checkpoint import (
     Checkpoint,
-    check_extra_meta,
     clear_resume_state,
     load_module_tensors,
     load_resume_state,
@@ -391,7 +390,6 @@ def train_ldm(
     progress: bool = True,
     sinks: Sequence[MetricSink] = (),
     threads: int | None = None,
-    extra_meta: Mapping[str, Any] | None = None,
 ) -> LDMTrainResult:
     """Label every dataset pair with the flow, fit G, write ``ldm.safetensors`` and the metrics.
 
@@ -407,7 +405,6 @@ def train_ldm(
         progress: progress bar on stderr.
         sinks: extra metric sinks.
         threads: ``torch.set_num_threads`` for the run.
-        extra_meta: further JSON fields for the checkpoint metadata (override the computed ones).
 
     Raises:
         CrowdlensError: bad checkpoints (e.g. a flow of another policy), dataset or resume state.
@@ -415,7 +412,6 @@ def train_ldm(
     start_time = time.perf_counter()
     out = Path(out_dir)
     hashes = dict(dataset_hashes)
-    extra = check_extra_meta(extra_meta)
     timer = PhaseTimer()
     with torch_threads(threads):
         policy_ckpt = read_checkpoint(policy_checkpoint, kind="policy")
@@ -488,7 +484,7 @@ def train_ldm(
                     "datasets": hashes, "dataset_episode_seeds": episode_ranges(data.episode), "parents": parents,
                     "seed": seed, "steps": cfg.total_steps,
                     "energy_stats": {"m": stats.m, "sigma": stats.sigma, "e_min": stats.e_min, "e_max": stats.e_max},
-                    "label_clip": [lo, hi], "final_metrics": final, "manifest": manifest, **extra,
+                    "label_clip": [lo, hi], "final_metrics": final, "manifest": manifest,
                 },
             )  # fmt: skip
             log.close()
