@@ -145,6 +145,7 @@ class Ledger:
     cfg: PipelineConfig
     stages: dict[str, dict[str, Any]] = field(default_factory=dict)
     extra: dict[str, Any] = field(default_factory=dict)
+    """Top-level facts recomputed at the end of every run (dataset, models, novelty thresholds)."""
 
     @classmethod
     def open(cls, path: Path, cfg: PipelineConfig) -> Ledger:
@@ -154,7 +155,6 @@ class Ledger:
             if old.get("config_hash") != config_hash(cfg):
                 raise CrowdlensError(f"{path.parent} holds a run of another config; choose another --out")
             ledger.stages = {s["name"]: s for s in old.get("stages", [])}
-            ledger.extra = old.get("extra", {})
         return ledger
 
     def record(self, stage: Stage, seconds: float) -> None:
@@ -170,7 +170,6 @@ class Ledger:
             "commands": [s["command"] for s in self.stages.values()],
             "total_seconds": round(sum(s["seconds"] for s in self.stages.values()), 3),
             **self.extra,
-            "extra": self.extra,
         }
         atomic_write_bytes(self.path, (json.dumps(body, indent=2, sort_keys=True) + "\n").encode())
 
