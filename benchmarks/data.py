@@ -93,9 +93,7 @@ def measure(repeats: int, tmp: Path) -> dict[str, float]:
     results["cli_wall_s"] = _median(walls)
     results["cli_reported_work_s"] = _median(works)
     results["cli_overhead_s"] = _median([w - k for w, k in zip(walls, works, strict=True)])
-    startup = [
-        _wall([sys.executable, "-c", "import crowdlens.cli, crowdlens.data.generate"])[0] for _ in range(repeats)
-    ]
+    startup = [_wall([sys.executable, "-c", "import crowdlens.cli, crowdlens.data.generate"])[0] for _ in range(repeats)]
     results["startup_import_s"] = _median(startup)
     results["startup_bare_python_s"] = _median([_wall([sys.executable, "-c", "pass"])[0] for _ in range(repeats)])
 
@@ -112,9 +110,7 @@ def measure(repeats: int, tmp: Path) -> dict[str, float]:
         results["load_transitions"] = n
         results[f"load_50k_s{suffix}"] = _median(loads)
         code = f"from crowdlens.data.loader import load_transitions; load_transitions({str(path)!r})"
-        results[f"load_50k_fresh_process_s{suffix}"] = _median(
-            [_wall([sys.executable, "-c", code])[0] for _ in range(repeats)]
-        )
+        results[f"load_50k_fresh_process_s{suffix}"] = _median([_wall([sys.executable, "-c", code])[0] for _ in range(repeats)])
         results[f"file_mib{suffix}"] = round(path.stat().st_size / 2**20, 2)
     return results
 

@@ -69,11 +69,18 @@ def main() -> None:
     for a in agents:
         for b in batches:
             per_call = _time_per_call(_crowd(rng, b, a))
-            records.append({
-                "batch": b, "agents": a, "us_per_call": per_call * 1e6,
-                "us_per_agent": per_call * 1e6 / (b * a), "first_call_s": first_call_s,
-                "numba": numba.__version__, "numpy": np.__version__, "python": platform.python_version(),
-            })  # fmt: skip
+            records.append(
+                {
+                    "batch": b,
+                    "agents": a,
+                    "us_per_call": per_call * 1e6,
+                    "us_per_agent": per_call * 1e6 / (b * a),
+                    "first_call_s": first_call_s,
+                    "numba": numba.__version__,
+                    "numpy": np.__version__,
+                    "python": platform.python_version(),
+                }
+            )
     if opts.json:
         print(json.dumps(records, indent=2))
         return

@@ -19,11 +19,11 @@ import time
 from pathlib import Path
 
 import numpy as np
+from crowdlens.sim.summary import run_policy_episodes
 
 from crowdlens.config import SimConfig
 from crowdlens.eval.records import Controller, EvalEpisode
 from crowdlens.sim.rollout import EpisodeRecord
-from crowdlens.sim.summary import run_policy_episodes
 from crowdlens.viz.blueprints import episode_blueprint, save_blueprint
 from crowdlens.viz.rerun_log import write_episode_recording
 

@@ -26,8 +26,9 @@ from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from crowdlens.data.transitions import TransitionArrays  # noqa: E402
 from crowdlens.train.config import CQLConfig, FlowConfig, LDMConfig  # noqa: E402
+
+from crowdlens.data.transitions import TransitionArrays  # noqa: E402
 from crowdlens.train.cql import train_ensemble, train_policy  # noqa: E402
 from crowdlens.train.features import synthetic_transitions  # noqa: E402
 from crowdlens.train.flow import train_flow  # noqa: E402
@@ -101,9 +102,13 @@ def main() -> None:
     }
     hashes = {"benchmark": "synthetic"}
     report: dict[str, Any] = {
-        "transitions": len(data), "episodes": args.episodes, "scale": args.scale, "threads": args.threads,
-        "dataset_seconds": round(data_seconds, 2), "components": {},
-    }  # fmt: skip
+        "transitions": len(data),
+        "episodes": args.episodes,
+        "scale": args.scale,
+        "threads": args.threads,
+        "dataset_seconds": round(data_seconds, 2),
+        "components": {},
+    }
     common = {"dataset_hashes": hashes, "progress": not args.json, "threads": args.threads}
 
     with tempfile.TemporaryDirectory() as tmp:
@@ -125,12 +130,19 @@ def main() -> None:
                 r = train_policy(data, cql, encoder=enc, seed=args.seed, out_dir=root / f"policy_{enc}", **common)
                 policies[enc] = r.checkpoint
                 if enc in only:
-                    record(enc, r.wall_time_s, r.timing_s, scales["cql"], steps=r.steps,
-                           final_agreement=round(r.final_metrics["final/agreement"], 4))  # fmt: skip
+                    record(
+                        enc,
+                        r.wall_time_s,
+                        r.timing_s,
+                        scales["cql"],
+                        steps=r.steps,
+                        final_agreement=round(r.final_metrics["final/agreement"], 4),
+                    )
         if "ensemble" in only:
             members = 4 if args.full_ensemble else 1
-            e = train_ensemble(data, cql, encoder="sarl", seed=args.seed + 100, members=members,
-                               out_dir=root / "ensemble", workers=args.workers, **common)  # fmt: skip
+            e = train_ensemble(
+                data, cql, encoder="sarl", seed=args.seed + 100, members=members, out_dir=root / "ensemble", workers=args.workers, **common
+            )
             timing: dict[str, float] = {}
             for m in e.members:
                 for k, v in m.timing_s.items():
@@ -144,23 +156,35 @@ def main() -> None:
                 "seconds": round(projected * multiplier, 1),
                 "measured_seconds": round(e.wall_time_s * multiplier, 1),
                 "phases": {k: round(v * multiplier, 2) for k, v in sorted(timing.items())},
-                "members_trained": members, "workers": args.workers,
-            }  # fmt: skip
+                "members_trained": members,
+                "workers": args.workers,
+            }
         for enc in ("sarl", "gcn"):
             if f"flow_{enc}" in only or f"ldm_{enc}" in only:
                 f = train_flow(policies[enc], data, flow_cfg, seed=args.seed, out_dir=root / f"flow_{enc}", **common)
                 flows[enc] = f.checkpoint
                 if f"flow_{enc}" in only:
-                    record(f"flow_{enc}", f.wall_time_s, f.timing_s, scales["flow"], steps=f.steps,
-                           heldout_nll=round(f.heldout_nll, 3),
-                           m=round(f.stats.m, 3), sigma=round(f.stats.sigma, 3))  # fmt: skip
+                    record(
+                        f"flow_{enc}",
+                        f.wall_time_s,
+                        f.timing_s,
+                        scales["flow"],
+                        steps=f.steps,
+                        heldout_nll=round(f.heldout_nll, 3),
+                        m=round(f.stats.m, 3),
+                        sigma=round(f.stats.sigma, 3),
+                    )
             if f"ldm_{enc}" in only:
-                ld = train_ldm(
-                    policies[enc], flows[enc], data, ldm_cfg, seed=args.seed, out_dir=root / f"ldm_{enc}", **common
+                ld = train_ldm(policies[enc], flows[enc], data, ldm_cfg, seed=args.seed, out_dir=root / f"ldm_{enc}", **common)
+                record(
+                    f"ldm_{enc}",
+                    ld.wall_time_s,
+                    ld.timing_s,
+                    scales["ldm"],
+                    steps=ld.steps,
+                    td_error=round(ld.td_error, 4),
+                    fallback_shares={f"{k:+g}": round(v, 3) for k, v in ld.fallback_shares.items()},
                 )
-                record(f"ldm_{enc}", ld.wall_time_s, ld.timing_s, scales["ldm"], steps=ld.steps,
-                       td_error=round(ld.td_error, 4),
-                       fallback_shares={f"{k:+g}": round(v, 3) for k, v in ld.fallback_shares.items()})  # fmt: skip
 
     total = sum(c["seconds"] for c in report["components"].values())
     report["total_seconds"] = round(total, 1)

@@ -1,8 +1,9 @@
 """The crowdlens command line: one command per stage. The only module that imports Typer.
 
-Commands parse options, build a config from the dataclass defaults (the CLI restates none),
-call one library function, write artifacts and print a short summary. Heavy libraries
-(numba, torch, rerun, nflows) are imported inside the commands that need them, so
+Commands parse options, build a config from the dataclass defaults (the CLI restates none:
+every option defaults to None and only overrides; help texts read the defaults from the
+configs), call one library function, write artifacts and print a short summary. Heavy
+libraries (numba, torch, rerun, nflows) are imported inside the commands that need them, so
 ``crowdlens --help`` stays fast. Results go to stdout; progress and messages to stderr.
 """
 
@@ -12,14 +13,27 @@ import enum
 import functools
 import json
 import sys
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
+from pathlib import Path
 from typing import Annotated, Any, TypeVar
 
 import typer
 
 from crowdlens import __version__
-from crowdlens.provenance import CrowdlensError
+from crowdlens.config import (
+    EvalConfig,
+    GenerateConfig,
+    PipelineConfig,
+    SimulateConfig,
+    TrainSettings,
+    default,
+    override,
+    parse_assignments,
+    sim_config,
+)
+from crowdlens.errors import CrowdlensError
+from crowdlens.eval.methods import CQLESMNE, CQLLDM
 
 app = typer.Typer(
     name="crowdlens",
@@ -30,6 +44,12 @@ app = typer.Typer(
 )
 
 F = TypeVar("F", bound=Callable[..., Any])
+
+
+def _default(cls: type[Any], field: str) -> str:
+    """`` [default: <value>]`` read from a config class (help texts never restate a default)."""
+    value = default(cls, field)
+    return f" \\[default: {value}]"  # escaped: Rich would read [default: …] as markup
 
 
 class ScenarioName(str, enum.Enum):
@@ -49,7 +69,7 @@ class PolicyName(str, enum.Enum):
 
 
 def user_errors(func: F) -> F:
-    """Turn a ``CrowdlensError`` into one line on stderr and exit code 1 (no traceback)."""
+    """Turn a ``CrowdlensError`` into one line on stderr and exit code 2 (no traceback)."""
 
     @functools.wraps(func)
     def wrapper(*args: Any, **kwargs: Any) -> Any:
@@ -57,7 +77,7 @@ def user_errors(func: F) -> F:
             return func(*args, **kwargs)
         except CrowdlensError as exc:
             typer.echo(f"crowdlens: error: {exc}", err=True)
-            raise typer.Exit(code=1) from None
+            raise typer.Exit(code=2) from None
 
     return wrapper  # type: ignore[return-value]
 
@@ -91,39 +111,62 @@ def root(
     """Risk-sensitive robot crowd navigation: simulate, generate datasets, train, evaluate."""
 
 
+# --------------------------------------------------------------------------- shared scenario options
+
+ScenarioOpt = Annotated[
+    ScenarioName | None, typer.Option(case_sensitive=False, help="Scenario of paper §V.A" + _default(EvalConfig, "sim.scenario"))
+]
+HumansOpt = Annotated[int | None, typer.Option(min=1, help="Number of humans" + _default(EvalConfig, "sim.n_humans"))]
+PresetOpt = Annotated[PresetName, typer.Option(case_sensitive=False, help="Simulator defaults: paper or crowdnav.")]
+VisibleOpt = Annotated[
+    bool | None,
+    typer.Option("--robot-visible/--robot-invisible", help="Do humans see the robot?" + _default(EvalConfig, "sim.robot_visible")),
+]
+JsonOpt = Annotated[bool, typer.Option("--json", help="Print one JSON object instead of a table.")]
+
+
+def _sim(preset: PresetName, scenario: ScenarioName | None, humans: int | None, robot_visible: bool | None, **more: Any) -> Any:
+    """The preset's simulator with the given scenario flags."""
+    return sim_config(preset.value, scenario=scenario.value if scenario else None, n_humans=humans, robot_visible=robot_visible, **more)
+
+
 # --------------------------------------------------------------------------- simulate
 
 
 @app.command()
 @user_errors
 def simulate(
-    scenario: Annotated[ScenarioName, typer.Option(case_sensitive=False, help="Scenario of paper §V.A.")] = ScenarioName.circle,
-    humans: Annotated[int | None, typer.Option(min=1, help="Number of humans [default: the preset's].")] = None,
-    policy: Annotated[PolicyName, typer.Option(case_sensitive=False, help="Robot policy.")] = PolicyName.orca,
-    episodes: Annotated[int, typer.Option(min=1, help="Number of episodes.")] = 200,
-    seed: Annotated[int, typer.Option(min=0, help="Root seed: episode i uses seed + i.")] = 0,
-    preset: Annotated[PresetName, typer.Option(case_sensitive=False, help="Simulator defaults: paper or crowdnav.")] = PresetName.paper,
-    robot_visible: Annotated[
-        bool | None, typer.Option("--robot-visible/--robot-invisible", help="Do humans see the robot? [default: the preset's]")
+    scenario: ScenarioOpt = None,
+    humans: HumansOpt = None,
+    policy: Annotated[
+        PolicyName | None, typer.Option(case_sensitive=False, help="Robot policy" + _default(SimulateConfig, "policy"))
     ] = None,
-    json_output: Annotated[bool, typer.Option("--json", help="Print one JSON object instead of a table.")] = False,
-    batch_size: Annotated[int, typer.Option(min=1, help="Episodes stepped together.")] = 1024,
+    episodes: Annotated[int | None, typer.Option(min=1, help="Number of episodes" + _default(SimulateConfig, "episodes"))] = None,
+    seed: Annotated[int | None, typer.Option(min=0, help="Root seed: episode i uses seed + i" + _default(SimulateConfig, "seed"))] = None,
+    preset: PresetOpt = PresetName.paper,
+    robot_visible: VisibleOpt = None,
+    json_output: JsonOpt = False,
+    batch_size: Annotated[
+        int | None, typer.Option(min=1, help="Episodes stepped together" + _default(SimulateConfig, "batch_size"))
+    ] = None,
 ) -> None:
     """Run episodes with a rule-based robot and print success / collision / timeout rates."""
-    from crowdlens.config import sim_config_from_preset
-    from crowdlens.seeding import episode_seeds
-    from crowdlens.sim.summary import run_policy_episodes, summarize
+    from crowdlens.experiments.simulate import simulate as run_simulation
 
-    cfg = sim_config_from_preset(preset.value, scenario=scenario.value, n_humans=humans, robot_visible=robot_visible)
-    with progress_bar(f"simulate {cfg.scenario} × {cfg.n_humans} humans ({policy.value})", episodes) as advance:
-        records = run_policy_episodes(cfg, policy.value, episode_seeds(seed, episodes), batch_size=batch_size, on_episode_end=advance)
-    stats = summarize(records)
+    cfg = override(
+        SimulateConfig(sim=_sim(preset, scenario, humans, robot_visible)),
+        {"policy": policy.value if policy else None, "episodes": episodes, "seed": seed, "batch_size": batch_size},
+    )
+    with progress_bar(f"simulate {cfg.sim.scenario} × {cfg.sim.n_humans} humans ({cfg.policy})", cfg.episodes) as advance:
+        row = run_simulation(cfg, on_episode_end=advance).row(0, named=True)
+    keys = ("episodes", "success_rate", "collision_rate", "timeout_rate", "nav_time", "min_separation")
+    stats = {key: row[key] for key in keys}
     if json_output:
         typer.echo(json.dumps(stats))
         return
     typer.echo(
-        f"{stats['episodes']} episodes of {cfg.scenario} with {cfg.n_humans} humans, {policy.value} robot "
-        f"(robot {'visible' if cfg.robot_visible else 'invisible'}):\n"
+        f"{stats['episodes']} episodes of {cfg.sim.scenario} with {cfg.sim.n_humans} humans, {cfg.policy} robot "
+        f"(robot {'visible' if cfg.sim.robot_visible else 'invisible'}):\n"
         f"  success {stats['success_rate']:.3f}  collision {stats['collision_rate']:.3f}  timeout {stats['timeout_rate']:.3f}\n"
         f"  nav time {_fmt(stats['nav_time'], 's')} (successes)  min separation {_fmt(stats['min_separation'], 'm')}"
     )
@@ -181,58 +224,48 @@ def _interrupts_as_errors(path: Any) -> Iterator[None]:
 @app.command()
 @user_errors
 def generate(
-    scenario: Annotated[
-        ScenarioName | None, typer.Option(case_sensitive=False, help="Scenario of paper §V.A [default: the preset's].")
-    ] = None,
-    humans: Annotated[int | None, typer.Option(min=1, help="Number of humans [default: the preset's].")] = None,
-    episodes: Annotated[int | None, typer.Option(min=1, help="Number of episodes [default: 500, the paper's].")] = None,
-    seed: Annotated[int | None, typer.Option(min=0, help="Root seed: episode i uses seed + i [default: 0].")] = None,
+    scenario: ScenarioOpt = None,
+    humans: HumansOpt = None,
+    episodes: Annotated[int | None, typer.Option(min=1, help="Number of episodes" + _default(GenerateConfig, "episodes"))] = None,
+    seed: Annotated[int | None, typer.Option(min=0, help="Root seed: episode i uses seed + i" + _default(GenerateConfig, "seed"))] = None,
     expert: Annotated[
         PolicyName | None,
-        typer.Option(case_sensitive=False, help="Robot expert, quantized to the 81 actions [default: orca]."),
+        typer.Option(case_sensitive=False, help="Robot expert, quantized to the 81 actions" + _default(GenerateConfig, "expert")),
     ] = None,
-    preset: Annotated[
-        PresetName, typer.Option(case_sensitive=False, help="Simulator defaults: paper or crowdnav.")
-    ] = PresetName.paper,
-    robot_visible: Annotated[
-        bool | None,
-        typer.Option("--robot-visible/--robot-invisible", help="Do humans see the robot? [default: the preset's]"),
-    ] = None,
+    preset: PresetOpt = PresetName.paper,
+    robot_visible: VisibleOpt = None,
     human_quantization: Annotated[
         bool | None,
         typer.Option(
-            "--human-quantization/--no-human-quantization", help="Quantize human actions to 81 (§V.B) [default: on]."
+            "--human-quantization/--no-human-quantization",
+            help="Quantize human actions to 81 (§V.B)" + _default(GenerateConfig, "sim.human_action_quantization"),
         ),
     ] = None,
     viz_topics: Annotated[
-        bool | None, typer.Option("--viz-topics/--no-viz-topics", help="Write the /viz/* viewer topics [default: on].")
+        bool | None,
+        typer.Option("--viz-topics/--no-viz-topics", help="Write the /viz/* viewer topics" + _default(GenerateConfig, "viz_topics")),
     ] = None,
     safety_space: Annotated[
-        float | None, typer.Option(min=0.0, help="Extra clearance of the ORCA expert, m [default: 0.1].")
+        float | None, typer.Option(min=0.0, help="Extra clearance of the ORCA expert, m" + _default(GenerateConfig, "expert_safety_space"))
     ] = None,
-    out: Annotated[
-        str | None, typer.Option(help="Output .mcap [default: datasets/generate-<scenario><N>-<hash>-s<seed>.mcap].")
-    ] = None,
-    workers: Annotated[
-        int, typer.Option(min=1, help="Processes to spread each batch over (1 is usually fastest).")
-    ] = 1,
+    out: Annotated[str | None, typer.Option(help="Output .mcap \\[default: datasets/generate-<scenario><N>-<hash>-s<seed>.mcap].")] = None,
+    workers: Annotated[int, typer.Option(min=1, help="Processes to spread each batch over (1 is usually fastest).")] = 1,
     batch_size: Annotated[int, typer.Option(min=1, help="Episodes stepped together and written per batch.")] = 1024,
-    json_output: Annotated[bool, typer.Option("--json", help="Print one JSON object instead of a summary.")] = False,
+    json_output: JsonOpt = False,
 ) -> None:
     """Generate ORCA demonstrations (paper §V.B) into an MCAP dataset, atomically."""
-    from crowdlens.data.generate import default_output_path, generate_config, generate_dataset
+    from crowdlens.data.generate import default_output_path, generate_dataset
 
-    cfg = generate_config(
-        preset=preset.value,
-        scenario=scenario.value if scenario else None,
-        n_humans=humans,
-        robot_visible=robot_visible,
-        human_action_quantization=human_quantization,
-        expert=expert.value if expert else None,
-        episodes=episodes,
-        seed=seed,
-        viz_topics=viz_topics,
-        expert_safety_space=safety_space,
+    sim = _sim(preset, scenario, humans, robot_visible, human_action_quantization=human_quantization)
+    cfg = override(
+        GenerateConfig(sim=sim),
+        {
+            "expert": expert.value if expert else None,
+            "episodes": episodes,
+            "seed": seed,
+            "viz_topics": viz_topics,
+            "expert_safety_space": safety_space,
+        },
     )
     path = out if out is not None else default_output_path(cfg)
     label = f"generate {cfg.sim.scenario} × {cfg.sim.n_humans} humans ({cfg.expert})"
@@ -263,25 +296,23 @@ def data_info(
     json_output: Annotated[bool, typer.Option("--json", help="Print one JSON object.")] = False,
 ) -> None:
     """Episodes, transitions, outcome rates, mean length, frequent actions, config and provenance."""
-    from crowdlens.data.inspect import dataset_summary, format_summary
+    from crowdlens.data.inspect import dataset_summary, format_dataset_info
 
     info = dataset_summary(file)
     if json_output:
         typer.echo(json.dumps(info, sort_keys=True))
         return
-    typer.echo(format_summary(info))
+    typer.echo(format_dataset_info(info))
 
 
 @data_app.command("validate")
 @user_errors
 def data_validate(file: Annotated[str, typer.Argument(help="A crowdlens .mcap dataset.")]) -> None:
-    """Check schema, step continuity and episode closure; exit 1 with the first problem found."""
+    """Check schema, step continuity and episode closure; exit 2 with the first problem found."""
     from crowdlens.data.inspect import validate_dataset
 
     report = validate_dataset(file)
-    typer.echo(
-        f"{report.path}: ok ({report.episodes} episodes, {report.transitions} transitions, content hash verified)"
-    )
+    typer.echo(f"{report.path}: ok ({report.episodes} episodes, {report.transitions} transitions, content hash verified)")
 
 
 @data_app.command("export")
@@ -294,9 +325,7 @@ def data_export(
         ObservationKind,
         typer.Option(case_sensitive=False, help="ego: N×13 ego-centric rows; joint: raw world-frame state."),
     ] = ObservationKind.ego,
-    dataset_id: Annotated[
-        str | None, typer.Option(help="Minari dataset id [default: crowdlens/<file stem>-v0].")
-    ] = None,
+    dataset_id: Annotated[str | None, typer.Option(help="Minari dataset id \\[default: crowdlens/<file stem>-v0].")] = None,
 ) -> None:
     """Hand the transitions to Minari or d3rlpy (needs the crowdlens[minari] / crowdlens[d3rlpy] extra)."""
     from crowdlens.data.export import export
@@ -328,33 +357,33 @@ class RecordChoice(str, enum.Enum):
     none = "none"
 
 
+OPTION_NAMES = {"k": "--k", "novelty_threshold": "--novelty", "novelty_quantile": "--novelty-quantile"}
+"""How the CLI spells the method parameters it sets."""
+
+
 def _csv(text: str, cast: Callable[[str], Any], option: str) -> list[Any]:
     try:
-        return [cast(item.strip()) for item in text.split(",") if item.strip()]
+        values = [cast(item.strip()) for item in text.split(",") if item.strip()]
     except ValueError:
         raise typer.BadParameter(f"expected a comma-separated list, got {text!r}", param_hint=option) from None
+    if not values:
+        raise typer.BadParameter("give at least one value", param_hint=option)
+    return values
 
 
-def _eval_base(method: str, scenario: str, humans: int, episodes: int, seed: int | None, k: float | None,
-               novelty: float | None, record: str, steps: bool, latents: bool, preset: str,
-               robot_visible: bool | None) -> Any:  # fmt: skip
-    from crowdlens.config import sim_config_from_preset
-    from crowdlens.experiments.evaluate import EvalConfig
-
-    sim = sim_config_from_preset(preset, scenario=scenario, n_humans=humans, robot_visible=robot_visible)
-    options = {"seed": seed, "k": k}
-    return EvalConfig(
-        method=method, sim=sim, episodes=episodes, novelty_threshold=novelty, record=record,  # type: ignore[arg-type]
-        save_steps=steps, save_latents=latents, **{key: v for key, v in options.items() if v is not None},
-    )  # fmt: skip
+def _eval_config(sim: Any, episodes: int | None, seed: int | None, record: RecordChoice | None, steps: bool, latents: bool) -> EvalConfig:
+    changes = {"episodes": episodes, "seed": seed, "record": record.value if record else None}
+    if steps:
+        changes["save_steps"] = True
+    if latents:
+        changes["save_latents"] = True
+    return override(EvalConfig(sim=sim), changes)
 
 
 def _paths(policy: str | None, ldm: str | None, ensemble: str | None) -> Any:
-    from pathlib import Path
+    from crowdlens.eval.methods import CheckpointPaths
 
-    from crowdlens.experiments.evaluate import Checkpoints
-
-    return Checkpoints(
+    return CheckpointPaths(
         policy=Path(policy) if policy else None, ldm=Path(ldm) if ldm else None, ensemble=Path(ensemble) if ensemble else None
     )
 
@@ -362,12 +391,13 @@ def _paths(policy: str | None, ldm: str | None, ensemble: str | None) -> Any:
 PolicyOpt = Annotated[str | None, typer.Option(help="Policy checkpoint (cql, cql-ldm).")]
 LdmOpt = Annotated[str | None, typer.Option(help="LDM checkpoint built on --policy (cql-ldm).")]
 EnsembleOpt = Annotated[str | None, typer.Option(help="Ensemble checkpoint (cql-esm, cql-esm-ne).")]
-EpisodesOpt = Annotated[int, typer.Option(min=1, help="Episodes per run.")]
-EvalSeedOpt = Annotated[int | None, typer.Option(min=0, help="Root seed of the test episodes [default: 100000].")]
-RecordOpt = Annotated[RecordChoice, typer.Option(case_sensitive=False, help="Episodes that get a Rerun recording.")]
+EpisodesOpt = Annotated[int | None, typer.Option(min=1, help="Test episodes per run" + _default(EvalConfig, "episodes"))]
+EvalSeedOpt = Annotated[int | None, typer.Option(min=0, help="Root seed of the test episodes" + _default(EvalConfig, "seed"))]
+RecordOpt = Annotated[
+    RecordChoice | None, typer.Option(case_sensitive=False, help="Episodes that get a Rerun recording" + _default(EvalConfig, "record"))
+]
 StepsOpt = Annotated[bool, typer.Option("--steps", help="Also write steps.parquet (G, δ, novelty, controller per step).")]
 LatentsOpt = Annotated[bool, typer.Option("--latents", help="Also write the latents and trajectories of recorded episodes.")]
-VisibleOpt = Annotated[bool | None, typer.Option("--robot-visible/--robot-invisible", help="Do humans see the robot?")]
 
 
 @app.command()
@@ -375,30 +405,37 @@ VisibleOpt = Annotated[bool | None, typer.Option("--robot-visible/--robot-invisi
 def evaluate(
     method: Annotated[MethodName, typer.Option(case_sensitive=False, help="Method to evaluate.")],
     out: Annotated[str, typer.Option(help="Run directory to create, e.g. runs/eval/NAME.")],
-    scenario: Annotated[ScenarioName, typer.Option(case_sensitive=False)] = ScenarioName.circle,
-    humans: Annotated[int, typer.Option(min=1)] = 4,
-    episodes: EpisodesOpt = 500,
+    scenario: ScenarioOpt = None,
+    humans: HumansOpt = None,
+    episodes: EpisodesOpt = None,
     seed: EvalSeedOpt = None,
     policy: PolicyOpt = None,
     ldm: LdmOpt = None,
     ensemble: EnsembleOpt = None,
-    k: Annotated[float | None, typer.Option(help="cql-ldm: δ = m + kσ [default: −0.5].")] = None,
-    novelty: Annotated[float | None, typer.Option(help="cql-esm-ne: novelty threshold.")] = None,
-    record: RecordOpt = RecordChoice.all,
+    k: Annotated[float | None, typer.Option(help="cql-ldm: δ = m + kσ" + _default(CQLLDM, "k"))] = None,
+    novelty: Annotated[float | None, typer.Option(help="cql-esm-ne: absolute novelty threshold.")] = None,
+    novelty_quantile: Annotated[
+        float | None,
+        typer.Option(help="cql-esm-ne: threshold as a quantile of the training novelty" + _default(CQLESMNE, "novelty_quantile")),
+    ] = None,
+    record: RecordOpt = None,
     steps: StepsOpt = False,
     latents: LatentsOpt = False,
-    preset: Annotated[PresetName, typer.Option(case_sensitive=False)] = PresetName.paper,
+    preset: PresetOpt = PresetName.paper,
     robot_visible: VisibleOpt = None,
     json_output: Annotated[bool, typer.Option("--json", help="Print the summary as JSON.")] = False,
 ) -> None:
     """Evaluate one method: every episode to episodes.parquet and a Rerun recording; print SR/TR/CR/RT/CT."""
+    from crowdlens.eval.methods import method_spec
     from crowdlens.eval.metrics import format_summary, summary_records
     from crowdlens.experiments.evaluate import evaluate as run_evaluation
 
-    cfg = _eval_base(method.value, scenario.value, humans, episodes, seed, k, novelty, record.value, steps, latents,
-                     preset.value, robot_visible)  # fmt: skip
-    with progress_bar(f"evaluate {cfg.method} on {cfg.sim.scenario} × {cfg.sim.n_humans}", cfg.episodes) as advance:
-        outcome = run_evaluation(cfg, _paths(policy, ldm, ensemble), out, k_given=k is not None, on_episode_end=advance)
+    spec = method_spec(
+        method.value, {"k": k, "novelty_threshold": novelty, "novelty_quantile": novelty_quantile}, option_names=OPTION_NAMES
+    )
+    cfg = _eval_config(_sim(preset, scenario, humans, robot_visible), episodes, seed, record, steps, latents)
+    with progress_bar(f"evaluate {spec.name} on {cfg.sim.scenario} × {cfg.sim.n_humans}", cfg.episodes) as advance:
+        outcome = run_evaluation(spec, cfg, _paths(policy, ldm, ensemble), out, on_episode_end=advance)
     if json_output:
         typer.echo(json.dumps(summary_records(outcome.summary)[0]))
         return
@@ -411,38 +448,43 @@ def evaluate(
 def sweep(
     out: Annotated[str, typer.Option(help="Directory of the grid; one subdirectory per cell.")],
     methods: Annotated[str, typer.Option(help="Comma-separated methods.")] = "cql,cql-ldm,force",
-    scenarios: Annotated[str, typer.Option(help="Comma-separated scenarios.")] = "circle",
-    humans: Annotated[str, typer.Option(help="Comma-separated crowd sizes.")] = "4",
-    k: Annotated[str, typer.Option(help="Comma-separated LDM k values (cql-ldm cells).")] = "-0.5",
-    novelty: Annotated[str, typer.Option(help="Comma-separated novelty thresholds (cql-esm-ne cells).")] = "",
-    episodes: EpisodesOpt = 500,
+    scenarios: Annotated[str | None, typer.Option(help="Comma-separated scenarios" + _default(EvalConfig, "sim.scenario"))] = None,
+    humans: Annotated[str | None, typer.Option(help="Comma-separated crowd sizes" + _default(EvalConfig, "sim.n_humans"))] = None,
+    k: Annotated[str | None, typer.Option(help="Comma-separated LDM k values of the cql-ldm cells \\[default: the method's].")] = None,
+    novelty: Annotated[str | None, typer.Option(help="Comma-separated absolute novelty thresholds of the cql-esm-ne cells.")] = None,
+    novelty_quantile: Annotated[
+        str | None, typer.Option(help="Comma-separated novelty quantiles of the cql-esm-ne cells \\[default: the method's].")
+    ] = None,
+    episodes: EpisodesOpt = None,
     seed: EvalSeedOpt = None,
     policy: PolicyOpt = None,
     ldm: LdmOpt = None,
     ensemble: EnsembleOpt = None,
-    record: RecordOpt = RecordChoice.all,
+    record: RecordOpt = None,
     steps: StepsOpt = False,
+    preset: PresetOpt = PresetName.paper,
+    robot_visible: VisibleOpt = None,
 ) -> None:
     """Evaluate a grid of cells (resumable: finished cells are skipped), then print the summary."""
-    from crowdlens.eval.controllers import METHODS
+    from crowdlens.config import SCENARIOS
     from crowdlens.eval.metrics import format_summary, summary_table
-    from crowdlens.experiments.sweep import grid, run_sweep
+    from crowdlens.experiments.sweep import grid, method_grid, run_sweep
 
-    method_list = _csv(methods, str, "--methods")
-    unknown = [m for m in method_list if m not in METHODS]
-    if unknown:
-        raise typer.BadParameter(f"unknown method {unknown[0]!r}; choose from {', '.join(METHODS)}", param_hint="--methods")
-    scenario_list = _csv(scenarios, str, "--scenarios")
-    bad = [s for s in scenario_list if s not in {c.value for c in ScenarioName}]
+    scenario_list = _csv(scenarios, str, "--scenarios") if scenarios else [default(EvalConfig, "sim.scenario")]
+    bad = [s for s in scenario_list if s not in SCENARIOS]
     if bad:
-        raise typer.BadParameter(f"unknown scenario {bad[0]!r}", param_hint="--scenarios")
-    human_list = _csv(humans, int, "--humans")
+        raise typer.BadParameter(f"unknown scenario {bad[0]!r}; choose from {', '.join(SCENARIOS)}", param_hint="--scenarios")
+    human_list = _csv(humans, int, "--humans") if humans else [default(EvalConfig, "sim.n_humans")]
     if any(n < 1 for n in human_list):
         raise typer.BadParameter("crowd sizes must be at least 1", param_hint="--humans")
-    base = _eval_base(method_list[0], scenario_list[0], human_list[0], episodes, seed, None, None, record.value, steps,
-                      False, "paper", None)  # fmt: skip
-    cells = grid(base, methods=method_list, scenarios=scenario_list, humans=human_list,
-                 ks=_csv(k, float, "--k"), novelties=_csv(novelty, float, "--novelty"))  # fmt: skip
+    params = {
+        "k": _csv(k, float, "--k") if k else [],
+        "novelty_threshold": _csv(novelty, float, "--novelty") if novelty else [],
+        "novelty_quantile": _csv(novelty_quantile, float, "--novelty-quantile") if novelty_quantile else [],
+    }
+    specs = method_grid(_csv(methods, str, "--methods"), params, OPTION_NAMES)
+    base = _eval_config(_sim(preset, None, None, robot_visible), episodes, seed, record, steps, False)
+    cells = grid(base, methods=specs, scenarios=scenario_list, humans=human_list)
     with progress_bar("sweep", len(cells)) as advance:
         run_sweep(cells, _paths(policy, ldm, ensemble), out, on_cell=lambda cell, skipped: advance(1))
     typer.echo(format_summary(summary_table(out)))
@@ -474,24 +516,30 @@ class EncoderName(str, enum.Enum):
 
 DatasetOpt = Annotated[list[str], typer.Option("--dataset", help="MCAP dataset file or directory (repeatable).")]
 TrainOutOpt = Annotated[str, typer.Option(help="Run directory for the checkpoint, metrics.parquet and train.rrd.")]
-TrainSeedOpt = Annotated[int, typer.Option(min=0, help="Training seed.")]
+TrainSeedOpt = Annotated[int | None, typer.Option(min=0, help="Training seed" + _default(TrainSettings, "seed"))]
+EncoderOpt = Annotated[EncoderName | None, typer.Option(case_sensitive=False, help="State encoder" + _default(TrainSettings, "encoder"))]
 SetOpt = Annotated[list[str] | None, typer.Option("--set", help="Override a hyperparameter, e.g. --set n_steps=2000 (repeatable).")]
 ResumeOpt = Annotated[bool, typer.Option("--resume", help="Continue an interrupted run from its last checkpoint.")]
-ThreadsOpt = Annotated[int, typer.Option(min=1, help="torch threads.")]
+ThreadsOpt = Annotated[int | None, typer.Option(min=1, help="torch threads \\[default: the cores no other crowdlens training holds].")]
 
 
-def _training_data(datasets: list[str]) -> tuple[Any, dict[str, Any]]:
+def _train(
+    hyperparameters: Any, sets: Sequence[str] | None, datasets: Sequence[str], run: Callable[[Any, Any, dict[str, Any]], Any]
+) -> None:
+    """The shape the four train commands share: --set onto the config, load the data, train, print."""
     from crowdlens.data.loader import load_dataset
 
-    data = load_dataset(datasets)
-    return data, {"dataset_hashes": data.inputs}
-
-
-def _print_training(result: Any) -> None:
+    cfg = override(hyperparameters, parse_assignments(type(hyperparameters), sets or []))
+    data = load_dataset(list(datasets))
+    result = run(cfg, data.transitions, {"dataset_hashes": data.inputs})
     summary = result.summary()
     width = max(len(key) for key in summary)
     for key, value in summary.items():
         typer.echo(f"{key:<{width}}  {value:.6g}" if isinstance(value, float) else f"{key:<{width}}  {value}")
+
+
+def _settings(encoder: EncoderName | None = None, seed: int | None = None, threads: int | None = None, **more: Any) -> TrainSettings:
+    return override(TrainSettings(), {"encoder": encoder.value if encoder else None, "seed": seed, "threads": threads, **more})
 
 
 @train_app.command("policy")
@@ -499,22 +547,23 @@ def _print_training(result: Any) -> None:
 def train_policy_command(
     dataset: DatasetOpt,
     out: TrainOutOpt,
-    encoder: Annotated[EncoderName, typer.Option(case_sensitive=False, help="State encoder.")] = EncoderName.sarl,
-    seed: TrainSeedOpt = 0,
+    encoder: EncoderOpt = None,
+    seed: TrainSeedOpt = None,
     set_: SetOpt = None,
     resume: ResumeOpt = False,
-    threads: ThreadsOpt = 2,
+    threads: ThreadsOpt = None,
 ) -> None:
     """Discrete CQL (paper eq. 6) on the SARL or GCN encoder → policy.safetensors."""
-    from crowdlens.experiments.overrides import apply_overrides
-    from crowdlens.train.config import CQLConfig
+    from crowdlens.config import CQLConfig
     from crowdlens.train.cql import train_policy
 
-    cfg = apply_overrides(CQLConfig(), set_ or [])
-    data, provenance = _training_data(dataset)
-    result = train_policy(data.transitions, cfg, encoder=encoder.value, seed=seed, out_dir=out, resume=resume,
-                          threads=threads, **provenance)  # fmt: skip
-    _print_training(result)
+    s = _settings(encoder, seed, threads)
+    _train(
+        CQLConfig(),
+        set_,
+        dataset,
+        lambda cfg, data, kw: train_policy(data, cfg, encoder=s.encoder, seed=s.seed, out_dir=out, resume=resume, threads=s.threads, **kw),
+    )
 
 
 @train_app.command("ensemble")
@@ -522,23 +571,34 @@ def train_policy_command(
 def train_ensemble_command(
     dataset: DatasetOpt,
     out: TrainOutOpt,
-    members: Annotated[int, typer.Option(min=2, help="Ensemble size (paper: 4).")] = 4,
-    encoder: Annotated[EncoderName, typer.Option(case_sensitive=False, help="State encoder.")] = EncoderName.sarl,
-    seed: Annotated[int, typer.Option(min=0, help="Member k uses seed + k.")] = 100,
+    members: Annotated[int | None, typer.Option(min=2, help="Ensemble size" + _default(TrainSettings, "ensemble_members"))] = None,
+    encoder: EncoderOpt = None,
+    seed: Annotated[int | None, typer.Option(min=0, help="Member k uses seed + k" + _default(TrainSettings, "ensemble_seed"))] = None,
     set_: SetOpt = None,
     resume: ResumeOpt = False,
-    threads: ThreadsOpt = 2,
+    threads: ThreadsOpt = None,
 ) -> None:
     """Several CQL policies from different seeds (the paper's ESM baseline) → ensemble.safetensors."""
-    from crowdlens.experiments.overrides import apply_overrides
-    from crowdlens.train.config import CQLConfig
+    from crowdlens.config import CQLConfig
     from crowdlens.train.cql import train_ensemble
 
-    cfg = apply_overrides(CQLConfig(), set_ or [])
-    data, provenance = _training_data(dataset)
-    result = train_ensemble(data.transitions, cfg, encoder=encoder.value, seed=seed, members=members, out_dir=out,
-                            resume=resume, threads=threads, **provenance)  # fmt: skip
-    _print_training(result)
+    s = _settings(encoder, None, threads, ensemble_seed=seed, ensemble_members=members)
+    _train(
+        CQLConfig(),
+        set_,
+        dataset,
+        lambda cfg, data, kw: train_ensemble(
+            data,
+            cfg,
+            encoder=s.encoder,
+            seed=s.ensemble_seed,
+            members=s.ensemble_members,
+            out_dir=out,
+            resume=resume,
+            threads=s.threads,
+            **kw,
+        ),
+    )
 
 
 @train_app.command("flow")
@@ -547,20 +607,22 @@ def train_flow_command(
     policy: Annotated[str, typer.Option(help="Policy checkpoint whose frozen latent the flow models.")],
     dataset: DatasetOpt,
     out: TrainOutOpt,
-    seed: TrainSeedOpt = 0,
+    seed: TrainSeedOpt = None,
     set_: SetOpt = None,
     resume: ResumeOpt = False,
-    threads: ThreadsOpt = 2,
+    threads: ThreadsOpt = None,
 ) -> None:
     """Conditional neural spline flow of the latent given the action → flow.safetensors (E, m, σ)."""
-    from crowdlens.experiments.overrides import apply_overrides
-    from crowdlens.train.config import FlowConfig
+    from crowdlens.config import FlowConfig
     from crowdlens.train.flow import train_flow
 
-    cfg = apply_overrides(FlowConfig(), set_ or [])
-    data, provenance = _training_data(dataset)
-    result = train_flow(policy, data.transitions, cfg, seed=seed, out_dir=out, resume=resume, threads=threads, **provenance)
-    _print_training(result)
+    s = _settings(None, seed, threads)
+    _train(
+        FlowConfig(),
+        set_,
+        dataset,
+        lambda cfg, data, kw: train_flow(policy, data, cfg, seed=s.seed, out_dir=out, resume=resume, threads=s.threads, **kw),
+    )
 
 
 @train_app.command("ldm")
@@ -570,20 +632,22 @@ def train_ldm_command(
     flow: Annotated[str, typer.Option(help="Flow checkpoint built on --policy.")],
     dataset: DatasetOpt,
     out: TrainOutOpt,
-    seed: TrainSeedOpt = 0,
+    seed: TrainSeedOpt = None,
     set_: SetOpt = None,
     resume: ResumeOpt = False,
-    threads: ThreadsOpt = 2,
+    threads: ThreadsOpt = None,
 ) -> None:
     """Lyapunov density model G(h, ·) with the CQL-style loss → ldm.safetensors (δ = m + kσ)."""
-    from crowdlens.experiments.overrides import apply_overrides
-    from crowdlens.train.config import LDMConfig
+    from crowdlens.config import LDMConfig
     from crowdlens.train.ldm import train_ldm
 
-    cfg = apply_overrides(LDMConfig(), set_ or [])
-    data, provenance = _training_data(dataset)
-    result = train_ldm(policy, flow, data.transitions, cfg, seed=seed, out_dir=out, resume=resume, threads=threads, **provenance)
-    _print_training(result)
+    s = _settings(None, seed, threads)
+    _train(
+        LDMConfig(),
+        set_,
+        dataset,
+        lambda cfg, data, kw: train_ldm(policy, flow, data, cfg, seed=s.seed, out_dir=out, resume=resume, threads=s.threads, **kw),
+    )
 
 
 # --------------------------------------------------------------------------- quickstart, reproduce, report
@@ -596,12 +660,13 @@ def _stage_display(total_label: str) -> Iterator[Callable[[str, int, int, bool],
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
     console = Console(stderr=True)
-    with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-                  console=console, transient=False, disable=not console.is_terminal) as progress:  # fmt: skip
+    columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn())
+    with Progress(*columns, console=console, transient=False, disable=not console.is_terminal) as progress:
         task = progress.add_task(total_label, total=None)
 
         def on_stage(name: str, index: int, total: int, skipped: bool) -> None:
-            progress.update(task, total=total, completed=index, description=f"{total_label}: {name}{' (done)' if skipped else ''}")
+            done = " (done)" if skipped else ""
+            progress.update(task, total=total, completed=index, description=f"{total_label}: {name}{done}")
             if not console.is_terminal:
                 typer.echo(f"[{index + 1}/{total}] {name}{' — already done' if skipped else ''}", err=True)
 
@@ -624,7 +689,8 @@ def quickstart(
     tiny: Annotated[bool, typer.Option("--tiny", help="A seconds-long smoke run (tests).", hidden=True)] = False,
 ) -> None:
     """The main job: small dataset, brief training, evaluate cql / cql-ldm / force, write a report (≤ 5 min)."""
-    from crowdlens.experiments.pipeline import Pipeline, quickstart_config
+    from crowdlens.config import quickstart_config
+    from crowdlens.experiments.pipeline import Pipeline
 
     pipeline = Pipeline(quickstart_config(tiny=tiny), out)
     with _stage_display("quickstart") as on_stage:
@@ -636,15 +702,16 @@ def quickstart(
 @user_errors
 def reproduce(
     out: Annotated[str, typer.Option(help="Run directory (resumable).")] = "runs/paper",
-    episodes: Annotated[int, typer.Option(min=1, help="Test episodes per cell.")] = 500,
-    record: RecordOpt = RecordChoice.failures,
+    episodes: EpisodesOpt = None,
+    record: Annotated[
+        RecordChoice | None,
+        typer.Option(case_sensitive=False, help="Episodes that get a Rerun recording" + _default(PipelineConfig, "eval.record")),
+    ] = None,
 ) -> None:
     """The paper's protocol (§V): dataset, SARL/GCN policies, ensemble, flows, LDMs, every table and figure."""
-    import dataclasses
+    from crowdlens.experiments.pipeline import Pipeline
 
-    from crowdlens.experiments.pipeline import Pipeline, PipelineConfig
-
-    cfg = dataclasses.replace(PipelineConfig(), eval_episodes=episodes, record=record.value)
+    cfg = override(PipelineConfig(), {"eval.episodes": episodes, "eval.record": record.value if record else None})
     pipeline = Pipeline(cfg, out)
     with _stage_display("reproduce") as on_stage:
         readme = pipeline.run(on_stage=on_stage)
@@ -659,10 +726,8 @@ def report(
     discussion: Annotated[str | None, typer.Option(help="Markdown file whose text becomes the Discussion section.")] = None,
 ) -> None:
     """A Markdown report with our numbers beside the paper's, the figures as PNG, commands and provenance."""
-    from pathlib import Path
-
     from crowdlens.experiments.pipeline import run_cells
-    from crowdlens.viz.report import build_report
+    from crowdlens.report.build import build_report
 
     root = Path(directory)
     if not root.is_dir():
@@ -677,7 +742,7 @@ def report(
 
 
 def main() -> None:
-    """Console entry point: usage errors print one line and exit 2, user errors exit 1."""
+    """Console entry point: usage errors and user errors print one line and exit 2."""
     try:
         code = app(standalone_mode=False)
     except typer.Abort:

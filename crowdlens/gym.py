@@ -25,11 +25,11 @@ import gymnasium
 import numpy as np
 from gymnasium import spaces
 
-from crowdlens.config import SimConfig
+from crowdlens.config import SimConfig, override
 from crowdlens.sim.actions import N_ACTIONS, action_velocities
 from crowdlens.sim.dynamics import Event
 from crowdlens.sim.env import CrowdEnv
-from crowdlens.sim.observe import EGO_DIM, JointObservation, ego_rows
+from crowdlens.sim.observe import EGO_DIM, JointObservation, ego_rows, v_pref
 
 ENV_ID = "crowdlens/CrowdNav-v0"
 OBS_BOUND = 100.0
@@ -41,8 +41,7 @@ class CrowdNavEnv(gymnasium.Env[np.ndarray, np.int64]):
     metadata: dict[str, Any] = {"render_modes": []}
 
     def __init__(self, sim: SimConfig | None = None, **overrides: Any) -> None:
-        cfg = sim if sim is not None else SimConfig()
-        self.cfg = SimConfig(**{**_fields(cfg), **overrides}) if overrides else cfg
+        self.cfg = override(sim if sim is not None else SimConfig(), overrides)
         self._env = CrowdEnv(self.cfg)
         # Finite bounds (every feature is a distance in m or a speed in m/s of a ~10 m scene).
         self.observation_space = spaces.Box(-OBS_BOUND, OBS_BOUND, shape=(self.cfg.n_humans, EGO_DIM), dtype=np.float32)
@@ -66,7 +65,7 @@ class CrowdNavEnv(gymnasium.Env[np.ndarray, np.int64]):
             raise RuntimeError("call reset() before step()")
         if not self.action_space.contains(action):
             raise ValueError(f"action must be an integer in [0, {N_ACTIONS}), got {action!r}")
-        velocity = action_velocities(np.array([int(action)]), self._obs.robot[:, 7])
+        velocity = action_velocities(np.array([int(action)]), v_pref(self._obs.robot))
         self._obs, result = self._env.step(velocity)
         info = {
             "episode_seed": int(self._env.episode_seeds[0]),
@@ -78,10 +77,6 @@ class CrowdNavEnv(gymnasium.Env[np.ndarray, np.int64]):
     def _observation(self) -> np.ndarray:
         assert self._obs is not None
         return ego_rows(self._obs.robot, self._obs.humans)[0].astype(np.float32)
-
-
-def _fields(cfg: SimConfig) -> dict[str, Any]:
-    return {name: getattr(cfg, name) for name in cfg.__dataclass_fields__}
 
 
 if ENV_ID not in gymnasium.registry:

@@ -19,10 +19,6 @@ from typing import Any
 from crowdlens import __version__
 
 
-class CrowdlensError(Exception):
-    """A user-facing error: the message is one line saying what is wrong and what to do."""
-
-
 def file_sha256(path: str | os.PathLike[str], chunk_size: int = 1 << 20) -> str:
     """Hex sha256 of a file's bytes."""
     digest = hashlib.sha256()

@@ -3,23 +3,30 @@
 from __future__ import annotations
 
 import ast
+import re
 from pathlib import Path
 
 import pytest
 
 PACKAGE = Path(__file__).resolve().parents[1] / "crowdlens"
-LAYERS = ["sim", "data", "models", "train", "eval", "viz", "experiments"]
+LAYERS = ["config", "sim", "data", "models", "train", "eval", "viz", "protocol", "report", "experiments"]
+BASE = {"config", "errors", "seeding", "provenance"}
 # What each subpackage may import from crowdlens (imports flow one way:
-# cli → experiments → viz → eval → train → models/data → sim).
+# cli → experiments → report → protocol / viz → eval → train → models / data → sim → config).
 ALLOWED = {
-    "sim": {"sim", "config", "seeding", "provenance"},
-    "data": {"data", "sim", "config", "seeding", "provenance"},
-    "models": {"models", "config", "provenance"},
-    "train": {"train", "models", "data", "sim", "config", "seeding", "provenance"},
-    "eval": {"eval", "train", "models", "data", "sim", "config", "seeding", "provenance"},
-    "viz": {"viz", "eval", "train", "models", "data", "sim", "config", "seeding", "provenance"},
-    "experiments": {"experiments", "viz", "eval", "train", "models", "data", "sim", "config", "seeding", "provenance"},
+    "config": {"config", "errors"},
+    "sim": {"sim"} | BASE,
+    "data": {"data", "sim"} | BASE,
+    "models": {"models", "sim"} | BASE,  # sim.observe / sim.actions only: the input layout (checked below)
+    "train": {"train", "models", "data", "sim"} | BASE,
+    "eval": {"eval", "train", "models", "data", "sim"} | BASE,
+    "viz": {"viz", "eval", "train", "models", "data", "sim"} | BASE,
+    "protocol": {"protocol", "eval"} | BASE,
+    "report": {"report", "protocol", "viz", "eval"} | BASE,
+    "experiments": {"experiments", "report", "protocol", "viz", "eval", "train", "models", "data", "sim"} | BASE,
 }
+MODELS_MAY_USE = {"crowdlens.sim.observe", "crowdlens.sim.actions"}
+EVAL_MAY_USE_FROM_TRAIN = {"crowdlens.train.artifacts", "crowdlens.train.checkpoint"}
 
 
 def _imports(path: Path) -> list[str]:
@@ -48,6 +55,13 @@ def test_import_direction(layer):
                 assert name.split(".")[0] not in {"torch", "rerun", "nflows", "polars", "mcap"}, f"{path} imports {name}"
             if layer == "models":
                 assert name.split(".")[0] not in {"rerun", "mcap"}, f"{path} imports {name}"
+                if name.startswith("crowdlens.sim"):
+                    assert name in MODELS_MAY_USE, f"{path} imports {name}"
+            if layer == "eval" and name.startswith("crowdlens.train"):
+                # evaluation loads models through the loaders, never through a trainer
+                assert name in EVAL_MAY_USE_FROM_TRAIN, f"{path} imports {name}"
+            if layer == "config":
+                assert name.split(".")[0] not in {"torch", "numpy", "numba", "polars"}, f"{path} imports {name}"
 
 
 def test_only_cli_imports_typer():
@@ -67,3 +81,18 @@ def test_no_global_random_state_and_no_print():
                     assert node.attr in {"default_rng", "Generator", "SeedSequence", "PCG64"}, f"{path}: np.random.{node.attr}"
             if isinstance(node, ast.Call) and getattr(node.func, "id", None) == "print":
                 pytest.fail(f"print() in {path}")
+
+
+def test_state_columns_are_read_by_name():
+    """Robot / human state columns go through ``crowdlens.sim.observe``'s accessors, not raw indices."""
+    raw = re.compile(r"(robot|humans)\[[^\]]*(:|\.\.\.), *\d")
+    for path in PACKAGE.rglob("*.py"):
+        if path.name == "observe.py":
+            continue
+        for number, line in enumerate(path.read_text().splitlines(), 1):
+            assert not raw.search(line), f"{path.relative_to(PACKAGE)}:{number}: {line.strip()}"
+
+
+def test_the_package_holds_no_test_fakes():
+    for path in PACKAGE.rglob("*.py"):
+        assert "synthetic_transitions" not in path.read_text(), path

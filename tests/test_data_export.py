@@ -7,11 +7,13 @@ import importlib
 
 import numpy as np
 import pytest
+from fakes import generate_cfg
 from typer.testing import CliRunner
 
 from crowdlens.cli import app
+from crowdlens.config import GenerateConfig
 from crowdlens.data.export import d3rlpy_arrays, observations, split_episodes
-from crowdlens.data.generate import GenerateConfig, generate_config, generate_dataset
+from crowdlens.data.generate import generate_dataset
 from crowdlens.data.loader import load_transitions
 from crowdlens.sim.observe import EGO_DIM, ego_rows
 
@@ -21,7 +23,7 @@ runner = CliRunner()
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory):
     """8 episodes, half of them cut by a short time limit so both flags occur."""
-    sim = dataclasses.replace(generate_config().sim, time_limit=9.0, n_humans=3)
+    sim = dataclasses.replace(generate_cfg().sim, time_limit=9.0, n_humans=3)
     path = tmp_path_factory.mktemp("export") / "mixed.mcap"
     generate_dataset(path, GenerateConfig(sim=sim, episodes=8, viz_topics=False))
     arrays = load_transitions(path)
@@ -64,7 +66,7 @@ def test_missing_extra_is_one_line(dataset, tmp_path, monkeypatch):
     monkeypatch.setattr(importlib, "import_module", no_optional)
     for fmt in ("minari", "d3rlpy"):
         result = runner.invoke(app, ["data", "export", str(path), "--format", fmt, "--out", str(tmp_path)])
-        assert result.exit_code == 1
+        assert result.exit_code == 2
         assert f"crowdlens[{fmt}]" in result.output and len(result.output.strip().splitlines()) == 1
 
 
@@ -78,22 +80,18 @@ def test_minari_export_round_trips(dataset, tmp_path, monkeypatch):
     episodes = list(loaded.iterate_episodes())
     assert loaded.total_episodes == len(episodes) == 8 and loaded.total_steps == len(arrays)
     expected = split_episodes(arrays, "ego")
-    for got, obs, actions, trunc in zip(
-        episodes, expected.observations, expected.actions, expected.truncations, strict=True
-    ):
+    for got, obs, actions, trunc in zip(episodes, expected.observations, expected.actions, expected.truncations, strict=True):
         np.testing.assert_array_equal(got.observations, obs)
         np.testing.assert_array_equal(got.actions, actions)
         assert got.truncations[-1] == trunc[-1] and got.terminations[-1] != trunc[-1]
     again = runner.invoke(app, ["data", "export", str(path), "--format", "minari", "--out", str(tmp_path)])
-    assert again.exit_code == 1 and "exists" in again.output
+    assert again.exit_code == 2 and "exists" in again.output
 
 
 def test_d3rlpy_export_round_trips(dataset, tmp_path):
     d3rlpy = pytest.importorskip("d3rlpy")
     path, arrays = dataset
-    result = runner.invoke(
-        app, ["data", "export", str(path), "--format", "d3rlpy", "--out", str(tmp_path), "--observation", "joint"]
-    )
+    result = runner.invoke(app, ["data", "export", str(path), "--format", "d3rlpy", "--out", str(tmp_path), "--observation", "joint"])
     assert result.exit_code == 0, result.output
     with open(tmp_path / "mixed.h5", "rb") as f:
         buffer = d3rlpy.dataset.ReplayBuffer.load(f, d3rlpy.dataset.InfiniteBuffer())

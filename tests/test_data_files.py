@@ -11,10 +11,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from fakes import generate_cfg
 from typer.testing import CliRunner
 
 from crowdlens.cli import app
-from crowdlens.data.generate import dataset_metadata, expert_controller, generate_config, generate_dataset, simulate
+from crowdlens.data.generate import dataset_metadata, expert_controller, generate_dataset, simulate
 from crowdlens.data.loader import load_transitions, read_info
 from crowdlens.data.mcap_io import DatasetWriter, dt_ns, encode_episode, encode_transitions
 from crowdlens.data.schema import (
@@ -25,7 +26,8 @@ from crowdlens.data.schema import (
     TRANSITION_SCHEMA,
     TRANSITION_TOPIC,
 )
-from crowdlens.provenance import CrowdlensError
+from crowdlens.errors import CrowdlensError
+from crowdlens.seeding import episode_seeds
 
 ROOT = Path(__file__).resolve().parents[1]
 runner = CliRunner()
@@ -47,9 +49,7 @@ def test_the_same_command_twice_gives_byte_identical_files(tmp_path):
 
 def test_generate_json_and_data_info_report_the_counts(tmp_path):
     out = tmp_path / "d.mcap"
-    result = runner.invoke(
-        app, ["generate", "--episodes", "8", "--humans", "2", "--out", str(out), "--json", "--no-viz-topics"]
-    )
+    result = runner.invoke(app, ["generate", "--episodes", "8", "--humans", "2", "--out", str(out), "--json", "--no-viz-topics"])
     assert result.exit_code == 0, result.output
     made = json.loads(result.stdout)
     info = runner.invoke(app, ["data", "info", str(out), "--json"])
@@ -70,7 +70,7 @@ def test_generate_json_and_data_info_report_the_counts(tmp_path):
 
 
 def test_an_interrupted_generate_leaves_no_file(tmp_path):
-    cfg = generate_config(episodes=6, viz_topics=True)
+    cfg = generate_cfg(episodes=6, viz_topics=True)
     expert = expert_controller(cfg)
     calls = {"n": 0}
 
@@ -126,13 +126,13 @@ def _write(path: Path, records, *, metadata=None, drop=None) -> None:
             end = start + record.length * dt_ns(record.dt)
             writer.add(EPISODE_TOPIC, encode_episode(record, record.episode_seed), end)
             writer.end_episode(end)
-        writer.finish(metadata if metadata is not None else dataset_metadata(generate_config(episodes=len(records))))
+        writer.finish(metadata if metadata is not None else dataset_metadata(generate_cfg(episodes=len(records))))
 
 
 @pytest.fixture(scope="module")
 def records():
-    cfg = generate_config(episodes=3, n_humans=2)
-    return simulate(cfg, cfg.episode_seeds)
+    cfg = generate_cfg(episodes=3, n_humans=2)
+    return simulate(cfg, episode_seeds(cfg.seed, cfg.episodes))
 
 
 @pytest.fixture(scope="module")
@@ -182,7 +182,7 @@ def test_bad_files_give_one_line_and_exit_1(bad_files, name):
         text=True,
         cwd=ROOT,
     )
-    assert proc.returncode == 1, proc.stderr
+    assert proc.returncode == 2, proc.stderr
     lines = [line for line in proc.stderr.splitlines() if line.strip()]
     assert len(lines) == 1 and lines[0].startswith("crowdlens: error:"), proc.stderr
     assert CASES[name] in lines[0].replace(str(bad_files / name), "FILE") and "Traceback" not in proc.stderr
@@ -203,9 +203,9 @@ def test_validate_accepts_a_good_file_and_the_loader_reads_it(bad_files, records
 
 def test_a_file_without_crowdlens_metadata_is_refused(bad_files):
     result = runner.invoke(app, ["data", "validate", str(bad_files / "no_meta.mcap")])
-    assert result.exit_code == 1 and f"no '{METADATA_NAME}' metadata" in result.output
+    assert result.exit_code == 2 and f"no '{METADATA_NAME}' metadata" in result.output
     result = runner.invoke(app, ["data", "validate", str(bad_files / "bare_meta.mcap")])
-    assert result.exit_code == 1 and "metadata lacks 'config'" in result.output
+    assert result.exit_code == 2 and "metadata lacks 'config'" in result.output
 
 
 @pytest.mark.parametrize(
@@ -220,7 +220,7 @@ def test_validate_catches_a_corrupted_episode(tmp_path, records, drop, message):
     path = tmp_path / "corrupt.mcap"
     _write(path, records, drop=drop)
     result = runner.invoke(app, ["data", "validate", str(path)])
-    assert result.exit_code == 1
+    assert result.exit_code == 2
     lines = [line for line in result.output.splitlines() if line.strip()]
     assert len(lines) == 1 and message in lines[0], result.output
     with pytest.raises(CrowdlensError, match="crowdlens data validate"):
@@ -229,7 +229,7 @@ def test_validate_catches_a_corrupted_episode(tmp_path, records, drop, message):
 
 def test_validate_catches_a_content_hash_mismatch(tmp_path, records):
     path = tmp_path / "edited.mcap"
-    metadata = dataset_metadata(generate_config(episodes=3))
+    metadata = dataset_metadata(generate_cfg(episodes=3))
     _write(path, records, metadata=metadata)
     with open(path, "rb") as f:
         data = f.read()
@@ -240,7 +240,7 @@ def test_validate_catches_a_content_hash_mismatch(tmp_path, records):
     assert flipped != data
     path.write_bytes(flipped)
     result = runner.invoke(app, ["data", "validate", str(path)])
-    assert result.exit_code == 1 and "content hash mismatch" in result.output
+    assert result.exit_code == 2 and "content hash mismatch" in result.output
 
 
 def test_counts_in_metadata_match_what_was_written(tmp_path, records):

@@ -6,13 +6,15 @@ import dataclasses
 
 import numpy as np
 import pytest
+from fakes import generate_cfg
 
-from crowdlens.config import SimConfig, to_json
-from crowdlens.data.generate import GenerateConfig, generate_config, generate_dataset, simulate
+from crowdlens.config import EvalConfig, GenerateConfig, PipelineConfig, SimConfig, SimulateConfig, to_json
+from crowdlens.data.generate import generate_dataset, simulate
 from crowdlens.data.loader import EPISODE_FILE_STRIDE, _decode_steps_runtime, decode_steps, load_dataset, read_info
 from crowdlens.data.mcap_io import open_dataset, read_topic
 from crowdlens.data.schema import EVENT_CODES, OUTCOME_OF_EVENT, TRANSITION_TOPIC, message_classes
 from crowdlens.data.wire import Packed, decode_flat
+from crowdlens.seeding import episode_seeds
 from crowdlens.sim.actions import action_velocities
 from crowdlens.sim.dynamics import Event
 from crowdlens.sim.env import CrowdEnv
@@ -23,10 +25,10 @@ F32 = np.float32
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory):
     """20 episodes on disk plus the records the simulator produced for the same seeds."""
-    cfg = generate_config(episodes=20, seed=7, viz_topics=False)
+    cfg = generate_cfg(episodes=20, seed=7, viz_topics=False)
     path = tmp_path_factory.mktemp("data") / "circle4.mcap"
     report = generate_dataset(path, cfg)
-    records = simulate(cfg, cfg.episode_seeds)
+    records = simulate(cfg, episode_seeds(cfg.seed, cfg.episodes))
     return cfg, path, report, records
 
 
@@ -101,7 +103,7 @@ def test_event_codes_match_the_simulator():
 def test_several_files_are_padded_masked_and_keep_unique_episode_ids(dataset, tmp_path):
     _, path, _, _ = dataset
     other = tmp_path / "circle2.mcap"
-    generate_dataset(other, generate_config(episodes=4, seed=7, n_humans=2, viz_topics=False))
+    generate_dataset(other, generate_cfg(episodes=4, seed=7, n_humans=2, viz_topics=False))
     both = load_dataset([other, path])
     arrays = both.transitions
     first = read_info(other).transitions
@@ -116,7 +118,7 @@ def test_several_files_are_padded_masked_and_keep_unique_episode_ids(dataset, tm
 
 
 def test_timeouts_are_truncations_not_terminals(tmp_path):
-    cfg = GenerateConfig(sim=dataclasses.replace(generate_config().sim, time_limit=1.0), episodes=6, viz_topics=False)
+    cfg = GenerateConfig(sim=dataclasses.replace(generate_cfg().sim, time_limit=1.0), episodes=6, viz_topics=False)
     path = tmp_path / "short.mcap"
     generate_dataset(path, cfg)
     arrays = load_dataset(path).transitions
@@ -147,19 +149,17 @@ def test_decoder_handles_reordered_and_unknown_fields_and_defers_unpacked_ones()
     ends = np.array([len(a), len(a) + len(b), len(data)])
     out = decode_flat(data, starts, ends, fields)
     assert out is not None
-    assert (
-        out[1].tolist() == [300, 2, 5] and out[7].tolist() == [-1, 80, 0] and out[10].tolist() == [False, True, False]
-    )
+    assert out[1].tolist() == [300, 2, 5] and out[7].tolist() == [-1, 80, 0] and out[10].tolist() == [False, True, False]
     assert out[9].tolist() == [-0.25, 0.0, 3.0]
     robot = out[4]
-    assert (
-        isinstance(robot, Packed) and robot.values.tolist() == [1.5, -2.0, 7.0] and robot.counts.tolist() == [2, 0, 1]
-    )
+    assert isinstance(robot, Packed) and robot.values.tolist() == [1.5, -2.0, 7.0] and robot.counts.tolist() == [2, 0, 1]
     unpacked = bytes([0x25]) + np.float32(1.0).tobytes()  # field 4 as a single fixed32: legal, left to the runtime
     assert decode_flat(unpacked, np.array([0]), np.array([len(unpacked)]), fields) is None
 
 
-def test_sim_config_default_stays_continuous_for_humans():
-    # generation turns quantization on; the simulator's own default (simulate, evaluation) does not change
-    assert not SimConfig().human_action_quantization
-    assert not generate_config(human_action_quantization=False).sim.human_action_quantization
+def test_one_environment_default_for_every_command():
+    # The paper's environment (human actions quantized, §V.B) is the default of generation,
+    # evaluation, simulate and the protocol alike; a flag still turns quantization off.
+    assert SimConfig().human_action_quantization
+    assert GenerateConfig().sim == EvalConfig().sim == SimulateConfig().sim == PipelineConfig().eval.sim == SimConfig()
+    assert not generate_cfg(human_action_quantization=False).sim.human_action_quantization

@@ -4,16 +4,18 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from fakes import generate_cfg
 
 from crowdlens.data import viewer
-from crowdlens.data.generate import generate_config, generate_dataset, simulate
+from crowdlens.data.generate import generate_dataset, simulate
 from crowdlens.data.schema import TRANSITION_TOPIC, VIZ_AGENTS_TOPIC, WORLD_FRAME
+from crowdlens.seeding import episode_seeds
 
 
 @pytest.fixture(scope="module")
 def record():
-    cfg = generate_config(episodes=1, seed=3, scenario="static")
-    return simulate(cfg, cfg.episode_seeds)[0]
+    cfg = generate_cfg(episodes=1, seed=3, scenario="static")
+    return simulate(cfg, episode_seeds(cfg.seed, cfg.episodes))[0]
 
 
 def _expected_scene(robot, humans, static):
@@ -70,9 +72,9 @@ def test_patched_point_clouds_hold_the_agents(record):
 def test_rerun_reads_the_dataset(tmp_path):
     rr = pytest.importorskip("rerun")
     path = tmp_path / "viz.mcap"
-    cfg = generate_config(episodes=3, seed=0)
+    cfg = generate_cfg(episodes=3, seed=0)
     generate_dataset(path, cfg)
-    records = simulate(cfg, cfg.episode_seeds)
+    records = simulate(cfg, episode_seeds(cfg.seed, cfg.episodes))
     reader = rr.chunk.McapReader(path, timeline_type="duration_ns")
     counts = {c.topic: c.message_count for c in reader.info().channels}
     steps = sum(r.length + 1 for r in records)

@@ -8,16 +8,14 @@ import numpy as np
 import pytest
 import torch
 
-from crowdlens.config import SimConfig
-from crowdlens.eval.controllers import LDMGate, LearnedController, RuleController
+from crowdlens.config import CQLConfig, SimConfig
+from crowdlens.eval.controllers import LDMGate, LearnedController, NoveltyGate, RuleController
 from crowdlens.eval.records import Controller
 from crowdlens.eval.runner import run_method
+from crowdlens.models.build import build_q_network
 from crowdlens.models.ldm import LDMNetwork
 from crowdlens.seeding import episode_seeds
-from crowdlens.sim.policies import SocialForcePolicy
-from crowdlens.sim.summary import make_policy
-from crowdlens.train.config import CQLConfig
-from crowdlens.train.cql import build_q_network
+from crowdlens.sim.policies import SocialForcePolicy, make_policy
 
 SIM = SimConfig(n_humans=3)
 SEEDS = episode_seeds(500, 12)
@@ -45,9 +43,9 @@ def _same(a, b):
 def test_delta_plus_infinity_is_vanilla_cql_and_minus_infinity_is_force(nets):
     q, ldm, _ = nets
     force = SocialForcePolicy(dt=SIM.dt)
-    cql = _run(LearnedController(policies=[q], fallback=force))
-    never = _run(LearnedController(policies=[q], fallback=force, gate=LDMGate(network=ldm, m=0.0, sigma=1.0, k=math.inf)))
-    always = _run(LearnedController(policies=[q], fallback=force, gate=LDMGate(network=ldm, m=0.0, sigma=1.0, k=-math.inf)))
+    cql = _run(LearnedController(policies=[q]))
+    never = _run(LearnedController(policies=[q], fallback=force, gate=LDMGate(network=ldm, delta=math.inf)))
+    always = _run(LearnedController(policies=[q], fallback=force, gate=LDMGate(network=ldm, delta=-math.inf)))
     pure_force = _run(RuleController(make_policy("force", SIM)))
     _same(never, cql)
     _same(always, pure_force)
@@ -61,9 +59,9 @@ def test_delta_plus_infinity_is_vanilla_cql_and_minus_infinity_is_force(nets):
 def test_a_finite_threshold_switches_and_the_trace_is_consistent(nets):
     q, ldm, _ = nets
     force = SocialForcePolicy(dt=SIM.dt)
-    probe = _run(LearnedController(policies=[q], fallback=force, gate=LDMGate(network=ldm, m=0.0, sigma=1.0, k=math.inf)))
+    probe = _run(LearnedController(policies=[q], fallback=force, gate=LDMGate(network=ldm, delta=math.inf)))
     median = float(np.median(np.concatenate([ep.ldm_value for ep in probe])))
-    mixed = _run(LearnedController(policies=[q], fallback=force, gate=LDMGate(network=ldm, m=median, sigma=1.0, k=0.0)))
+    mixed = _run(LearnedController(policies=[q], fallback=force, gate=LDMGate(network=ldm, delta=median)))
     fired = np.concatenate([ep.controller for ep in mixed]) == Controller.FALLBACK
     assert 0 < fired.mean() < 1
     for ep in mixed:
@@ -89,7 +87,7 @@ def test_ensemble_picks_the_max_mean_advantage_and_gates_on_novelty(nets):
     np.testing.assert_array_equal(command.trace["policy_action"], expected)
     spread = q[:, np.arange(4), expected].std(0).numpy()
     np.testing.assert_allclose(command.trace["novelty"], spread, rtol=1e-6)
-    gated = LearnedController(policies=members, fallback=force, novelty_threshold=float(np.median(spread)))(obs)
+    gated = LearnedController(policies=members, fallback=force, gate=NoveltyGate(threshold=float(np.median(spread))))(obs)
     np.testing.assert_array_equal(gated.trace["controller"] == Controller.FALLBACK, spread >= np.median(spread))
 
 

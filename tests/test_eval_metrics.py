@@ -7,14 +7,13 @@ import json
 import numpy as np
 import polars as pl
 import pytest
+from fakes import outcome_rates, rule_episodes
 
 from crowdlens.config import SimConfig
+from crowdlens.errors import CrowdlensError
 from crowdlens.eval import metrics
 from crowdlens.eval.records import Controller, EvalEpisode
-from crowdlens.provenance import CrowdlensError
 from crowdlens.sim.rollout import EpisodeRecord
-from crowdlens.sim.summary import run_policy_episodes
-from crowdlens.sim.summary import summarize as sim_summarize
 
 
 def ldm_episode(record: EpisodeRecord, *, method: str = "cql-ldm", start_in_fallback: bool = False) -> EvalEpisode:
@@ -40,7 +39,7 @@ def ldm_episode(record: EpisodeRecord, *, method: str = "cql-ldm", start_in_fall
 
 @pytest.fixture(scope="module")
 def records() -> list[EpisodeRecord]:
-    return run_policy_episodes(SimConfig(n_humans=3), "orca", [2, 0, 1], quantize=True)
+    return rule_episodes(SimConfig(n_humans=3), "orca", [2, 0, 1], quantize=True)
 
 
 @pytest.fixture(scope="module")
@@ -51,9 +50,17 @@ def episodes(records: list[EpisodeRecord]) -> list[EvalEpisode]:
 def hand_table() -> pl.DataFrame:
     """Two runs: run A with 4 episodes (one of each outcome + one more success), run B with one collision."""
     base = {
-        "method": "cql-ldm", "encoder": "att", "scenario": "circle", "humans": 4, "k": -0.5,
-        "novelty_threshold": None, "path_length": 8.0, "switches": 2, "recording": None, "recording_id": "x",
-    }  # fmt: skip
+        "method": "cql-ldm",
+        "encoder": "att",
+        "scenario": "circle",
+        "humans": 4,
+        "k": -0.5,
+        "novelty_threshold": None,
+        "path_length": 8.0,
+        "switches": 2,
+        "recording": None,
+        "recording_id": "x",
+    }
     rows = [
         # run, seed, outcome, nav_time, min_sep, discomfort, fallback, ms_mean, ms_p95, steps
         ("A", 0, "success", 10.0, 0.5, 2, 4, 1.0, 2.0, 40),
@@ -62,11 +69,19 @@ def hand_table() -> pl.DataFrame:
         ("A", 3, "timeout", 30.0, 0.75, 3, 6, 4.0, 5.0, 120),
         ("B", 0, "collision", 4.0, -0.2, 0, 0, 1.5, 1.5, 16),
     ]
-    names = ("run_id", "episode_seed", "outcome", "nav_time", "min_separation", "discomfort_steps",
-             "fallback_steps", "decision_ms_mean", "decision_ms_p95", "steps")  # fmt: skip
-    return pl.DataFrame(
-        [{**base, **dict(zip(names, row, strict=True))} for row in rows], schema=metrics.EPISODES_SCHEMA
+    names = (
+        "run_id",
+        "episode_seed",
+        "outcome",
+        "nav_time",
+        "min_separation",
+        "discomfort_steps",
+        "fallback_steps",
+        "decision_ms_mean",
+        "decision_ms_p95",
+        "steps",
     )
+    return pl.DataFrame([{**base, **dict(zip(names, row, strict=True))} for row in rows], schema=metrics.EPISODES_SCHEMA)
 
 
 def test_summary_arithmetic_on_a_hand_made_table():
@@ -100,9 +115,15 @@ def test_summary_sorts_and_groups_configurations():
 def test_episodes_frame_matches_the_records(episodes: list[EvalEpisode], records: list[EpisodeRecord]):
     paths = [f"episodes/{r.episode_seed}.rrd" for r in records]
     df = metrics.episodes_frame(
-        episodes, run_id="eval-abc-s0", encoder="att", scenario="circle", humans=3, k=0.5,
-        novelty_threshold=None, recording_paths=paths,
-    )  # fmt: skip
+        episodes,
+        run_id="eval-abc-s0",
+        encoder="att",
+        scenario="circle",
+        humans=3,
+        k=0.5,
+        novelty_threshold=None,
+        recording_paths=paths,
+    )
     assert df.schema == metrics.EPISODES_SCHEMA
     assert df["episode_seed"].to_list() == [0, 1, 2]
     by_seed = {ep.record.episode_seed: ep for ep in episodes}
@@ -120,14 +141,20 @@ def test_episodes_frame_matches_the_records(episodes: list[EvalEpisode], records
         assert row["recording_id"] == f"eval-abc-s0-circle-cql-ldm-s{ep.record.episode_seed}"
         assert row["novelty_threshold"] is None
     summary = metrics.summarize(df).row(0, named=True)
-    expected = sim_summarize(records)
+    expected = outcome_rates(records)
     assert summary["success_rate"] == pytest.approx(expected["success_rate"])
     assert summary["collision_rate"] == pytest.approx(expected["collision_rate"])
     with pytest.raises(ValueError, match="recording paths"):
         metrics.episodes_frame(
-            episodes, run_id="r", encoder=None, scenario="circle", humans=3, k=None,
-            novelty_threshold=None, recording_paths=paths[:1],
-        )  # fmt: skip
+            episodes,
+            run_id="r",
+            encoder=None,
+            scenario="circle",
+            humans=3,
+            k=None,
+            novelty_threshold=None,
+            recording_paths=paths[:1],
+        )
 
 
 def test_steps_frame_has_every_step_and_the_switches(episodes: list[EvalEpisode]):
@@ -150,13 +177,17 @@ def test_steps_frame_has_every_step_and_the_switches(episodes: list[EvalEpisode]
 
 def test_parquet_round_trip_keeps_schema_and_provenance(tmp_path, episodes: list[EvalEpisode]):
     df = metrics.episodes_frame(
-        episodes, run_id="r", encoder=None, scenario="circle", humans=3, k=None, novelty_threshold=0.2,
+        episodes,
+        run_id="r",
+        encoder=None,
+        scenario="circle",
+        humans=3,
+        k=None,
+        novelty_threshold=0.2,
         recording_paths=None,
-    )  # fmt: skip
-    manifest = {"kind": "eval", "config_hash": "abc123", "seed": 0}
-    path = metrics.write_parquet_atomic(
-        df, tmp_path / "run" / "episodes.parquet", {metrics.MANIFEST_KEY: json.dumps(manifest)}
     )
+    manifest = {"kind": "eval", "config_hash": "abc123", "seed": 0}
+    path = metrics.write_parquet_atomic(df, tmp_path / "run" / "episodes.parquet", {metrics.MANIFEST_KEY: json.dumps(manifest)})
     back = pl.read_parquet(path)
     assert back.schema == metrics.EPISODES_SCHEMA  # Enum and small ints included
     assert back.equals(df)

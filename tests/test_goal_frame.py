@@ -21,4 +21,3 @@ def test_goal_frame_round_trip_and_meaning():
     np.testing.assert_allclose(velocity, to_goal / np.linalg.norm(to_goal), atol=1e-12)
     # With the goal straight along +x the two frames coincide.
     np.testing.assert_allclose(goal_frame_velocities(actions, 0.7, 0.0), action_velocities(actions, 0.7), atol=1e-15)
-

@@ -11,15 +11,13 @@ import pytest
 import torch
 from torch import nn
 
-from crowdlens.train.config import CQLConfig, FlowConfig, LDMConfig
+from crowdlens.config import CQLConfig, FlowConfig, LDMConfig
 from crowdlens.train.cql import build_q_network, cql_update, double_dqn_targets
 from crowdlens.train.features import TransitionTensors, torch_init_scope
 from crowdlens.train.flow import build_flow, flow_nll
 from crowdlens.train.ldm import LDMBatch, build_ldm, ldm_update
 
-TINY_CQL = CQLConfig(
-    head_dims=(16,), sarl_mlp1_dims=(16, 8), sarl_mlp2_dims=(8, 4), sarl_attention_dims=(8,), gcn_embed_dims=(8, 8)
-)
+TINY_CQL = CQLConfig(head_dims=(16,), sarl_mlp1_dims=(16, 8), sarl_mlp2_dims=(8, 4), sarl_attention_dims=(8,), gcn_embed_dims=(8, 8))
 
 
 def batch_of(b: int, n: int, seed: int) -> TransitionTensors:
@@ -27,11 +25,16 @@ def batch_of(b: int, n: int, seed: int) -> TransitionTensors:
     obs = torch.randn(b, n, 13, generator=gen)
     mask = torch.rand(b, n, generator=gen) > 0.2
     return TransitionTensors(
-        obs=obs, mask=mask, next_obs=torch.randn(b, n, 13, generator=gen), next_mask=mask.clone(),
-        action=torch.randint(0, 81, (b,), generator=gen), reward=torch.randn(b, generator=gen),
-        terminal=torch.rand(b, generator=gen) > 0.8, discount=torch.full((b,), 0.97),
+        obs=obs,
+        mask=mask,
+        next_obs=torch.randn(b, n, 13, generator=gen),
+        next_mask=mask.clone(),
+        action=torch.randint(0, 81, (b,), generator=gen),
+        reward=torch.randn(b, generator=gen),
+        terminal=torch.rand(b, generator=gen) > 0.8,
+        discount=torch.full((b,), 0.97),
         episode=torch.zeros(b, dtype=torch.long),
-    )  # fmt: skip
+    )
 
 
 def assert_update_contract(module: nn.Module, update: Callable[[], dict[str, torch.Tensor]]) -> None:
@@ -89,10 +92,12 @@ def test_ldm_update_contract() -> None:
     opt = torch.optim.Adam(net.parameters(), lr=1e-3)
     gen = torch.Generator().manual_seed(3)
     batch = LDMBatch(
-        latent=torch.randn(64, 6, generator=gen), action=torch.randint(0, 81, (64,), generator=gen),
-        energy=torch.randn(64, generator=gen), next_latent=torch.randn(64, 6, generator=gen),
+        latent=torch.randn(64, 6, generator=gen),
+        action=torch.randint(0, 81, (64,), generator=gen),
+        energy=torch.randn(64, generator=gen),
+        next_latent=torch.randn(64, 6, generator=gen),
         terminal=torch.rand(64, generator=gen) > 0.8,
-    )  # fmt: skip
+    )
     assert net(batch.latent).shape == (64, 81)
     target_before = copy.deepcopy(target.state_dict())
     assert_update_contract(net, lambda: ldm_update(net, target, opt, batch, cfg, warm_start=False).named())

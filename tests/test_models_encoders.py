@@ -13,9 +13,7 @@ from crowdlens.train.features import torch_init_scope
 def make_encoder(kind: str, *, randn_init: bool = False) -> SARLEncoder | GCNEncoder:
     with torch_init_scope(0):
         if kind == "sarl":
-            return SARLEncoder(
-                self_dim=6, human_dim=7, mlp1_dims=(150, 100), mlp2_dims=(100, 50), attention_dims=(100, 100)
-            )
+            return SARLEncoder(self_dim=6, human_dim=7, mlp1_dims=(150, 100), mlp2_dims=(100, 50), attention_dims=(100, 100))
         return GCNEncoder(self_dim=6, human_dim=7, embed_dims=(64, 32), num_layers=2, randn_init=randn_init)
 
 

@@ -158,8 +158,9 @@ def _ref_lp3(lines: list[Line], begin: int, radius: float, res):
     return res
 
 
-def _ref_agent(pos, vel, rad, pref, vmax, i, *, neighbor_dist=10.0, max_neighbors=10, tau=5.0, dt=0.25,
-               safety=None, visible=None, active=None):  # fmt: skip
+def _ref_agent(
+    pos, vel, rad, pref, vmax, i, *, neighbor_dist=10.0, max_neighbors=10, tau=5.0, dt=0.25, safety=None, visible=None, active=None
+):
     """(new velocity, ORCA lines, LP2 fail index) of agent i of one episode."""
     n = len(pos)
     safety = np.zeros(n) if safety is None else safety
@@ -324,7 +325,7 @@ def test_random_crowds_do_not_collide() -> None:
         n = int(rng.integers(6, a_max + 1))
         active[e, :n] = True
         rad[e, :n] = rng.uniform(0.2, 0.4, n)
-        for k, pts in ((0, pos), (1, goals)):
+        for pts in (pos, goals):
             placed = 0
             while placed < n:  # rejection sampling: no initial overlap (goals too)
                 p = rng.uniform(-half, half, 2)
@@ -364,16 +365,32 @@ def test_matches_reference_port() -> None:
     for trial in range(300):
         n = int(rng.integers(2, 9))
         pos, vel, rad, pref, vmax = _random_episode(rng, n, half=float(rng.uniform(0.8, 4.0)))
-        kw = dict(neighbor_dist=float(rng.uniform(1.0, 6.0)), max_neighbors=int(rng.integers(1, 6)),
-                  time_horizon=float(rng.uniform(1.0, 6.0)), dt=float(rng.uniform(0.1, 0.5)))  # fmt: skip
+        kw = dict(
+            neighbor_dist=float(rng.uniform(1.0, 6.0)),
+            max_neighbors=int(rng.integers(1, 6)),
+            time_horizon=float(rng.uniform(1.0, 6.0)),
+            dt=float(rng.uniform(0.1, 0.5)),
+        )
         safety = rng.uniform(0.0, 0.1, n) if trial % 3 == 0 else None
         visible = rng.random(n) < 0.8 if trial % 4 == 0 else None
         active = rng.random(n) < 0.85 if trial % 5 == 0 else None
         out = orca_velocities(pos, vel, rad, pref, vmax, safety_space=safety, visible=visible, active=active, **kw)
         for i in range(n):
-            ref, lines, fail = _ref_agent(pos, vel, rad, pref, vmax, i, neighbor_dist=kw["neighbor_dist"],
-                                          max_neighbors=kw["max_neighbors"], tau=kw["time_horizon"], dt=kw["dt"],
-                                          safety=safety, visible=visible, active=active)  # fmt: skip
+            ref, lines, fail = _ref_agent(
+                pos,
+                vel,
+                rad,
+                pref,
+                vmax,
+                i,
+                neighbor_dist=kw["neighbor_dist"],
+                max_neighbors=kw["max_neighbors"],
+                tau=kw["time_horizon"],
+                dt=kw["dt"],
+                safety=safety,
+                visible=visible,
+                active=active,
+            )
             n_lp3 += fail < len(lines)
             np.testing.assert_allclose(out[i], ref, rtol=0, atol=1e-10)
     assert n_lp3 > 50  # the 3-D fallback was exercised
@@ -421,8 +438,7 @@ def test_batched_equals_one_at_a_time() -> None:
     batched = orca_velocities(pos, vel, rad, pref, vmax, **kw)
     assert batched.shape == (b, a, 2) and batched.dtype == np.float64
     for e in range(b):
-        single = orca_velocities(pos[e], vel[e], rad[e], pref[e], vmax[e],
-                                 safety_space=safety[e], visible=visible[e], active=active[e])  # fmt: skip
+        single = orca_velocities(pos[e], vel[e], rad[e], pref[e], vmax[e], safety_space=safety[e], visible=visible[e], active=active[e])
         assert np.array_equal(batched[e], single)
     # Extra leading dims and non-contiguous inputs agree exactly.
     args4 = [x.reshape(1, b, *x.shape[1:]) for x in (pos, vel, rad, pref, vmax)]
@@ -486,10 +502,16 @@ def test_overlapping_agents_separate_and_degenerate_inputs_are_finite() -> None:
     same = orca_velocities(np.zeros((2, 2)), np.zeros((2, 2)), [0.3, 0.3], np.zeros((2, 2)), [1.0, 1.0])
     assert np.all(np.isfinite(same)) and same[0, 0] == -same[1, 0] != 0.0
     # Empty batches.
-    assert orca_velocities(np.zeros((0, 4, 2)), np.zeros((0, 4, 2)), np.zeros((0, 4)),
-                           np.zeros((0, 4, 2)), np.zeros((0, 4))).shape == (0, 4, 2)  # fmt: skip
-    assert orca_velocities(np.zeros((3, 0, 2)), np.zeros((3, 0, 2)), np.zeros((3, 0)),
-                           np.zeros((3, 0, 2)), np.zeros((3, 0))).shape == (3, 0, 2)  # fmt: skip
+    assert orca_velocities(np.zeros((0, 4, 2)), np.zeros((0, 4, 2)), np.zeros((0, 4)), np.zeros((0, 4, 2)), np.zeros((0, 4))).shape == (
+        0,
+        4,
+        2,
+    )
+    assert orca_velocities(np.zeros((3, 0, 2)), np.zeros((3, 0, 2)), np.zeros((3, 0)), np.zeros((3, 0, 2)), np.zeros((3, 0))).shape == (
+        3,
+        0,
+        2,
+    )
 
 
 def test_neighbour_limit_and_range() -> None:

@@ -69,17 +69,35 @@ def test_evaluate_refusals_leave_nothing_behind(quick, tmp_path):
     ldm = quick / "models" / "sarl-ldm" / "ldm.safetensors"
     # a second policy, so that the LDM's parent differs
     other = tmp_path / "other"
-    trained = runner.invoke(app, ["train", "policy", "--dataset", str(quick / "data" / "circle4.mcap"), "--seed", "9",
-                                  "--out", str(other), "--set", "n_steps=20", "--set", "log_every=10",
-                                  "--set", "checkpoint_every=20", "--set", "batch_size=16"])  # fmt: skip
+    trained = runner.invoke(
+        app,
+        [
+            "train",
+            "policy",
+            "--dataset",
+            str(quick / "data" / "circle4.mcap"),
+            "--seed",
+            "9",
+            "--out",
+            str(other),
+            "--set",
+            "n_steps=20",
+            "--set",
+            "log_every=10",
+            "--set",
+            "checkpoint_every=20",
+            "--set",
+            "batch_size=16",
+        ],
+    )
     assert trained.exit_code == 0, trained.output
     cases = [
-        (["--method", "cql", "--policy", str(tmp_path / "missing.safetensors")], 1, "no checkpoint"),
-        (["--method", "cql-ldm", "--policy", str(other / "policy.safetensors"), "--ldm", str(ldm)], 1, "was built on"),
-        (["--method", "cql", "--policy", str(policy), "--k", "-0.5"], 1, "--k"),
-        (["--method", "cql", "--policy", str(policy), "--seed", "0"], 1, "overlap"),
+        (["--method", "cql", "--policy", str(tmp_path / "missing.safetensors")], 2, "no checkpoint"),
+        (["--method", "cql-ldm", "--policy", str(other / "policy.safetensors"), "--ldm", str(ldm)], 2, "was built on"),
+        (["--method", "cql", "--policy", str(policy), "--k", "-0.5"], 2, "--k"),
+        (["--method", "cql", "--policy", str(policy), "--seed", "0"], 2, "overlap"),
         (["--method", "sarl"], 2, "method"),
-        (["--method", "cql-ldm", "--policy", str(policy)], 1, "--ldm"),
+        (["--method", "cql-ldm", "--policy", str(policy)], 2, "--ldm"),
     ]
     for args, code, needle in cases:
         out = tmp_path / "eval-run"
@@ -94,8 +112,25 @@ def test_sweep_is_resumable_and_summary_reads_every_cell(quick, tmp_path):
     policy = quick / "models" / "sarl" / "policy.safetensors"
     ldm = quick / "models" / "sarl-ldm" / "ldm.safetensors"
     out = tmp_path / "grid"
-    args = ["sweep", "--methods", "cql-ldm,force", "--humans", "3", "--k", "-1,1", "--episodes", "3",
-            "--policy", str(policy), "--ldm", str(ldm), "--record", "none", "--out", str(out)]  # fmt: skip
+    args = [
+        "sweep",
+        "--methods",
+        "cql-ldm,force",
+        "--humans",
+        "3",
+        "--k",
+        "-1,1",
+        "--episodes",
+        "3",
+        "--policy",
+        str(policy),
+        "--ldm",
+        str(ldm),
+        "--record",
+        "none",
+        "--out",
+        str(out),
+    ]
     first = runner.invoke(app, args)
     assert first.exit_code == 0, first.output
     cells = sorted(p.name for p in out.iterdir())

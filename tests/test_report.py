@@ -9,10 +9,14 @@ import numpy as np
 import polars as pl
 import pytest
 
+from crowdlens.errors import CrowdlensError
 from crowdlens.eval.metrics import EPISODES_SCHEMA
-from crowdlens.experiments.protocol import Cell, paper_cells, table3_cells
-from crowdlens.provenance import CrowdlensError
-from crowdlens.viz import paper, report
+from crowdlens.protocol import paper
+from crowdlens.protocol.cells import Cell, paper_cells, table3_cells
+from crowdlens.report import fig3, table3, tables, tradeoff
+from crowdlens.report.build import build_report
+from crowdlens.report.load import Metrics
+from crowdlens.report.markdown import NOT_RUN
 
 CELLS = {c.name: c for c in paper_cells()}
 FIRST_SEED = 100
@@ -25,14 +29,28 @@ def episodes_frame(cell: Cell, outcomes: list[str], nav_time: float, *, threshol
     for i, outcome in enumerate(outcomes):
         rows.append(
             {
-                "run_id": cell.name, "method": cell.method, "encoder": cell.encoder, "scenario": cell.scenario,
-                "humans": cell.humans, "k": cell.k, "novelty_threshold": threshold, "episode_seed": FIRST_SEED + i,
-                "outcome": outcome, "nav_time": nav_time if outcome == "success" else 6.0, "path_length": 8.0,
-                "min_separation": 0.3, "discomfort_steps": 0, "fallback_steps": 5 if cell.method == "cql-ldm" else 0,
-                "switches": 2, "decision_ms_mean": 1.5, "decision_ms_p95": 2.0, "steps": 20, "recording": None,
+                "run_id": cell.name,
+                "method": cell.method.name,
+                "encoder": cell.encoder,
+                "scenario": cell.scenario,
+                "humans": cell.humans,
+                "k": cell.k,
+                "novelty_threshold": threshold,
+                "episode_seed": FIRST_SEED + i,
+                "outcome": outcome,
+                "nav_time": nav_time if outcome == "success" else 6.0,
+                "path_length": 8.0,
+                "min_separation": 0.3,
+                "discomfort_steps": 0,
+                "fallback_steps": 5 if cell.method.name == "cql-ldm" else 0,
+                "switches": 2,
+                "decision_ms_mean": 1.5,
+                "decision_ms_p95": 2.0,
+                "steps": 20,
+                "recording": None,
                 "recording_id": f"{cell.name}-{i}",
             }
-        )  # fmt: skip
+        )
     return pl.DataFrame(rows, schema=EPISODES_SCHEMA, orient="row")
 
 
@@ -127,8 +145,14 @@ def run_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
     # Fig. 4 sweeps at 4 humans: below CR 2 % the LDM reaches 16.5 s, the ensemble only 17.5 s.
     write_cell(run, "sarl-cql-ldm_circle4_k-1.5", episodes_frame(CELLS["sarl-cql-ldm_circle4_k-1.5"], outcomes(10), 16.5))
     write_cell(run, "sarl-cql-ldm_circle4_k+0.0", episodes_frame(CELLS["sarl-cql-ldm_circle4_k+0.0"], outcomes(8, 0, COLLIDED), 14.0))
-    write_cell(run, "sarl-cql-esm-ne_circle4_q0.90", episodes_frame(CELLS["sarl-cql-esm-ne_circle4_q0.90"], outcomes(10), 17.5, threshold=0.031))
-    write_cell(run, "sarl-cql-esm-ne_circle4_q0.50", episodes_frame(CELLS["sarl-cql-esm-ne_circle4_q0.50"], outcomes(9, 0, (101,)), 13.5, threshold=0.02))
+    write_cell(
+        run, "sarl-cql-esm-ne_circle4_q0.90", episodes_frame(CELLS["sarl-cql-esm-ne_circle4_q0.90"], outcomes(10), 17.5, threshold=0.031)
+    )
+    write_cell(
+        run,
+        "sarl-cql-esm-ne_circle4_q0.50",
+        episodes_frame(CELLS["sarl-cql-esm-ne_circle4_q0.50"], outcomes(9, 0, (101,)), 13.5, threshold=0.02),
+    )
     # Fig. 5: one 6-human LDM point only.
     write_cell(run, "sarl-cql-ldm_circle6_k-1.0", episodes_frame(CELLS["sarl-cql-ldm_circle6_k-1.0"], outcomes(9, 1), 19.0))
     # Table III material, and a staging directory of an interrupted evaluation that must be ignored.
@@ -138,7 +162,9 @@ def run_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
     latents([101, 104], rng, 0.5).write_parquet(ldm_dir / "latents.parquet")
     (run / "models" / "sarl").mkdir(parents=True)
     train = rng.normal(0, 1, (60, 8)).astype(np.float32)
-    pl.DataFrame({"latent": pl.Series(train).cast(pl.Array(pl.Float32, 8))}).write_parquet(run / "models" / "sarl" / "train_latents.parquet")
+    pl.DataFrame({"latent": pl.Series(train).cast(pl.Array(pl.Float32, 8))}).write_parquet(
+        run / "models" / "sarl" / "train_latents.parquet"
+    )
     staging = run / "eval" / ".force_circle8.x.part"
     staging.mkdir()
     episodes_frame(CELLS["force_circle8"], outcomes(10), 1.0).write_parquet(staging / "episodes.parquet")
@@ -149,7 +175,7 @@ def run_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
 @pytest.fixture(scope="module")
 def built(run_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("reports") / "full"
-    readme = report.build_report(run_dir, out, cells=paper_cells(), discussion="The causes are *these*.")
+    readme = build_report(run_dir, out, cells=paper_cells(), discussion="The causes are *these*.")
     assert readme == out / "README.md"
     return out
 
@@ -166,7 +192,7 @@ def row_of(text: str, label: str) -> str:
 
 def test_every_table_and_figure_is_written(built: Path):
     text = (built / "README.md").read_text()
-    for png in (report.FIG3_PNG, report.FIG4_PNG, report.FIG5_PNG, report.TABLE3_TRAJ_PNG, report.TABLE3_TSNE_PNG):
+    for png in (fig3.FIG3_PNG, tradeoff.FIG4_PNG, tradeoff.FIG5_PNG, table3.TABLE3_TRAJ_PNG, table3.TABLE3_TSNE_PNG):
         assert (built / png).stat().st_size > 1000, png
         assert f"]({png})" in text
         assert (built / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
@@ -184,7 +210,7 @@ def test_table_i_numbers_and_prose(built: Path):
     assert "13.00 / 13.40 (-0.40)" in att  # RT
     assert "| 10 |" in att
     assert "| 25.0 % |" in row_of(text, "Att-CQL-LDM")  # fallback share: 5 of 20 decisions per episode
-    assert row_of(text, "Att-CQL-ESM").endswith(f"| {report.NOT_RUN} |")
+    assert row_of(text, "Att-CQL-ESM").endswith(f"| {NOT_RUN} |")
     assert "— / 0.85" in row_of(text, "Att-CQL-ESM")
     assert "ours 0.200 → 0.100 (50.0 % fewer collisions); paper 0.18 → 0.05 (72.2 % fewer collisions)" in text
     assert "-22.2 percentage points" in text
@@ -198,10 +224,10 @@ def test_missing_cells_and_tables(built: Path):
     text = (built / "README.md").read_text()
     table2 = section(text, "table-ii")
     for row in paper.TABLE_II:
-        assert row_of(table2, row.label).endswith(f"| {report.NOT_RUN} |")
+        assert row_of(table2, row.label).endswith(f"| {NOT_RUN} |")
     assert "not computable" in table2
     fig3 = section(text, "fig-3")
-    assert row_of(fig3, "street | 8 | Force").endswith(f"| {report.NOT_RUN} |")
+    assert row_of(fig3, "street | 8 | Force").endswith(f"| {NOT_RUN} |")
     assert "ours LDM 0.40 s quicker (paper: 0.55 s quicker; difference -0.15 s)" in fig3
     cells = section(text, "cells")
     assert f"10 of {len(paper_cells())} cells run." in cells
@@ -214,7 +240,7 @@ def test_tradeoff_best_rt_below_two_percent(built: Path):
     fig4 = section(text, "fig-4")
     assert "Best RT at CR < 2 %: LDM 16.50 s at CR 0.000 (k=-1.5); ensemble 17.50 s at CR 0.000 (q0.90 / 0.031)" in fig4
     assert "agrees with the paper" in fig4
-    assert "q0.75" in fig4 and report.NOT_RUN in row_of(fig4, "ESM-NE (quantile / threshold) | q0.75")
+    assert "q0.75" in fig4 and NOT_RUN in row_of(fig4, "ESM-NE (quantile / threshold) | q0.75")
     numbers = json.loads((built / "numbers.json").read_text())["tradeoff_best_rt_below_cr"]
     assert numbers["4"]["ldm"]["rt"] == pytest.approx(16.5)
     assert numbers["4"]["esm"]["rt"] == pytest.approx(17.5)
@@ -245,23 +271,23 @@ def test_provenance_and_discussion(built: Path):
 
 def test_report_is_reproducible_and_replaces_a_previous_report(run_dir: Path, built: Path, tmp_path: Path):
     again = tmp_path / "again"
-    report.build_report(run_dir, again, cells=paper_cells(), discussion="The causes are *these*.")
+    build_report(run_dir, again, cells=paper_cells(), discussion="The causes are *these*.")
     for path in sorted(built.iterdir()):
         assert (again / path.name).read_bytes() == path.read_bytes(), path.name
-    report.build_report(run_dir, again, cells=paper_cells())  # replaces the previous report
+    build_report(run_dir, again, cells=paper_cells())  # replaces the previous report
     assert "Not written yet" in (again / "README.md").read_text()
     foreign = tmp_path / "foreign"
     foreign.mkdir()
     (foreign / "data.txt").write_text("keep me")
     with pytest.raises(CrowdlensError):
-        report.build_report(run_dir, foreign)
+        build_report(run_dir, foreign)
     assert (foreign / "data.txt").read_text() == "keep me"
 
 
 def test_without_a_layout_the_found_cells_are_used(run_dir: Path, tmp_path: Path):
-    text = report.build_report(run_dir, tmp_path / "found").read_text()
+    text = build_report(run_dir, tmp_path / "found").read_text()
     assert "0.700 / 0.78 (-0.080)" in row_of(section(text, "table-i"), "Att-CQL")
-    assert row_of(section(text, "table-i"), "Att-CQL-ESM").endswith(f"| {report.NOT_RUN} |")
+    assert row_of(section(text, "table-i"), "Att-CQL-ESM").endswith(f"| {NOT_RUN} |")
     assert "q0.90 / 0.031" in section(text, "fig-4")  # quantile recovered from reproduce.json
     assert "Episode seed **104**" in text
 
@@ -270,9 +296,9 @@ def test_an_empty_run_directory_still_gives_a_report(tmp_path: Path):
     run = tmp_path / "empty"
     run.mkdir()
     out = tmp_path / "report"
-    text = report.build_report(run, out, cells=paper_cells()).read_text()
+    text = build_report(run, out, cells=paper_cells()).read_text()
     assert not list(out.glob("*.png"))
-    assert text.count(report.NOT_RUN) >= len(paper.TABLE_I) + len(paper.TABLE_II) + 27
+    assert text.count(NOT_RUN) >= len(paper.TABLE_I) + len(paper.TABLE_II) + 27
     assert "No Fig. 3 cell was run" in text
     assert "figure not drawn" in section(text, "fig-4") and "figure not drawn" in section(text, "fig-5")
     assert "not run: no collided episode" in section(text, "table-iii")
@@ -282,19 +308,19 @@ def test_an_empty_run_directory_still_gives_a_report(tmp_path: Path):
 
 def test_pick_table3_seed_is_deterministic():
     cql = {3: "collision", 1: "collision", 2: "success", 5: "collision"}
-    assert report.pick_table3_seed(cql, {1: "collision", 3: "success", 5: "success"}, {1, 2, 3, 5}).seed == 3
-    assert report.pick_table3_seed(cql, {1: "collision"}, {1, 3}).seed == 1  # no LDM success: the smallest
-    assert report.pick_table3_seed(cql, {}, {2}) is None
+    assert table3.pick_table3_seed(cql, {1: "collision", 3: "success", 5: "success"}, {1, 2, 3, 5}).seed == 3
+    assert table3.pick_table3_seed(cql, {1: "collision"}, {1, 3}).seed == 1  # no LDM success: the smallest
+    assert table3.pick_table3_seed(cql, {}, {2}) is None
 
 
 def test_best_rt_below():
-    def point(cr: float, rt: float | None, label: str) -> report.SweepPoint:
-        m = report.Metrics(episodes=100, sr=1 - cr, tr=0.0, cr=cr, rt=rt, ct=1.0, fallback=0.1)
-        return report.SweepPoint("ldm", label, 0.0, label, m)
+    def point(cr: float, rt: float | None, label: str) -> tradeoff.SweepPoint:
+        m = Metrics(episodes=100, sr=1 - cr, tr=0.0, cr=cr, rt=rt, ct=1.0, fallback=0.1)
+        return tradeoff.SweepPoint("ldm", label, 0.0, label, m)
 
     points = [point(0.03, 12.0, "a"), point(0.01, 15.0, "b"), point(0.0, 14.0, "c"), point(0.0, None, "d")]
-    assert report.best_rt_below(points, 0.02).label == "c"
-    assert report.best_rt_below(points[:1], 0.02) is None
-    assert report.lowest_cr(points).label == "c"
-    assert report.cr_reduction(0.18, 0.05) == pytest.approx(0.7222, abs=1e-4)
-    assert report.cr_reduction(0.0, 0.0) is None
+    assert tradeoff.best_rt_below(points, 0.02).label == "c"
+    assert tradeoff.best_rt_below(points[:1], 0.02) is None
+    assert tradeoff.lowest_cr(points).label == "c"
+    assert tables.cr_reduction(0.18, 0.05) == pytest.approx(0.7222, abs=1e-4)
+    assert tables.cr_reduction(0.0, 0.0) is None

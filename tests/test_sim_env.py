@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from fakes import outcome_rates
 
 from crowdlens.config import SimConfig
 from crowdlens.seeding import episode_rng, episode_seeds
@@ -14,7 +15,6 @@ from crowdlens.sim.observe import ego_rows
 from crowdlens.sim.policies import OrcaExpert, SocialForcePolicy
 from crowdlens.sim.rollout import policy_controller, run_batch, run_episodes
 from crowdlens.sim.scenarios import EpisodeInit, sample_episode
-from crowdlens.sim.summary import summarize
 
 
 def make_init(starts, goals, static=None) -> EpisodeInit:
@@ -216,9 +216,9 @@ def test_static_humans_never_move_and_variable_counts_sample():
 
 
 def test_crowdnav_preset_places_the_robot_like_crowdnav():
-    from crowdlens.config import sim_config_from_preset
+    from crowdlens.config import sim_config
 
-    cfg = sim_config_from_preset("crowdnav")
+    cfg = sim_config("crowdnav")
     assert (cfg.n_humans, cfg.robot_visible, cfg.human_v_pref_noise) == (5, False, 0.0)
     init = sample_inits(cfg, [0])[0]
     np.testing.assert_array_equal(init.starts[0], [0, -4])
@@ -229,10 +229,11 @@ def test_crowdnav_preset_places_the_robot_like_crowdnav():
 
 
 def test_orca_robot_succeeds_and_social_force_is_safe_but_slower():
-    cfg = SimConfig(scenario="circle", n_humans=4)
+    # ORCA assumes reciprocating humans: with the humans' own (unquantized) ORCA it nearly always succeeds.
+    cfg = SimConfig(scenario="circle", n_humans=4, human_action_quantization=False)
     seeds = episode_seeds(0, 200)
-    orca = summarize(run_episodes(cfg, policy_controller(OrcaExpert(dt=cfg.dt), quantize=False), seeds))
-    force = summarize(run_episodes(cfg, policy_controller(SocialForcePolicy(dt=cfg.dt), quantize=False), seeds))
+    orca = outcome_rates(run_episodes(cfg, policy_controller(OrcaExpert(dt=cfg.dt), quantize=False), seeds))
+    force = outcome_rates(run_episodes(cfg, policy_controller(SocialForcePolicy(dt=cfg.dt), quantize=False), seeds))
     assert orca["success_rate"] >= 0.95
     assert 1.0 - force["collision_rate"] >= 0.95
     assert force["nav_time"] > orca["nav_time"]

@@ -10,24 +10,28 @@ import numpy as np
 import polars as pl
 import pytest
 import torch
+from fakes import synthetic_transitions
 
+from crowdlens.config import CQLConfig
 from crowdlens.data.transitions import TransitionArrays
+from crowdlens.train.artifacts import load_ensemble, load_policy
 from crowdlens.train.checkpoint import read_checkpoint
-from crowdlens.train.config import CQLConfig
-from crowdlens.train.cql import (
-    cql_loss,
-    dataset_q_values,
-    load_ensemble,
-    load_policy,
-    train_ensemble,
-    train_policy,
-)
-from crowdlens.train.features import synthetic_transitions, transition_tensors
+from crowdlens.train.cql import cql_loss, train_ensemble, train_policy
+from crowdlens.train.features import dataset_q_values, transition_tensors
+from crowdlens.train.loop import RESUME_DIR
 
 TINY = CQLConfig(
-    n_steps=60, batch_size=32, log_every=10, checkpoint_every=20, target_update_interval=10,
-    head_dims=(16,), sarl_mlp1_dims=(16, 8), sarl_mlp2_dims=(8, 4), sarl_attention_dims=(8,), gcn_embed_dims=(8, 8),
-)  # fmt: skip
+    n_steps=60,
+    batch_size=32,
+    log_every=10,
+    checkpoint_every=20,
+    target_update_interval=10,
+    head_dims=(16,),
+    sarl_mlp1_dims=(16, 8),
+    sarl_mlp2_dims=(8, 4),
+    sarl_attention_dims=(8,),
+    gcn_embed_dims=(8, 8),
+)
 GOOD, BAD = 5, 40
 QUIET = {"progress": False, "threads": 1}
 
@@ -44,11 +48,20 @@ def bandit(n: int, seed: int) -> TransitionArrays:
     humans = np.concatenate([rng.uniform(-3, 3, (n, 2, 4)), np.full((n, 2, 1), 0.3)], axis=-1).astype(np.float32)
     action = np.where(np.arange(n) % 2 == 0, GOOD, BAD).astype(np.int64)
     return TransitionArrays(
-        robot=robot, humans=humans, human_mask=np.ones((n, 2), bool), action=action,
-        reward=(action == GOOD).astype(np.float32), next_robot=robot.copy(), next_humans=humans.copy(),
-        next_human_mask=np.ones((n, 2), bool), terminal=np.ones(n, bool), timeout=np.zeros(n, bool),
-        episode=np.arange(n, dtype=np.int64), step=np.zeros(n, dtype=np.int64), dt=0.25,
-    )  # fmt: skip
+        robot=robot,
+        humans=humans,
+        human_mask=np.ones((n, 2), bool),
+        action=action,
+        reward=(action == GOOD).astype(np.float32),
+        next_robot=robot.copy(),
+        next_humans=humans.copy(),
+        next_human_mask=np.ones((n, 2), bool),
+        terminal=np.ones(n, bool),
+        timeout=np.zeros(n, bool),
+        episode=np.arange(n, dtype=np.int64),
+        step=np.zeros(n, dtype=np.int64),
+        dt=0.25,
+    )
 
 
 def test_cql_loss_by_hand() -> None:
@@ -88,7 +101,7 @@ def test_conservative_term_lowers_absent_actions(tmp_path: Path) -> None:
     means = {}
     for alpha in (0.0, 0.1):
         cfg = dataclasses.replace(TINY, alpha=alpha, n_steps=300, lr=3e-3, batch_size=64, checkpoint_every=100)
-        result = train_policy(data, cfg, seed=0, out_dir=tmp_path / f"a{alpha}", dataset_hashes={}, **QUIET)
+        result = train_policy(data, cfg, encoder="sarl", seed=0, out_dir=tmp_path / f"a{alpha}", dataset_hashes={}, **QUIET)
         q = dataset_q_values(load_policy(result.checkpoint).net, tensors.obs, tensors.mask)
         means[alpha] = float(q[:, absent].mean())
     assert means[0.1] < means[0.0] - 0.1
@@ -114,56 +127,62 @@ class InterruptAt:
 
 def test_resume_equals_uninterrupted(tmp_path: Path) -> None:
     data = synthetic_transitions(10, max_steps=20, seed=3)
-    full = train_policy(data, TINY, seed=4, out_dir=tmp_path / "full", dataset_hashes={"d": "x"}, **QUIET)
+    full = train_policy(data, TINY, encoder="sarl", seed=4, out_dir=tmp_path / "full", dataset_hashes={"d": "x"}, **QUIET)
     with pytest.raises(Interrupt):
-        train_policy(data, TINY, seed=4, out_dir=tmp_path / "cut", dataset_hashes={"d": "x"}, **QUIET,
-                     sinks=[InterruptAt(50)])  # fmt: skip
-    assert (tmp_path / "cut" / "resume" / "state.safetensors").is_file()
-    resumed = train_policy(data, TINY, seed=4, out_dir=tmp_path / "cut", dataset_hashes={"d": "x"}, **QUIET,
-                           resume=True)  # fmt: skip
+        train_policy(
+            data, TINY, encoder="sarl", seed=4, out_dir=tmp_path / "cut", dataset_hashes={"d": "x"}, **QUIET, sinks=[InterruptAt(50)]
+        )
+    assert (tmp_path / "cut" / RESUME_DIR / "state.safetensors").is_file()
+    resumed = train_policy(data, TINY, encoder="sarl", seed=4, out_dir=tmp_path / "cut", dataset_hashes={"d": "x"}, **QUIET, resume=True)
     a, b = read_checkpoint(full.checkpoint), read_checkpoint(resumed.checkpoint)
     assert a.tensors.keys() == b.tensors.keys()
     assert all(torch.equal(a.tensors[k], b.tensors[k]) for k in a.tensors)
     assert pl.read_parquet(full.metrics_path).equals(pl.read_parquet(resumed.metrics_path))
-    assert not (tmp_path / "cut" / "resume").exists()
+    assert not (tmp_path / "cut" / RESUME_DIR).exists()
     assert resumed.recording_path.stat().st_size > 0
 
 
 def test_resume_refuses_state_of_another_run(tmp_path: Path) -> None:
-    from crowdlens.provenance import CrowdlensError
+    from crowdlens.errors import CrowdlensError
 
     data = synthetic_transitions(10, max_steps=20, seed=3)
     with pytest.raises(Interrupt):
-        train_policy(data, TINY, seed=4, out_dir=tmp_path, dataset_hashes={}, **QUIET, sinks=[InterruptAt(30)])
+        train_policy(data, TINY, encoder="sarl", seed=4, out_dir=tmp_path, dataset_hashes={}, **QUIET, sinks=[InterruptAt(30)])
     with pytest.raises(CrowdlensError, match="another run"):
-        train_policy(data, dataclasses.replace(TINY, alpha=1.0), seed=4, out_dir=tmp_path, dataset_hashes={},
-                     **QUIET, resume=True)  # fmt: skip
+        train_policy(
+            data, dataclasses.replace(TINY, alpha=1.0), encoder="sarl", seed=4, out_dir=tmp_path, dataset_hashes={}, **QUIET, resume=True
+        )
 
 
-def test_ensemble_members_and_artifact(tmp_path: Path) -> None:
+def test_ensemble_members_are_the_policies_of_their_seeds(tmp_path: Path) -> None:
     data = synthetic_transitions(10, max_steps=20, seed=5)
     cfg = dataclasses.replace(TINY, n_steps=20)
-    result = train_ensemble(data, cfg, seed=7, members=2, out_dir=tmp_path / "ens", dataset_hashes={}, **QUIET)
-    single = train_policy(data, cfg, seed=7, out_dir=tmp_path / "single", dataset_hashes={}, **QUIET)
+    result = train_ensemble(data, cfg, encoder="sarl", seed=7, members=2, out_dir=tmp_path / "ens", dataset_hashes={}, **QUIET)
+    single = train_policy(data, cfg, encoder="sarl", seed=8, out_dir=tmp_path / "single", dataset_hashes={}, **QUIET)
     ensemble = load_ensemble(result.checkpoint)
     assert ensemble.seeds == (7, 8)
     tensors = transition_tensors(data, cfg.gamma)
     q0, q1 = (dataset_q_values(m, tensors.obs, tensors.mask) for m in ensemble.members)
     assert not torch.equal(q0, q1)
-    torch.testing.assert_close(q0, dataset_q_values(load_policy(single.checkpoint).net, tensors.obs, tensors.mask))
-    # resume=True reuses finished members instead of retraining them.
-    again = train_ensemble(data, cfg, seed=7, members=2, out_dir=tmp_path / "ens", dataset_hashes={}, **QUIET,
-                           resume=True)  # fmt: skip
-    assert all(m.wall_time_s == 0.0 for m in again.members)
+    torch.testing.assert_close(q1, dataset_q_values(load_policy(single.checkpoint).net, tensors.obs, tensors.mask))
+    # The stored novelty quantiles rise from the minimum to the maximum over the training states.
+    quantiles = ensemble.meta.novelty_quantiles
+    assert len(quantiles) == 101 and list(quantiles) == sorted(quantiles)
+    assert ensemble.novelty_threshold(0.5) == pytest.approx(quantiles[50])
+    # A rerun is deterministic: the same file.
+    again = train_ensemble(data, cfg, encoder="sarl", seed=7, members=2, out_dir=tmp_path / "again", dataset_hashes={}, **QUIET)
     assert again.sha256 == result.sha256
 
 
-def test_parallel_ensemble_equals_serial(tmp_path: Path) -> None:
+def test_ensemble_resume_equals_uninterrupted(tmp_path: Path) -> None:
     data = synthetic_transitions(8, max_steps=20, seed=6)
-    cfg = dataclasses.replace(TINY, n_steps=20)
-    serial = train_ensemble(data, cfg, seed=2, members=2, out_dir=tmp_path / "serial", dataset_hashes={}, **QUIET)
-    parallel = train_ensemble(
-        data, cfg, seed=2, members=2, out_dir=tmp_path / "parallel", dataset_hashes={}, workers=2, **QUIET
+    full = train_ensemble(data, TINY, encoder="gcn", seed=2, members=2, out_dir=tmp_path / "full", dataset_hashes={}, **QUIET)
+    with pytest.raises(Interrupt):
+        train_ensemble(
+            data, TINY, encoder="gcn", seed=2, members=2, out_dir=tmp_path / "cut", dataset_hashes={}, **QUIET, sinks=[InterruptAt(50)]
+        )
+    resumed = train_ensemble(
+        data, TINY, encoder="gcn", seed=2, members=2, out_dir=tmp_path / "cut", dataset_hashes={}, resume=True, **QUIET
     )
-    a, b = read_checkpoint(serial.checkpoint).tensors, read_checkpoint(parallel.checkpoint).tensors
+    a, b = read_checkpoint(full.checkpoint).tensors, read_checkpoint(resumed.checkpoint).tensors
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)

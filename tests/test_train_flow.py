@@ -7,8 +7,8 @@ import math
 import pytest
 import torch
 
+from crowdlens.config import FlowConfig
 from crowdlens.models.flow import LatentFlow
-from crowdlens.train.config import FlowConfig
 from crowdlens.train.features import episode_ranges, episode_split, torch_init_scope
 from crowdlens.train.flow import EnergyStats, action_log_prior, build_flow, cosine_lr, flow_nll, latent_standardization
 
@@ -92,7 +92,7 @@ def test_episode_split_keeps_episodes_whole() -> None:
 
 
 def test_episode_ranges_merge_consecutive_seeds() -> None:
-    assert episode_ranges(torch.tensor([5, 3, 4, 4, 9, 10, 12])) == [[3, 6], [9, 11], [12, 13]]
+    assert episode_ranges(torch.tensor([5, 3, 4, 4, 9, 10, 12])) == ((3, 6), (9, 11), (12, 13))
 
 
 def test_cosine_lr_and_stats() -> None:

@@ -6,9 +6,11 @@ import dataclasses
 
 import torch
 
-from crowdlens.train.config import LDMConfig
-from crowdlens.train.ldm import LDMBatch, fit_ldm, ldm_loss, ldm_targets
-from crowdlens.train.sinks import torch_threads
+from crowdlens.config import LDMConfig
+from crowdlens.models.ldm import LDMNetwork
+from crowdlens.train.ldm import LDMBatch, LDMTraining, ldm_loss, ldm_targets
+from crowdlens.train.resources import torch_threads
+from crowdlens.train.sinks import PhaseTimer
 
 
 def test_ldm_targets_by_hand() -> None:
@@ -52,13 +54,28 @@ def chain_mdp(n_states: int, seed: int) -> tuple[LDMBatch, torch.Tensor]:
     return LDMBatch(eye[states], actions, energy, eye[nxt], terminal), g.reshape(-1)
 
 
+def fit_ldm(data: LDMBatch, cfg: LDMConfig, *, n_actions: int, seed: int) -> LDMNetwork:
+    """The LDM's steps alone: no run directory, no logs."""
+    algo = LDMTraining(data, cfg, n_actions=n_actions, seed=seed, timer=PhaseTimer())
+    for step in range(cfg.total_steps):
+        algo.update(step)
+    return algo.net.eval()
+
+
 def test_learned_g_matches_value_iteration_on_a_chain() -> None:
     data, g_star = chain_mdp(7, seed=0)
     assert torch.any(g_star > data.energy + 0.5), "the chain must have pairs the backup raises"
     cfg = LDMConfig(
-        hidden_dims=(64, 64), beta=0.0, lr=3e-3, batch_size=32, warm_start_steps=200, n_steps=1200, tau=0.05,
-        log_every=100, checkpoint_every=500,
-    )  # fmt: skip
+        hidden_dims=(64, 64),
+        beta=0.0,
+        lr=3e-3,
+        batch_size=32,
+        warm_start_steps=200,
+        n_steps=1200,
+        tau=0.05,
+        log_every=100,
+        checkpoint_every=500,
+    )
     with torch_threads(1):
         net = fit_ldm(data, cfg, n_actions=2, seed=0)
     with torch.no_grad():
@@ -70,8 +87,9 @@ def test_beta_term_raises_unseen_actions() -> None:
     data, _ = chain_mdp(5, seed=1)
     keep = data.action == 0  # only action 0 is in the data
     seen = LDMBatch(*(t[keep] for t in data))
-    cfg = LDMConfig(hidden_dims=(32,), lr=3e-3, batch_size=16, warm_start_steps=100, n_steps=400, tau=0.05,
-                    log_every=100, checkpoint_every=500)  # fmt: skip
+    cfg = LDMConfig(
+        hidden_dims=(32,), lr=3e-3, batch_size=16, warm_start_steps=100, n_steps=400, tau=0.05, log_every=100, checkpoint_every=500
+    )
     gaps = {}
     for beta in (0.0, 1.0):
         net = fit_ldm(seen, dataclasses.replace(cfg, beta=beta), n_actions=2, seed=0)

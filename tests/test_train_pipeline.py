@@ -9,24 +9,33 @@ from pathlib import Path
 import polars as pl
 import pytest
 import torch
+from fakes import synthetic_transitions
 from safetensors.torch import save_file
 
+from crowdlens.config import CQLConfig, FlowConfig, LDMConfig
 from crowdlens.data.transitions import TransitionArrays
-from crowdlens.provenance import CrowdlensError
+from crowdlens.errors import CrowdlensError
+from crowdlens.train.artifacts import load_flow, load_ldm, load_policy
 from crowdlens.train.checkpoint import METADATA_KEY, read_checkpoint, save_checkpoint
-from crowdlens.train.config import CQLConfig, FlowConfig, LDMConfig
-from crowdlens.train.cql import PolicyTrainResult, dataset_latents, dataset_q_values, load_policy, train_policy
-from crowdlens.train.features import episode_split, synthetic_transitions, transition_tensors
-from crowdlens.train.flow import FlowTrainResult, dataset_energies, load_flow, train_flow
-from crowdlens.train.ldm import load_ldm, train_ldm
+from crowdlens.train.cql import train_policy
+from crowdlens.train.features import dataset_latents, dataset_q_values, episode_split, transition_tensors
+from crowdlens.train.flow import dataset_energies, train_flow
+from crowdlens.train.ldm import train_ldm
+from crowdlens.train.loop import TrainResult
 
 CQL = CQLConfig(
-    n_steps=40, batch_size=32, log_every=10, checkpoint_every=20, target_update_interval=10,
-    head_dims=(16,), sarl_mlp1_dims=(16, 8), sarl_mlp2_dims=(8, 4), sarl_attention_dims=(8,), gcn_embed_dims=(8, 8),
-)  # fmt: skip
-FLOW = FlowConfig(
-    num_layers=2, hidden_features=16, context_dim=4, batch_size=64, max_steps=30, eval_every=10, patience=2
+    n_steps=40,
+    batch_size=32,
+    log_every=10,
+    checkpoint_every=20,
+    target_update_interval=10,
+    head_dims=(16,),
+    sarl_mlp1_dims=(16, 8),
+    sarl_mlp2_dims=(8, 4),
+    sarl_attention_dims=(8,),
+    gcn_embed_dims=(8, 8),
 )
+FLOW = FlowConfig(num_layers=2, hidden_features=16, context_dim=4, batch_size=64, max_steps=30, eval_every=10, patience=2)
 LDM = LDMConfig(hidden_dims=(16,), batch_size=64, warm_start_steps=20, n_steps=40, log_every=10, checkpoint_every=20)
 HASHES = {"tiny.mcap": "ab" * 32}
 QUIET = {"progress": False, "threads": 1}
@@ -40,22 +49,17 @@ def data() -> TransitionArrays:
 @pytest.fixture(scope="module")
 def run(tmp_path_factory: pytest.TempPathFactory, data: TransitionArrays) -> dict[str, object]:
     root = tmp_path_factory.mktemp("pipeline")
-    policy = train_policy(data, CQL, encoder="sarl", seed=0, out_dir=root / "policy", dataset_hashes=HASHES,
-                          **QUIET)  # fmt: skip
-    other = train_policy(data, CQL, encoder="gcn", seed=1, out_dir=root / "other", dataset_hashes=HASHES,
-                         **QUIET)  # fmt: skip
-    flow = train_flow(policy.checkpoint, data, FLOW, seed=0, out_dir=root / "flow", dataset_hashes=HASHES,
-                      **QUIET)  # fmt: skip
-    other_flow = train_flow(other.checkpoint, data, FLOW, seed=0, out_dir=root / "other_flow", dataset_hashes=HASHES,
-                            **QUIET)  # fmt: skip
-    ldm = train_ldm(policy.checkpoint, flow.checkpoint, data, LDM, seed=0, out_dir=root / "ldm", dataset_hashes=HASHES,
-                    **QUIET)  # fmt: skip
+    policy = train_policy(data, CQL, encoder="sarl", seed=0, out_dir=root / "policy", dataset_hashes=HASHES, **QUIET)
+    other = train_policy(data, CQL, encoder="gcn", seed=1, out_dir=root / "other", dataset_hashes=HASHES, **QUIET)
+    flow = train_flow(policy.checkpoint, data, FLOW, seed=0, out_dir=root / "flow", dataset_hashes=HASHES, **QUIET)
+    other_flow = train_flow(other.checkpoint, data, FLOW, seed=0, out_dir=root / "other_flow", dataset_hashes=HASHES, **QUIET)
+    ldm = train_ldm(policy.checkpoint, flow.checkpoint, data, LDM, seed=0, out_dir=root / "ldm", dataset_hashes=HASHES, **QUIET)
     return {"root": root, "policy": policy, "other": other, "flow": flow, "other_flow": other_flow, "ldm": ldm}
 
 
 def test_artifacts_and_metrics(run: dict[str, object]) -> None:
     policy = run["policy"]
-    assert isinstance(policy, PolicyTrainResult)
+    assert isinstance(policy, TrainResult)
     frame = pl.read_parquet(policy.metrics_path)
     assert frame.columns == ["step", "name", "value"]
     names = set(frame["name"])
@@ -69,8 +73,9 @@ def test_artifacts_and_metrics(run: dict[str, object]) -> None:
     assert meta["kind"] == "policy" and meta["model"]["latent_dim"] == 6 + 4 and meta["datasets"] == HASHES
     assert meta["dataset_episode_seeds"] == [[0, 16]]  # synthetic episodes are numbered 0…15
     ldm = run["ldm"]
-    assert set(ldm.fallback_shares) == {-1.5, -0.5, 0.0, 0.5}
-    assert all(0.0 <= v <= 1.0 for v in ldm.fallback_shares.values())
+    shares = {key: v for key, v in ldm.final_metrics.items() if key.startswith("final/ldm/fallback_share_k")}
+    assert set(shares) == {f"final/ldm/fallback_share_k{k:+g}" for k in (-1.5, -0.5, 0.0, 0.5)}
+    assert all(0.0 <= v <= 1.0 for v in shares.values())
     ldm_names = set(pl.read_parquet(ldm.metrics_path)["name"])
     assert {"train/ldm/td_error", "final/ldm/fallback_share_k-0.5"} <= ldm_names
     for result in (policy, run["flow"], ldm):
@@ -80,7 +85,7 @@ def test_artifacts_and_metrics(run: dict[str, object]) -> None:
 
 def test_policy_round_trip_gives_identical_outputs(run: dict[str, object], data: TransitionArrays) -> None:
     policy = run["policy"]
-    assert isinstance(policy, PolicyTrainResult)
+    assert isinstance(policy, TrainResult)
     net = load_policy(policy.checkpoint).net
     tensors = transition_tensors(data, CQL.gamma)
     q = dataset_q_values(net, tensors.obs, tensors.mask)
@@ -92,27 +97,27 @@ def test_policy_round_trip_gives_identical_outputs(run: dict[str, object], data:
 
 def test_flow_round_trip_and_split(run: dict[str, object], data: TransitionArrays) -> None:
     policy, flow = run["policy"], run["flow"]
-    assert isinstance(policy, PolicyTrainResult) and isinstance(flow, FlowTrainResult)
+    assert isinstance(policy, TrainResult) and isinstance(flow, TrainResult)
     loaded = load_flow(flow.checkpoint, policy=policy.checkpoint)
     tensors = transition_tensors(data, CQL.gamma)
     latents = dataset_latents(load_policy(policy.checkpoint).net, tensors.obs, tensors.mask)
     energies = dataset_energies(loaded.flow, latents, tensors.action)
     train_mask, held_mask = episode_split(tensors.episode, FLOW.heldout_fraction, seed=0)
     assert float(energies[train_mask].double().mean()) == pytest.approx(loaded.stats.m, rel=1e-6)
-    meta = loaded.checkpoint.meta
-    assert meta["heldout_episodes"] == sorted(set(tensors.episode[held_mask].tolist()))
-    assert len(meta["standardization"]["mean"]) == latents.shape[1]
-    torch.testing.assert_close(loaded.flow.latent_mean, torch.tensor(meta["standardization"]["mean"]))
-    assert math.isfinite(flow.heldout_nll) and 0 < flow.best_step <= flow.steps <= FLOW.max_steps
+    assert list(loaded.meta.heldout_episodes) == sorted(set(tensors.episode[held_mask].tolist()))
+    torch.testing.assert_close(loaded.flow.latent_mean, latents[train_mask].mean(dim=0))
+    assert math.isfinite(flow.final_metrics["final/flow/heldout_nll"])
+    assert loaded.meta.best_step is not None and 0 < loaded.meta.best_step <= flow.steps <= FLOW.max_steps
 
 
 def test_ldm_round_trip(run: dict[str, object]) -> None:
     ldm, policy, flow = run["ldm"], run["policy"], run["flow"]
     loaded = load_ldm(ldm.checkpoint, policy=policy.checkpoint, flow=flow.checkpoint)
-    assert loaded.stats == flow.stats
-    assert loaded.threshold(-0.5) == pytest.approx(flow.stats.m - 0.5 * flow.stats.sigma)
+    stats = flow.meta.energy
+    assert stats is not None and loaded.stats == stats
+    assert loaded.stats.threshold(-0.5) == pytest.approx(stats.m - 0.5 * stats.sigma)
     lo, hi = loaded.label_clip
-    assert lo < flow.stats.e_min and hi > flow.stats.e_max
+    assert lo < stats.e_min and hi > stats.e_max
 
 
 def test_mismatched_parents_are_refused(run: dict[str, object], data: TransitionArrays) -> None:
@@ -124,8 +129,7 @@ def test_mismatched_parents_are_refused(run: dict[str, object], data: Transition
     with pytest.raises(CrowdlensError, match="was built on flow"):
         load_ldm(run["ldm"].checkpoint, policy=policy.checkpoint, flow=other_flow.checkpoint)
     with pytest.raises(CrowdlensError, match="was built on policy"):
-        train_ldm(policy.checkpoint, other_flow.checkpoint, data, LDM, out_dir=run["root"] / "bad", dataset_hashes={},
-                  **QUIET)  # fmt: skip
+        train_ldm(policy.checkpoint, other_flow.checkpoint, data, LDM, seed=0, out_dir=run["root"] / "bad", dataset_hashes={}, **QUIET)
 
 
 def test_wrong_kind_schema_and_non_checkpoints_are_refused(run: dict[str, object], tmp_path: Path) -> None:
@@ -152,8 +156,12 @@ def test_wrong_kind_schema_and_non_checkpoints_are_refused(run: dict[str, object
         load_policy(tmp_path / "missing.safetensors")
     # A well-formed checkpoint whose weights do not fit its config.
     wrong = tmp_path / "wrong.safetensors"
-    save_checkpoint(wrong, kind="policy", tensors={"q.bogus": torch.zeros(1)}, meta={k: v for k, v in ckpt.meta.items()
-                    if k not in ("schema_version", "kind")})  # fmt: skip
+    save_checkpoint(
+        wrong,
+        kind="policy",
+        tensors={"q.bogus": torch.zeros(1)},
+        meta={k: v for k, v in ckpt.meta.items() if k not in ("schema_version", "kind")},
+    )
     with pytest.raises(CrowdlensError, match="do not fit"):
         load_policy(wrong)
 
@@ -178,8 +186,7 @@ class StopAt:
 
 def test_flow_resume_equals_uninterrupted(run: dict[str, object], data: TransitionArrays) -> None:
     policy, root = run["policy"], run["root"]
-    cfg = FlowConfig(num_layers=2, hidden_features=16, context_dim=4, batch_size=64, max_steps=40, eval_every=10,
-                     patience=100)  # fmt: skip
+    cfg = FlowConfig(num_layers=2, hidden_features=16, context_dim=4, batch_size=64, max_steps=40, eval_every=10, patience=100)
     kwargs = {"seed": 5, "dataset_hashes": HASHES, **QUIET}
     with pytest.raises(Stop):
         train_flow(policy.checkpoint, data, cfg, out_dir=root / "flow_cut", sinks=[StopAt(30)], **kwargs)
@@ -188,7 +195,7 @@ def test_flow_resume_equals_uninterrupted(run: dict[str, object], data: Transiti
     a, b = read_checkpoint(full.checkpoint).tensors, read_checkpoint(resumed.checkpoint).tensors
     assert all(torch.equal(a[k], b[k]) for k in a)
     assert pl.read_parquet(full.metrics_path).equals(pl.read_parquet(resumed.metrics_path))
-    assert resumed.stats == full.stats
+    assert resumed.meta.energy == full.meta.energy
 
 
 def test_ldm_resume_equals_uninterrupted(run: dict[str, object], data: TransitionArrays) -> None:

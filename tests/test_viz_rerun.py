@@ -11,12 +11,12 @@ import numpy as np
 import polars as pl
 import pytest
 import rerun as rr
+from fakes import rule_episodes
 
 from crowdlens.config import SimConfig
 from crowdlens.eval import metrics
 from crowdlens.eval.records import Controller, EvalEpisode
 from crowdlens.sim.rollout import EpisodeRecord
-from crowdlens.sim.summary import run_policy_episodes
 from crowdlens.viz import blueprints, rerun_log
 
 
@@ -51,7 +51,7 @@ def synthetic_episode(record: EpisodeRecord, kind: str) -> EvalEpisode:
 
 @pytest.fixture(scope="module")
 def records() -> list[EpisodeRecord]:
-    return run_policy_episodes(SimConfig(n_humans=3), "orca", [0, 1, 2], quantize=True)
+    return rule_episodes(SimConfig(n_humans=3), "orca", [0, 1, 2], quantize=True)
 
 
 @pytest.fixture(scope="module")
@@ -81,10 +81,16 @@ def test_recording_holds_every_step_and_the_switches(tmp_path, episodes):
     assert back.recording_id == f"run0-circle-cql-ldm-s{ep.record.episode_seed}"
     assert back.name == f"cql-ldm circle s{ep.record.episode_seed}: {ep.record.outcome}"
     assert back.properties == {
-        "method": "cql-ldm", "scenario": "circle", "seed": ep.record.episode_seed, "humans": 3,
-        "outcome": ep.record.outcome, "nav_time": ep.record.nav_time, "switches": int(ep.switches.size),
-        "run_id": "run0", "k": 0.5,
-    }  # fmt: skip
+        "method": "cql-ldm",
+        "scenario": "circle",
+        "seed": ep.record.episode_seed,
+        "humans": 3,
+        "outcome": ep.record.outcome,
+        "nav_time": ep.record.nav_time,
+        "switches": int(ep.switches.size),
+        "run_id": "run0",
+        "k": 0.5,
+    }
 
     expected = metrics.steps_frame([ep], run_id="run0")
     steps = back.steps
@@ -106,9 +112,7 @@ def test_recording_holds_every_step_and_the_switches(tmp_path, episodes):
     target = "social force" if ep.controller[first_switch["step"]] == Controller.FALLBACK else "policy"
     relation = "≥" if g >= d else "<"
     assert first_switch["text"] == f"t={first_switch['sim_time']:.2f} s: LDM G={g:.2f} {relation} δ={d:.2f} → {target}"
-    assert events["text"][-1].startswith(
-        f"t={ep.record.nav_time:.2f} s: {ep.record.outcome} after {ep.record.length} steps"
-    )
+    assert events["text"][-1].startswith(f"t={ep.record.nav_time:.2f} s: {ep.record.outcome} after {ep.record.length} steps")
 
 
 def test_recording_scene_and_markers(tmp_path, episodes):
@@ -131,9 +135,7 @@ def test_recording_scene_and_markers(tmp_path, episodes):
     assert sum(len(s) for s in strips) == k + len(strips)  # k segments, shared endpoints at switches
 
     markers = pl.from_arrow(store.reader(index="step", contents="/metrics/ldm/switch").to_arrow_table())
-    assert markers.filter(pl.col("/metrics/ldm/switch:Scalars:scalars").is_not_null())["step"].sort().to_list() == (
-        ep.switches.tolist()
-    )
+    assert markers.filter(pl.col("/metrics/ldm/switch:Scalars:scalars").is_not_null())["step"].sort().to_list() == (ep.switches.tolist())
 
 
 def test_recording_of_novelty_and_rule_based_episodes(tmp_path, episodes):

@@ -32,7 +32,7 @@ from numpy.typing import NDArray
 
 from crowdlens.data.loader import EPISODE_FILE_STRIDE, LoadedDataset, PathsLike, load_dataset
 from crowdlens.data.transitions import TransitionArrays
-from crowdlens.provenance import CrowdlensError
+from crowdlens.errors import CrowdlensError
 from crowdlens.sim.actions import N_ACTIONS
 from crowdlens.sim.observe import ego_rows
 
@@ -162,7 +162,7 @@ def export_minari(
             rewards=rewards,
             terminations=terms,
             truncations=truncs,
-        )  # fmt: skip
+        )
         for i, (seed, obs, actions, rewards, terms, truncs) in enumerate(
             zip(
                 episodes.seeds,
@@ -173,7 +173,7 @@ def export_minari(
                 episodes.truncations,
                 strict=True,
             )
-        )  # fmt: skip
+        )
     ]
     info = loaded.files[0]
     with tempfile.TemporaryDirectory(prefix=".minari-", dir=root) as tmp:
@@ -219,9 +219,7 @@ def d3rlpy_arrays(episodes: Episodes) -> dict[str, NDArray[Any]]:
     on their terminal row, which d3rlpy keeps (with no bootstrap).
     """
     obs, actions, rewards, terminals, timeouts = [], [], [], [], []
-    for o, a, r, term in zip(
-        episodes.observations, episodes.actions, episodes.rewards, episodes.terminations, strict=True
-    ):
+    for o, a, r, term in zip(episodes.observations, episodes.actions, episodes.rewards, episodes.terminations, strict=True):
         length = len(a)
         ended_by_timeout = not bool(term[-1])
         rows = length + 1 if ended_by_timeout else length
@@ -245,9 +243,7 @@ def d3rlpy_arrays(episodes: Episodes) -> dict[str, NDArray[Any]]:
     }
 
 
-def export_d3rlpy(
-    paths: PathsLike, out_dir: str | os.PathLike[str], *, observation: Observation = "ego"
-) -> ExportReport:
+def export_d3rlpy(paths: PathsLike, out_dir: str | os.PathLike[str], *, observation: Observation = "ego") -> ExportReport:
     """Write ``out_dir/<first file's stem>.h5``, a d3rlpy ``MDPDataset`` (ReplayBuffer.dump format).
 
     Load it with ``d3rlpy.dataset.ReplayBuffer.load(f, d3rlpy.dataset.InfiniteBuffer())``.
@@ -272,13 +268,16 @@ def export_d3rlpy(
 
 
 def export(
-    fmt: Format, paths: PathsLike, out_dir: str | os.PathLike[str], *, observation: Observation = "ego",
+    fmt: Format,
+    paths: PathsLike,
+    out_dir: str | os.PathLike[str],
+    *,
+    observation: Observation = "ego",
     dataset_id: str | None = None,
-) -> ExportReport:  # fmt: skip
+) -> ExportReport:
     """Dispatch to ``export_minari`` / ``export_d3rlpy``."""
     if fmt == "minari":
         return export_minari(paths, out_dir, observation=observation, dataset_id=dataset_id)
     if fmt == "d3rlpy":
         return export_d3rlpy(paths, out_dir, observation=observation)
     raise ValueError(f"unknown format {fmt!r}")
-

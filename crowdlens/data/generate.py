@@ -14,105 +14,25 @@ import json
 import multiprocessing
 import os
 import time
-import typing
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
-from crowdlens.config import SimConfig, config_hash, sim_config_from_preset, to_dict, to_json
+from crowdlens.config import GenerateConfig, config_hash, to_dict, to_json
 from crowdlens.data.mcap_io import DatasetWriter
 from crowdlens.provenance import atomic_path, build_manifest, file_sha256
 from crowdlens.seeding import episode_seeds
 from crowdlens.sim.actions import unit_action_table
 from crowdlens.sim.observe import HUMAN_FIELDS, ROBOT_FIELDS
+from crowdlens.sim.policies import make_policy
 from crowdlens.sim.rollout import OUTCOMES, Controller, EpisodeRecord, policy_controller, run_episodes
-from crowdlens.sim.summary import make_policy
 
-Expert = Literal["orca", "force"]
-EXPERTS: tuple[str, ...] = typing.get_args(Expert)
 GENERATOR = "crowdlens generate"
-
-
-def demonstration_sim_config(preset: str = "paper", **overrides: Any) -> SimConfig:
-    """The preset's simulator with the demonstration default: human actions quantized (§V.B).
-
-    ``overrides`` (None values ignored) win over both, e.g. ``human_action_quantization=False``.
-    """
-    given = {key: value for key, value in overrides.items() if value is not None}
-    return sim_config_from_preset(preset, **{"human_action_quantization": True, **given})
-
-
-@dataclass(frozen=True, kw_only=True, slots=True)
-class GenerateConfig:
-    """How a demonstration dataset is generated; embedded in the file's metadata."""
-
-    sim: SimConfig = field(default_factory=demonstration_sim_config)
-    """The simulator; ``sim.human_action_quantization`` is the humans' quantization flag."""
-    expert: Expert = "orca"
-    """Robot expert, ``orca`` or ``force``; its velocity is always quantized to the 81 actions."""
-    expert_safety_space: float = 0.1
-    """Extra clearance (m) of the ORCA expert. The paper does not give one. With both robot and
-    human actions quantized, ORCA's tight passes (0.04 m mean minimum separation) turn into
-    contact: 500 demonstrations of 4-human circle crossing collide in 35 % of episodes with
-    0 m, 8 % with 0.05 m, 1.8 % with 0.1 m (success 98 %), 1.8 % with 0.15 m (measured). 0.1 m
-    keeps an expert that mostly succeeds — the data still holds some failures — and stays
-    close to CrowdNav's ORCA (CrowdNav's imitation-learning demos use 0.15 m)."""
-    episodes: int = 500
-    """Number of episodes (paper: 500)."""
-    seed: int = 0
-    """Root seed: episode i has episode seed ``seed + i`` (``crowdlens.seeding``)."""
-    viz_topics: bool = True
-    """Also write the viewer topics (``/viz/*``, foxglove schemas) for Foxglove and Rerun."""
-
-    def __post_init__(self) -> None:
-        if self.expert not in EXPERTS:
-            raise ValueError(f"unknown expert {self.expert!r}; choose one of {', '.join(EXPERTS)}")
-        if self.episodes < 1:
-            raise ValueError("episodes must be at least 1")
-        if self.seed < 0:
-            raise ValueError("seed must be non-negative")
-        if self.expert_safety_space < 0:
-            raise ValueError("expert_safety_space must be non-negative")
-
-    @property
-    def episode_seeds(self) -> NDArray[np.int64]:
-        return episode_seeds(self.seed, self.episodes)
-
-
-def generate_config(
-    *,
-    preset: str = "paper",
-    scenario: str | None = None,
-    n_humans: int | None = None,
-    robot_visible: bool | None = None,
-    human_action_quantization: bool | None = None,
-    expert: str | None = None,
-    episodes: int | None = None,
-    seed: int | None = None,
-    viz_topics: bool | None = None,
-    expert_safety_space: float | None = None,
-) -> GenerateConfig:
-    """A GenerateConfig from a preset and overrides; None keeps the dataclass default."""
-    sim = demonstration_sim_config(
-        preset,
-        scenario=scenario,
-        n_humans=n_humans,
-        robot_visible=robot_visible,
-        human_action_quantization=human_action_quantization,
-    )
-    options = {
-        "expert": expert,
-        "episodes": episodes,
-        "seed": seed,
-        "viz_topics": viz_topics,
-        "expert_safety_space": expert_safety_space,
-    }
-    return GenerateConfig(sim=sim, **{k: v for k, v in options.items() if v is not None})
 
 
 def default_output_path(cfg: GenerateConfig, root: str | os.PathLike[str] = "datasets") -> Path:
@@ -126,9 +46,7 @@ def dataset_metadata(cfg: GenerateConfig) -> dict[str, str]:
     No timestamps and no paths, so the same command gives the same bytes.
     """
     manifest = build_manifest(kind="dataset", config=to_dict(cfg), config_hash=config_hash(cfg), seed=cfg.seed)
-    metadata = {
-        key: value if isinstance(value, str) else json.dumps(value, sort_keys=True) for key, value in manifest.items()
-    }
+    metadata = {key: value if isinstance(value, str) else json.dumps(value, sort_keys=True) for key, value in manifest.items()}
     metadata.update(
         config=to_json(cfg),
         generator=GENERATOR,
@@ -146,7 +64,8 @@ def dataset_metadata(cfg: GenerateConfig) -> dict[str, str]:
 
 def expert_controller(cfg: GenerateConfig) -> Controller:
     """The expert with quantized execution: it returns the 81-action velocities and their indices."""
-    return policy_controller(make_policy(cfg.expert, cfg.sim, safety_space=cfg.expert_safety_space), quantize=True)
+    expert = make_policy(cfg.expert, cfg.sim, safety_space=cfg.expert_safety_space, social_force=cfg.social_force)
+    return policy_controller(expert, quantize=True)
 
 
 def _simulate_part(cfg: GenerateConfig, seeds: NDArray[np.int64]) -> list[EpisodeRecord]:
@@ -252,7 +171,7 @@ def generate_dataset(
     Returns:
         Counts, hashes and timings.
     """
-    seeds = cfg.episode_seeds
+    seeds = episode_seeds(cfg.seed, cfg.episodes)
     outcomes = dict.fromkeys(OUTCOMES, 0)
     total_steps = 0
     simulate_s = write_s = 0.0
@@ -262,9 +181,12 @@ def generate_dataset(
             for start in range(0, len(seeds), batch_size):
                 t0 = time.perf_counter()
                 records = simulate(
-                    cfg, seeds[start : start + batch_size], workers=workers, controller=controller,
+                    cfg,
+                    seeds[start : start + batch_size],
+                    workers=workers,
+                    controller=controller,
                     on_episode_end=on_episode_end,
-                )  # fmt: skip
+                )
                 t1 = time.perf_counter()
                 for record in records:
                     writer.write_episode(record)

@@ -24,18 +24,32 @@ from crowdlens.data.schema import (
     TRANSITION_TOPIC,
     message_classes,
 )
-from crowdlens.provenance import CrowdlensError, file_sha256
+from crowdlens.errors import CrowdlensError
+from crowdlens.provenance import file_sha256
 from crowdlens.sim.actions import HEADINGS, N_ACTIONS, N_SPEEDS, SPEED_FRACTIONS
 
 TOP_ACTIONS = 5
 REQUIRED_METADATA = (
-    "schema_version", "episodes", "transitions", "content_sha256", "config", "config_hash",
-    "crowdlens_version", "seed",
-)  # fmt: skip
+    "schema_version",
+    "episodes",
+    "transitions",
+    "content_sha256",
+    "config",
+    "config_hash",
+    "crowdlens_version",
+    "seed",
+)
 PROVENANCE_KEYS = (
-    "crowdlens_version", "schema_version", "generator", "expert", "seed", "config_hash",
-    "content_sha256", "python", "numpy",
-)  # fmt: skip
+    "crowdlens_version",
+    "schema_version",
+    "generator",
+    "expert",
+    "seed",
+    "config_hash",
+    "content_sha256",
+    "python",
+    "numpy",
+)
 
 
 def action_label(action: int) -> str:
@@ -87,8 +101,7 @@ def dataset_summary(path: str | os.PathLike[str]) -> dict[str, Any]:
         info = DatasetInfo(path=dataset.path, file_sha256=file_sha256(dataset.path), metadata=dict(dataset.metadata))
     stats = summary.statistics
     topics = {
-        channel.topic: int(stats.channel_message_counts.get(cid, 0)) if stats else None
-        for cid, channel in sorted(summary.channels.items())
+        channel.topic: int(stats.channel_message_counts.get(cid, 0)) if stats else None for cid, channel in sorted(summary.channels.items())
     }
     actions = steps.action[steps.action != FINAL_ACTION]
     counts = np.bincount(actions, minlength=N_ACTIONS) if actions.size else np.zeros(N_ACTIONS, dtype=np.int64)
@@ -105,9 +118,7 @@ def dataset_summary(path: str | os.PathLike[str]) -> dict[str, Any]:
         "outcome_rates": {name: outcome_counts.get(name, 0) / max(1, n_episodes) for name in OUTCOME_NAMES.values()},
         "mean_length": float(episodes.length.mean()) if n_episodes else 0.0,
         "top_actions": [
-            {"action": int(a), "label": action_label(int(a)), "fraction": float(counts[a] / max(1, actions.size))}
-            for a in top
-            if counts[a]
+            {"action": int(a), "label": action_label(int(a)), "fraction": float(counts[a] / max(1, actions.size))} for a in top if counts[a]
         ],
         "config": config,
         "provenance": {key: info.metadata.get(key) for key in PROVENANCE_KEYS},
@@ -115,7 +126,7 @@ def dataset_summary(path: str | os.PathLike[str]) -> dict[str, Any]:
     }
 
 
-def format_summary(info: dict[str, Any]) -> str:
+def format_dataset_info(info: dict[str, Any]) -> str:
     """The text of ``crowdlens data info`` for a ``dataset_summary``."""
     sim, cfg, prov = info["config"]["sim"], info["config"], info["provenance"]
     rates = "  ".join(f"{k} {v:.3f}" for k, v in info["outcome_rates"].items())
@@ -124,8 +135,7 @@ def format_summary(info: dict[str, Any]) -> str:
     humans = "quantized" if sim["human_action_quantization"] else "continuous"
     lines = [
         f"{info['path']}  {info['size_bytes'] / 2**20:.1f} MiB  sha256 {info['file_sha256'][:16]}",
-        f"  episodes     {info['episodes']}   transitions {info['transitions']}   "
-        f"mean length {info['mean_length']:.1f} steps",
+        f"  episodes     {info['episodes']}   transitions {info['transitions']}   mean length {info['mean_length']:.1f} steps",
         f"  outcomes     {rates}",
         f"  top actions  {actions}",
         f"  scenario     {sim['scenario']}, {sim['n_humans']} humans, robot {visible}, human actions {humans}, "
@@ -189,13 +199,9 @@ def validate_dataset(path: str | os.PathLike[str]) -> ValidationReport:
     final = steps.action == FINAL_ACTION
     final_event = dict(zip(steps.episode[final].tolist(), steps.event[final].tolist(), strict=True))
     final_step = dict(zip(steps.episode[final].tolist(), steps.step[final].tolist(), strict=True))
-    for episode_id, outcome, length in zip(
-        episodes.episode.tolist(), episodes.outcome, episodes.length.tolist(), strict=True
-    ):
+    for episode_id, outcome, length in zip(episodes.episode.tolist(), episodes.outcome, episodes.length.tolist(), strict=True):
         if final_step[episode_id] != length:
-            raise CrowdlensError(
-                f"{name}: episode {episode_id}: summary length {length}, messages {final_step[episode_id]}"
-            )
+            raise CrowdlensError(f"{name}: episode {episode_id}: summary length {length}, messages {final_step[episode_id]}")
         expected = OUTCOME_OF_EVENT[final_event[episode_id]]
         if outcome != expected:
             raise CrowdlensError(f"{name}: episode {episode_id}: summary outcome {outcome}, final event {expected}")
@@ -204,9 +210,7 @@ def validate_dataset(path: str | os.PathLike[str]) -> ValidationReport:
         if metadata.get(key) != str(actual):
             raise CrowdlensError(f"{name}: metadata says {key}={metadata.get(key)}, the file holds {actual}")
     if metadata.get("content_sha256") != digest:
-        raise CrowdlensError(
-            f"{name}: content hash mismatch (metadata {metadata.get('content_sha256')}, messages {digest})"
-        )
+        raise CrowdlensError(f"{name}: content hash mismatch (metadata {metadata.get('content_sha256')}, messages {digest})")
     return ValidationReport(path=name, episodes=len(ids), transitions=n_transitions, content_sha256=digest)
 
 
@@ -258,9 +262,7 @@ def _first_episode_problem(steps: StepColumns) -> str | None:
             return f"episode {eid}: final observation must set exactly one of terminated / truncated"
         last_event = int(event[hi - 1])
         if last_event not in ENDING_EVENTS:
-            return (
-                f"episode {eid}: final observation has event {EVENT_NAMES.get(last_event, last_event)}, not an outcome"
-            )
+            return f"episode {eid}: final observation has event {EVENT_NAMES.get(last_event, last_event)}, not an outcome"
         if (OUTCOME_OF_EVENT[last_event] == "timeout") != bool(trunc[-1]):
             return f"episode {eid}: final event {EVENT_NAMES[last_event]} disagrees with its truncated flag"
         if term[-2] != term[-1] or trunc[-2] != trunc[-1] or term[:-2].any() or trunc[:-2].any():

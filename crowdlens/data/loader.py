@@ -17,19 +17,18 @@ import os
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
+from crowdlens.config import GenerateConfig, from_dict
 from crowdlens.data.mcap_io import OpenDataset, metadata_json, open_dataset, read_topic
 from crowdlens.data.schema import FINAL_ACTION, HUMAN_DIM, ROBOT_DIM, TRANSITION_TOPIC, message_classes
 from crowdlens.data.transitions import TransitionArrays
 from crowdlens.data.wire import Kind, Packed, WireError, decode_flat
-from crowdlens.provenance import CrowdlensError, file_sha256
-
-if TYPE_CHECKING:
-    from crowdlens.data.generate import GenerateConfig
+from crowdlens.errors import CrowdlensError
+from crowdlens.provenance import file_sha256
 
 EPISODE_FILE_STRIDE = 1 << 40
 """Offset between the episode ids of consecutive files in one load; file episode ids must be below it."""
@@ -82,9 +81,6 @@ class DatasetInfo:
 
     def generate_config(self) -> GenerateConfig:
         """The config rebuilt as a ``GenerateConfig`` (strict: fails on files of another version)."""
-        from crowdlens.config import from_dict
-        from crowdlens.data.generate import GenerateConfig
-
         try:
             return from_dict(GenerateConfig, self.config)
         except (TypeError, ValueError) as exc:
@@ -174,9 +170,17 @@ class StepColumns:
 
 
 TRANSITION_FIELDS: dict[int, Kind] = {
-    1: "uint", 2: "uint", 4: "packed_float", 5: "packed_float", 6: "uint", 7: "sint", 9: "double",
-    10: "bool", 11: "bool", 12: "uint",
-}  # fmt: skip
+    1: "uint",
+    2: "uint",
+    4: "packed_float",
+    5: "packed_float",
+    6: "uint",
+    7: "sint",
+    9: "double",
+    10: "bool",
+    11: "bool",
+    12: "uint",
+}
 """The ``crowdlens.v1.Transition`` fields the loader needs, by field number (schema.py)."""
 
 
@@ -197,10 +201,19 @@ def decode_steps(dataset: OpenDataset) -> StepColumns:
     assert isinstance(robot, Packed) and isinstance(humans, Packed)
     return _columns(
         dataset.path,
-        episode=fields[1], step=fields[2], robot=robot.values, robot_counts=robot.counts,
-        humans=humans.values, human_counts=humans.counts, n_humans=fields[6], action=fields[7],
-        reward=fields[9], terminated=fields[10], truncated=fields[11], event=fields[12],
-    )  # fmt: skip
+        episode=fields[1],
+        step=fields[2],
+        robot=robot.values,
+        robot_counts=robot.counts,
+        humans=humans.values,
+        human_counts=humans.counts,
+        n_humans=fields[6],
+        action=fields[7],
+        reward=fields[9],
+        terminated=fields[10],
+        truncated=fields[11],
+        event=fields[12],
+    )
 
 
 def _decode_steps_runtime(path: Path, payloads: list[bytes]) -> StepColumns:
@@ -229,10 +242,19 @@ def _decode_steps_runtime(path: Path, payloads: list[bytes]) -> StepColumns:
         raise CrowdlensError(f"{path}: undecodable transition message ({exc})") from None
     return _columns(
         path,
-        episode=episode, step=step, robot=robot, robot_counts=robot_counts, humans=humans,
-        human_counts=human_counts, n_humans=n_humans, action=action, reward=reward,
-        terminated=terminated, truncated=truncated, event=event,
-    )  # fmt: skip
+        episode=episode,
+        step=step,
+        robot=robot,
+        robot_counts=robot_counts,
+        humans=humans,
+        human_counts=human_counts,
+        n_humans=n_humans,
+        action=action,
+        reward=reward,
+        terminated=terminated,
+        truncated=truncated,
+        event=event,
+    )
 
 
 def _columns(path: Path, **raw: Any) -> StepColumns:
@@ -287,9 +309,7 @@ def _file_transitions(path: Path, cols: StepColumns, episode_offset: int) -> dic
     acting = np.flatnonzero(action != FINAL_ACTION)
     nxt = acting + 1
     broken = nxt >= len(order)
-    broken[~broken] = (episode[nxt[~broken]] != episode[acting[~broken]]) | (
-        step[nxt[~broken]] != step[acting[~broken]] + 1
-    )
+    broken[~broken] = (episode[nxt[~broken]] != episode[acting[~broken]]) | (step[nxt[~broken]] != step[acting[~broken]] + 1)
     if broken.any():
         k = acting[np.flatnonzero(broken)[0]]
         raise CrowdlensError(
@@ -347,14 +367,8 @@ def load_dataset(paths: PathsLike) -> LoadedDataset:
     def cat(key: str) -> NDArray[Any]:
         return parts[0][key] if len(parts) == 1 else np.concatenate([p[key] for p in parts])
 
-    humans = (
-        np.concatenate([_pad(p["humans"], width) for p in parts]) if len(parts) > 1 else _pad(parts[0]["humans"], width)
-    )
-    next_humans = (
-        np.concatenate([_pad(p["next_humans"], width) for p in parts])
-        if len(parts) > 1
-        else _pad(parts[0]["next_humans"], width)
-    )
+    humans = np.concatenate([_pad(p["humans"], width) for p in parts]) if len(parts) > 1 else _pad(parts[0]["humans"], width)
+    next_humans = np.concatenate([_pad(p["next_humans"], width) for p in parts]) if len(parts) > 1 else _pad(parts[0]["next_humans"], width)
     transitions = TransitionArrays(
         robot=cat("robot"),
         humans=humans,

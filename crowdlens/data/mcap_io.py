@@ -40,7 +40,8 @@ from crowdlens.data.schema import (
     VIZ_SCENE_TOPIC,
     message_classes,
 )
-from crowdlens.provenance import CrowdlensError
+from crowdlens.errors import CrowdlensError
+from crowdlens.sim.observe import goal
 
 if TYPE_CHECKING:
     from crowdlens.sim.rollout import EpisodeRecord
@@ -88,16 +89,33 @@ def encode_transitions(record: EpisodeRecord, episode_id: int) -> list[bytes]:
         last = t == length - 1
         if t < length:
             msg = transition(
-                episode_id=episode_id, step=t, sim_time=t * record.dt, robot=robot[t], humans=humans[t],
-                n_humans=n_humans, action=actions[t], velocity=velocities[t], reward=rewards[t],
-                terminated=terminated and last, truncated=truncated and last, event=events[t], d_min=d_min[t],
-            )  # fmt: skip
+                episode_id=episode_id,
+                step=t,
+                sim_time=t * record.dt,
+                robot=robot[t],
+                humans=humans[t],
+                n_humans=n_humans,
+                action=actions[t],
+                velocity=velocities[t],
+                reward=rewards[t],
+                terminated=terminated and last,
+                truncated=truncated and last,
+                event=events[t],
+                d_min=d_min[t],
+            )
         else:
             msg = transition(
-                episode_id=episode_id, step=t, sim_time=t * record.dt, robot=robot[t], humans=humans[t],
-                n_humans=n_humans, action=FINAL_ACTION, terminated=terminated, truncated=truncated,
+                episode_id=episode_id,
+                step=t,
+                sim_time=t * record.dt,
+                robot=robot[t],
+                humans=humans[t],
+                n_humans=n_humans,
+                action=FINAL_ACTION,
+                terminated=terminated,
+                truncated=truncated,
                 event=events[-1],
-            )  # fmt: skip
+            )
         payloads.append(msg.SerializeToString())
     return payloads
 
@@ -219,7 +237,7 @@ class DatasetWriter:
             scenes = viewer.scene_updates(robot, humans, static)
             add(
                 VIZ_GOALS_TOPIC,
-                viewer.goals_point_cloud(robot[0, 5:7], record.human_goals, int(times[0])),
+                viewer.goals_point_cloud(goal(robot[0]), record.human_goals, int(times[0])),
                 int(times[0]),
             )
             for transition, agent, scene, time_ns in zip(transitions, agents, scenes, times.tolist(), strict=True):
@@ -332,8 +350,7 @@ def open_dataset(path: str | os.PathLike[str]) -> Iterator[OpenDataset]:
         version = int(version_text)
         if version > DATASET_SCHEMA_VERSION:
             raise CrowdlensError(
-                f"{file}: dataset schema version {version} is newer than this crowdlens reads "
-                f"({DATASET_SCHEMA_VERSION}); upgrade crowdlens"
+                f"{file}: dataset schema version {version} is newer than this crowdlens reads ({DATASET_SCHEMA_VERSION}); upgrade crowdlens"
             )
         if version < DATASET_SCHEMA_VERSION:
             raise CrowdlensError(
@@ -350,9 +367,7 @@ def open_dataset(path: str | os.PathLike[str]) -> Iterator[OpenDataset]:
             if schema is None or schema.name != schema_name or schema.encoding != "protobuf":
                 found = "none" if schema is None else f"{schema.encoding} {schema.name}"
                 raise CrowdlensError(f"{file}: {topic} has schema {found}, expected protobuf {schema_name}")
-        yield OpenDataset(
-            path=file, stream=stream, reader=reader, metadata=metadata, schema_version=version, channels=channels
-        )
+        yield OpenDataset(path=file, stream=stream, reader=reader, metadata=metadata, schema_version=version, channels=channels)
 
 
 def _reason(exc: BaseException) -> str:
@@ -431,9 +446,7 @@ def read_topic(dataset: OpenDataset, topic: str) -> MessageBlock:
             if (header[:, 0] != _MESSAGE_OPCODE).any() or (channels != channel_id).any():
                 raise CrowdlensError(f"{dataset.path}: message index does not match its chunk")
             if int((offsets + _RECORD_HEADER + lengths).max()) > len(data) or (lengths < _MESSAGE_HEADER).any():
-                raise CrowdlensError(
-                    f"{dataset.path}: corrupt message record in chunk at byte {index.chunk_start_offset}"
-                )
+                raise CrowdlensError(f"{dataset.path}: corrupt message record in chunk at byte {index.chunk_start_offset}")
             starts.append(base + offsets + _RECORD_HEADER + _MESSAGE_HEADER)
             ends.append(base + offsets + _RECORD_HEADER + lengths)
         pieces.append(data)
@@ -503,9 +516,7 @@ def _chunk_bytes(dataset: OpenDataset, index: Any) -> bytes:
     except CrowdlensError:
         raise
     except Exception as exc:
-        raise CrowdlensError(
-            f"{dataset.path}: corrupt chunk at byte {index.chunk_start_offset} ({_reason(exc)})"
-        ) from None
+        raise CrowdlensError(f"{dataset.path}: corrupt chunk at byte {index.chunk_start_offset} ({_reason(exc)})") from None
     if chunk.uncompressed_crc and zlib.crc32(data) != chunk.uncompressed_crc:
         raise CrowdlensError(f"{dataset.path}: chunk at byte {index.chunk_start_offset} fails its CRC check")
     return data

@@ -71,9 +71,7 @@ def _file_descriptor() -> Any:
     from google.protobuf import descriptor_pb2
 
     F = descriptor_pb2.FieldDescriptorProto
-    proto = descriptor_pb2.FileDescriptorProto(
-        name="crowdlens/v1/dataset.proto", package=PROTO_PACKAGE, syntax="proto3"
-    )
+    proto = descriptor_pb2.FileDescriptorProto(name="crowdlens/v1/dataset.proto", package=PROTO_PACKAGE, syntax="proto3")
 
     def enum(name: str, values: list[tuple[str, int]]) -> None:
         spec = proto.enum_type.add(name=name)

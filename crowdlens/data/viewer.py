@@ -21,6 +21,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from crowdlens.data.schema import WORLD_FRAME
+from crowdlens.sim.observe import HUMAN_FIELDS, position
 
 ROBOT_RGBA = (1.0, 0.55, 0.0, 1.0)
 HUMAN_RGBA = (0.2, 0.45, 0.9, 0.9)
@@ -179,7 +180,7 @@ def agents_point_clouds(
         human_static: (N,) static humans (drawn grey).
         log_times_ns: (T,) the messages' timestamps (ns).
     """
-    xy = np.concatenate([robot[:, None, 0:2], humans[:, :, 0:2]], axis=1)  # (T, A, 2)
+    xy = np.concatenate([position(robot)[:, None], position(humans)], axis=1)  # (T, A, 2)
     template = _point_cloud_template(xy.shape[1])
     payloads = template.fill(np.zeros((xy.shape[0], 0)), _points_blob(xy, _agent_colors(human_static)))
     return [p + stamp for p, stamp in zip(payloads, _timestamp_fields(log_times_ns), strict=True)]
@@ -193,9 +194,7 @@ def goals_point_cloud(robot_goal: NDArray[np.float64], human_goals: NDArray[np.f
     return template.fill(np.zeros((1, 0)), _points_blob(xy, rgba))[0] + _timestamp_fields(np.array([log_time_ns]))[0]
 
 
-def scene_updates(
-    robot: NDArray[np.float64], humans: NDArray[np.float64], human_static: NDArray[np.bool_]
-) -> list[bytes]:
+def scene_updates(robot: NDArray[np.float64], humans: NDArray[np.float64], human_static: NDArray[np.bool_]) -> list[bytes]:
     """``/viz/scene``: one foxglove.SceneUpdate per step, spheres of the agents' radii and velocity arrows.
 
     Args:
@@ -203,7 +202,7 @@ def scene_updates(
         humans: (T, N, 5) humans' observable states.
         human_static: (N,) static humans.
     """
-    states = np.concatenate([robot[:, None, 0:5], humans], axis=1)  # (T, A, 5): px, py, vx, vy, radius
+    states = np.concatenate([robot[:, None, : len(HUMAN_FIELDS)], humans], axis=1)  # (T, A, 5): px, py, vx, vy, radius
     steps, agents = states.shape[:2]
     colors = np.broadcast_to(_agent_colors(human_static), (steps, agents, 4))
     diameter = 2.0 * states[..., 4]
@@ -213,9 +212,7 @@ def scene_updates(
     arrows = np.concatenate(
         [
             states[..., 0:2],
-            np.stack(
-                [np.sin(half_heading), np.cos(half_heading), speed, np.minimum(ARROW_HEAD_LENGTH, speed)], axis=-1
-            ),
+            np.stack([np.sin(half_heading), np.cos(half_heading), speed, np.minimum(ARROW_HEAD_LENGTH, speed)], axis=-1),
             colors,
         ],
         axis=-1,

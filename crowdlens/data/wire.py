@@ -21,8 +21,14 @@ from numpy.typing import NDArray
 
 Kind = Literal["uint", "sint", "bool", "double", "float", "packed_float", "packed_double"]
 _WIRE_TYPE: dict[str, int] = {
-    "uint": 0, "sint": 0, "bool": 0, "double": 1, "float": 5, "packed_float": 2, "packed_double": 2,
-}  # fmt: skip
+    "uint": 0,
+    "sint": 0,
+    "bool": 0,
+    "double": 1,
+    "float": 5,
+    "packed_float": 2,
+    "packed_double": 2,
+}
 _MAX_VARINT = 10
 
 
@@ -90,9 +96,7 @@ def decode_flat(
         raise WireError("message ranges outside the buffer")
     out: dict[int, NDArray[np.generic]] = {}
     for number, kind in fields.items():
-        dtype = {"uint": np.uint64, "sint": np.int64, "bool": np.bool_, "double": np.float64, "float": np.float32}.get(
-            kind
-        )
+        dtype = {"uint": np.uint64, "sint": np.int64, "bool": np.bool_, "double": np.float64, "float": np.float32}.get(kind)
         if dtype is not None:
             out[number] = np.zeros(count, dtype=dtype)
     packed: dict[int, list[tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.int64]]]] = {
@@ -123,9 +127,7 @@ def decode_flat(
                     hit = numbers_wt == number
                     raw = values[hit]
                     if kind == "sint":  # zigzag
-                        out[number][msgs[hit]] = (raw >> np.uint64(1)).astype(np.int64) ^ -(raw & np.uint64(1)).astype(
-                            np.int64
-                        )
+                        out[number][msgs[hit]] = (raw >> np.uint64(1)).astype(np.int64) ^ -(raw & np.uint64(1)).astype(np.int64)
                     elif kind == "bool":
                         out[number][msgs[hit]] = raw != 0
                     else:

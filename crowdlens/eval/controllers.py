@@ -1,18 +1,15 @@
-"""The evaluated methods as batched controllers: observations → a ``Command`` with its trace.
+"""The evaluated controllers, batched: observations → a ``Command`` with its per-step trace.
 
-* ``cql``: greedy on the Q-network.
-* ``cql-ldm``: eq. 9 — if G(h_t, π(s_t)) ≥ δ = m + kσ, the social-force action is executed
-  instead of π(s_t).
-* ``cql-esm``: an ensemble of Q-networks; the action maximises the mean advantage
-  A_k(s, a) = Q_k(s, a) − Σ_a' softmax(Q_k(s, ·))_a' Q_k(s, a') (each member's own Boltzmann
-  baseline removes per-member offsets; paper §V.B).
-* ``cql-esm-ne``: the same with novelty = std over members of Q_k(s, a*); at or above the
-  threshold the social-force action is executed (ThriftyDAgger-style gate).
-* ``force`` / ``orca``: the rule-based policies.
+* ``LearnedController`` with one Q-network: greedy on Q (``cql``); with an ``LDMGate``: eq. 9 —
+  if G(h_t, π(s_t)) ≥ δ the fallback's action is executed instead of π(s_t) (``cql-ldm``).
+* ``LearnedController`` with several Q-networks: the ensemble's mean-advantage action
+  (``cql-esm``, ``crowdlens.models.ensemble``); with a ``NoveltyGate``: the fallback acts when
+  the novelty reaches the threshold (``cql-esm-ne``, ThriftyDAgger-style).
+* ``RuleController``: a rule-based policy always in charge (``force``, ``orca``).
 
 Every learned controller makes one batched network call per step. The trace of each step
 holds the controller in charge, the policy's proposal, G, δ and the novelty (NaN when unused),
-and optionally the latent h.
+and optionally the latent h. Which method builds which controller: ``crowdlens.eval.methods``.
 """
 
 from __future__ import annotations
@@ -26,16 +23,14 @@ from numpy.typing import NDArray
 from torch import Tensor
 
 from crowdlens.eval.records import Controller
+from crowdlens.models.ensemble import ensemble_choice
+from crowdlens.models.inputs import ego_tensor
 from crowdlens.models.ldm import LDMNetwork
 from crowdlens.models.q_network import QNetwork
 from crowdlens.sim.actions import goal_frame_velocities
-from crowdlens.sim.observe import JointObservation, goal_heading
+from crowdlens.sim.observe import JointObservation, goal_heading, v_pref
 from crowdlens.sim.policies import RobotPolicy
 from crowdlens.sim.rollout import Command
-from crowdlens.train.features import ego_tensor
-
-METHODS: tuple[str, ...] = ("cql", "cql-ldm", "cql-esm", "cql-esm-ne", "force", "orca")
-LEARNED = frozenset({"cql", "cql-ldm", "cql-esm", "cql-esm-ne"})
 
 
 def observation_tensors(obs: JointObservation) -> tuple[Tensor, Tensor]:
@@ -45,28 +40,17 @@ def observation_tensors(obs: JointObservation) -> tuple[Tensor, Tensor]:
 
 @dataclass(frozen=True, slots=True)
 class LDMGate:
-    """The LDM risk detector: fires when G(h, a) ≥ δ = m + k·σ (nats)."""
+    """The LDM risk detector: fires when G(h, a) ≥ δ (nats)."""
 
     network: LDMNetwork
-    m: float
-    sigma: float
-    k: float
-
-    @property
-    def delta(self) -> float:
-        return self.m + self.k * self.sigma
+    delta: float
 
 
-def ensemble_choice(q: Tensor) -> tuple[Tensor, Tensor]:
-    """The ensemble's action and novelty from the members' Q-values ``q`` (K, B, A).
+@dataclass(frozen=True, slots=True)
+class NoveltyGate:
+    """The ensemble-novelty gate: fires when the novelty reaches ``threshold``."""
 
-    Returns the action (B,) maximising the mean advantage Q_k − Σ softmax(Q_k)·Q_k, and the
-    novelty (B,): the std over members of Q_k at that action.
-    """
-    baseline = (torch.softmax(q, dim=2) * q).sum(dim=2, keepdim=True)  # (K, B, 1)
-    action = (q - baseline).mean(dim=0).argmax(dim=1)
-    spread = q.gather(2, action[None, :, None].expand(q.shape[0], -1, 1))[..., 0].std(dim=0)
-    return action, spread
+    threshold: float
 
 
 def _nan(batch: int) -> NDArray[np.float64]:
@@ -75,33 +59,39 @@ def _nan(batch: int) -> NDArray[np.float64]:
 
 @dataclass(frozen=True, slots=True)
 class LearnedController:
-    """``cql``, ``cql-ldm``, ``cql-esm`` or ``cql-esm-ne`` over loaded torch modules.
+    """A policy or an ensemble of Q-networks, optionally gated onto a fallback.
 
     Attributes:
-        policies: one Q-network (``cql``, ``cql-ldm``) or the ensemble members.
-        fallback: the risk-avoiding policy (social force).
-        gate: the LDM detector, for ``cql-ldm``.
-        novelty_threshold: the ensemble gate, for ``cql-esm-ne`` (None: never falls back).
+        policies: one Q-network, or the ensemble's members.
+        fallback: the risk-avoiding policy (social force); needed with a gate.
+        gate: an ``LDMGate`` (one policy) or a ``NoveltyGate`` (an ensemble), or None.
         keep_latents: add the first policy's latent h to the trace (``latent``).
     """
 
     policies: Sequence[QNetwork]
-    fallback: RobotPolicy
-    gate: LDMGate | None = None
-    novelty_threshold: float | None = None
+    fallback: RobotPolicy | None = None
+    gate: LDMGate | NoveltyGate | None = None
     keep_latents: bool = False
+
+    def __post_init__(self) -> None:
+        if self.gate is not None and self.fallback is None:
+            raise ValueError("a gated controller needs a fallback policy")
+        if isinstance(self.gate, LDMGate) and len(self.policies) != 1:
+            raise ValueError("the LDM gate works on one policy's latent")
+        if isinstance(self.gate, NoveltyGate) and len(self.policies) < 2:
+            raise ValueError("the novelty gate needs an ensemble")
 
     @torch.inference_mode()
     def __call__(self, obs: JointObservation) -> Command:
         ego, mask = observation_tensors(obs)
         batch = obs.batch_size
         ldm_value, delta, novelty = _nan(batch), _nan(batch), _nan(batch)
+        fires = torch.zeros(batch, dtype=torch.bool)
         if len(self.policies) == 1:
             out = self.policies[0](ego, mask)
             latent = out.latent
             proposal = out.q.argmax(dim=1)
-            fires = torch.zeros(batch, dtype=torch.bool)
-            if self.gate is not None:
+            if isinstance(self.gate, LDMGate):
                 g = self.gate.network(latent).gather(1, proposal[:, None])[:, 0]
                 fires = g >= self.gate.delta
                 ldm_value = g.double().numpy()
@@ -111,15 +101,15 @@ class LearnedController:
             latent = outs[0].latent
             proposal, spread = ensemble_choice(torch.stack([o.q for o in outs]))  # members' Q: (K, B, 81)
             novelty = spread.double().numpy()
-            fires = torch.zeros(batch, dtype=torch.bool)
-            if self.novelty_threshold is not None:
-                fires = spread >= self.novelty_threshold
+            if isinstance(self.gate, NoveltyGate):
+                fires = spread >= self.gate.threshold
         policy_action = proposal.numpy().astype(np.int64)
         fallback_mask = fires.numpy()
         # The networks choose goal-frame actions (see crowdlens.sim.actions); the robot executes world velocities.
-        velocity = goal_frame_velocities(policy_action, obs.robot[:, 7], goal_heading(obs.robot))
+        velocity = goal_frame_velocities(policy_action, v_pref(obs.robot), goal_heading(obs.robot))
         action = policy_action.copy()
         if fallback_mask.any():
+            assert self.fallback is not None
             velocity[fallback_mask] = self.fallback(obs)[fallback_mask]
             action[fallback_mask] = -1
         trace: dict[str, NDArray[np.generic]] = {

@@ -19,8 +19,9 @@ import numpy as np
 import polars as pl
 from numpy.typing import NDArray
 
+from crowdlens.errors import CrowdlensError
 from crowdlens.eval.records import Controller, EvalEpisode
-from crowdlens.provenance import CrowdlensError, atomic_path
+from crowdlens.provenance import atomic_path
 from crowdlens.sim.dynamics import Event
 from crowdlens.sim.rollout import OUTCOMES
 
@@ -334,7 +335,7 @@ def scan_runs(directory: str | Path) -> pl.LazyFrame:
     else:
         sources = sorted(root.rglob("episodes.parquet"))
     if not sources:
-        raise CrowdlensError(f"no episodes.parquet under {root}; run `crowdlens eval` first or pass a run directory")
+        raise CrowdlensError(f"no episodes.parquet under {root}; run `crowdlens evaluate` first or pass a run directory")
     return pl.scan_parquet(
         sources,
         schema=EPISODES_SCHEMA,
@@ -398,9 +399,7 @@ def format_summary(summary: pl.DataFrame) -> str:
     # Text columns align left, numbers right.
     left = [fmt == "s" for _, _, fmt in columns]
     return "\n".join(
-        "  ".join(
-            cell.ljust(w) if is_left else cell.rjust(w) for cell, w, is_left in zip(line, widths, left, strict=True)
-        ).rstrip()
+        "  ".join(cell.ljust(w) if is_left else cell.rjust(w) for cell, w, is_left in zip(line, widths, left, strict=True)).rstrip()
         for line in table
     )
 

@@ -7,7 +7,7 @@ import typing
 from collections.abc import Sequence
 from typing import Any, TypeVar
 
-from crowdlens.provenance import CrowdlensError
+from crowdlens.errors import CrowdlensError
 
 T = TypeVar("T")
 

@@ -9,58 +9,63 @@ from __future__ import annotations
 
 import dataclasses
 import shutil
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
-from crowdlens.config import SimConfig
-from crowdlens.experiments.evaluate import Checkpoints, EvalConfig, evaluate
+from crowdlens.config import EvalConfig
+from crowdlens.eval.methods import CQLESMNE, CQLLDM, CheckpointPaths, MethodSpec, method_spec
+from crowdlens.experiments.evaluate import evaluate
 
 
 @dataclass(frozen=True, slots=True)
 class SweepCell:
-    """One grid point: its directory name and its evaluation config."""
+    """One grid point: its directory name, the method and the evaluation config."""
 
     name: str
+    method: MethodSpec
     cfg: EvalConfig
-    k_given: bool
 
 
-def cell_name(method: str, scenario: str, humans: int, *, k: float | None = None, novelty: float | None = None) -> str:
-    """``<method>_<scenario><humans>[_k<k>][_n<threshold>]``, e.g. ``cql-ldm_circle4_k-0.5``."""
-    name = f"{method}_{scenario}{humans}"
-    if k is not None:
-        name += f"_k{k:+.2f}"
-    if novelty is not None:
-        name += f"_n{novelty:.4g}"
+def cell_name(method: MethodSpec, scenario: str, humans: int) -> str:
+    """``<method>_<scenario><humans>[_k<k>][_n<threshold>|_q<quantile>]``, e.g. ``cql-ldm_circle4_k-0.50``."""
+    name = f"{method.name}_{scenario}{humans}"
+    if isinstance(method, CQLLDM):
+        name += f"_k{method.k:+.2f}"
+    if isinstance(method, CQLESMNE):
+        name += f"_n{method.novelty_threshold:.4g}" if method.novelty_threshold is not None else f"_q{method.novelty_quantile:.2f}"
     return name
 
 
-def grid(
-    base: EvalConfig,
-    *,
-    methods: Sequence[str],
-    scenarios: Sequence[str],
-    humans: Sequence[int],
-    ks: Sequence[float] = (),
-    novelties: Sequence[float] = (),
-) -> list[SweepCell]:
-    """Every (method, scenario, humans) cell; ``cql-ldm`` once per k, ``cql-esm-ne`` once per threshold."""
+def method_grid(methods: Sequence[str], params: Mapping[str, Sequence[Any]], option_names: Mapping[str, str]) -> list[MethodSpec]:
+    """Every method with every combination of the swept values of its own parameters.
+
+    Args:
+        methods: method names.
+        params: parameter name → values; a method takes the lists of the parameters it has
+            (``k`` for ``cql-ldm``, ``novelty_threshold`` for ``cql-esm-ne``) and its defaults
+            for the rest.
+        option_names: parameter name → CLI option, for messages.
+    """
+    specs: list[MethodSpec] = []
+    for name in methods:
+        base = method_spec(name)
+        own = {key: values for key, values in params.items() if values and key in {f.name for f in dataclasses.fields(base)}}  # type: ignore[arg-type]
+        combos: list[dict[str, Any]] = [{}]
+        for key, values in own.items():
+            combos = [{**combo, key: value} for combo in combos for value in values]
+        specs += [method_spec(name, combo, option_names=option_names) for combo in combos]
+    return specs
+
+
+def grid(base: EvalConfig, *, methods: Sequence[MethodSpec], scenarios: Sequence[str], humans: Sequence[int]) -> list[SweepCell]:
+    """Every (method, scenario, humans) cell, scenario-major."""
     cells = []
     for scenario in scenarios:
         for n in humans:
-            sim: SimConfig = dataclasses.replace(base.sim, scenario=scenario, n_humans=n)
-            for method in methods:
-                variants: list[tuple[float | None, float | None]] = [(None, None)]
-                if method == "cql-ldm":
-                    variants = [(k, None) for k in ks] or [(None, None)]
-                elif method == "cql-esm-ne":
-                    variants = [(None, t) for t in novelties]
-                for k, novelty in variants:
-                    cfg = dataclasses.replace(
-                        base, method=method, sim=sim, k=base.k if k is None else k, novelty_threshold=novelty
-                    )
-                    cells.append(SweepCell(cell_name(method, scenario, n, k=k, novelty=novelty), cfg, k is not None))
+            cfg = dataclasses.replace(base, sim=dataclasses.replace(base.sim, scenario=scenario, n_humans=n))
+            cells += [SweepCell(cell_name(method, scenario, n), method, cfg) for method in methods]
     return cells
 
 
@@ -72,9 +77,14 @@ def remove_interrupted(out_dir: Path) -> list[Path]:
     return leftovers
 
 
+def needed_paths(method: MethodSpec, paths: CheckpointPaths) -> CheckpointPaths:
+    """The given checkpoints the method needs (a sweep passes every model to every cell)."""
+    return CheckpointPaths(**{role: getattr(paths, role) if role in method.needs else None for role in ("policy", "ldm", "ensemble")})
+
+
 def run_sweep(
     cells: Sequence[SweepCell],
-    paths: Checkpoints,
+    paths: CheckpointPaths,
     out_dir: str | Path,
     *,
     on_cell: Callable[[SweepCell, bool], None] | None = None,
@@ -91,12 +101,7 @@ def run_sweep(
         target = root / cell.name
         skipped = target.exists()
         if not skipped:
-            needs = Checkpoints(
-                policy=paths.policy if cell.cfg.method in ("cql", "cql-ldm") else None,
-                ldm=paths.ldm if cell.cfg.method == "cql-ldm" else None,
-                ensemble=paths.ensemble if cell.cfg.method in ("cql-esm", "cql-esm-ne") else None,
-            )
-            evaluate(cell.cfg, needs, target, k_given=cell.k_given)
+            evaluate(cell.method, cell.cfg, needed_paths(cell.method, paths), target)
         done.append(target)
         if on_cell is not None:
             on_cell(cell, skipped)

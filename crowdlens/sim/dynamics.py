@@ -163,9 +163,7 @@ def _advance_kernel(
     return new_positions, d_min, reward, event
 
 
-def transition(
-    state: CrowdState, robot_command: NDArray[np.float64], cfg: SimConfig
-) -> tuple[CrowdState, StepResult]:
+def transition(state: CrowdState, robot_command: NDArray[np.float64], cfg: SimConfig) -> tuple[CrowdState, StepResult]:
     """Advance every running episode by one step of ``cfg.dt``.
 
     Args:
@@ -181,10 +179,20 @@ def transition(
     velocities = human_velocities(state, cfg)
     velocities[:, 0] = robot_velocity
     positions, d_min, reward, event = _advance_kernel(
-        state.positions, velocities, state.goals, state.radii, state.active, state.done, state.steps,
-        cfg.dt, cfg.max_steps, cfg.discomfort_dist, cfg.discomfort_penalty_factor,
-        cfg.success_reward, cfg.collision_penalty,
-    )  # fmt: skip
+        state.positions,
+        velocities,
+        state.goals,
+        state.radii,
+        state.active,
+        state.done,
+        state.steps,
+        cfg.dt,
+        cfg.max_steps,
+        cfg.discomfort_dist,
+        cfg.discomfort_penalty_factor,
+        cfg.success_reward,
+        cfg.collision_penalty,
+    )
     terminated = (event == EVENT_COLLISION) | (event == EVENT_GOAL)
     truncated = event == EVENT_TIMEOUT
     steps = state.steps + running

@@ -54,9 +54,7 @@ class CrowdEnv:
             raise RuntimeError("call reset() first")
         return self._state
 
-    def reset(
-        self, episode_seeds: Sequence[int] | NDArray[np.integer], cfgs: Sequence[SimConfig] | None = None
-    ) -> JointObservation:
+    def reset(self, episode_seeds: Sequence[int] | NDArray[np.integer], cfgs: Sequence[SimConfig] | None = None) -> JointObservation:
         """Start one episode per seed; returns the first observation."""
         self.episode_seeds = np.asarray(episode_seeds, dtype=np.int64)
         self._state = initial_state(sample_inits(self.cfg if cfgs is None else cfgs, self.episode_seeds))

@@ -7,7 +7,9 @@ World frame: x right, y up, metres. The robot's full state row is
 
 from __future__ import annotations
 
+import enum
 from dataclasses import dataclass
+from typing import TypeVar
 
 import numpy as np
 from numpy.typing import NDArray
@@ -15,9 +17,74 @@ from numpy.typing import NDArray
 ROBOT_FIELDS: tuple[str, ...] = ("px", "py", "vx", "vy", "radius", "gx", "gy", "v_pref", "theta")
 HUMAN_FIELDS: tuple[str, ...] = ("px", "py", "vx", "vy", "radius")
 EGO_FIELDS: tuple[str, ...] = (
-    "dg", "v_pref", "theta", "radius", "vx", "vy",
-    "px1", "py1", "vx1", "vy1", "radius1", "da", "radius_sum",
-)  # fmt: skip
+    "dg",
+    "v_pref",
+    "theta",
+    "radius",
+    "vx",
+    "vy",
+    "px1",
+    "py1",
+    "vx1",
+    "vy1",
+    "radius1",
+    "da",
+    "radius_sum",
+)
+
+
+class RobotField(enum.IntEnum):
+    """Columns of a robot full-state row (world frame)."""
+
+    PX = 0
+    PY = 1
+    VX = 2
+    VY = 3
+    RADIUS = 4
+    GX = 5
+    GY = 6
+    V_PREF = 7
+    THETA = 8
+
+
+class HumanField(enum.IntEnum):
+    """Columns of a human observable-state row (world frame); the robot's first five match."""
+
+    PX = 0
+    PY = 1
+    VX = 2
+    VY = 3
+    RADIUS = 4
+
+
+Rows = TypeVar("Rows", bound=np.ndarray)  # type: ignore[type-arg]
+
+
+def position(rows: Rows) -> Rows:
+    """(…, 2) positions (m) of robot or human rows (…, ≥ 5)."""
+    return rows[..., RobotField.PX : RobotField.PY + 1]  # type: ignore[return-value]
+
+
+def velocity(rows: Rows) -> Rows:
+    """(…, 2) velocities (m/s) of robot or human rows."""
+    return rows[..., RobotField.VX : RobotField.VY + 1]  # type: ignore[return-value]
+
+
+def radius(rows: Rows) -> Rows:
+    """(…,) radii (m) of robot or human rows."""
+    return rows[..., RobotField.RADIUS]  # type: ignore[return-value]
+
+
+def goal(robot: Rows) -> Rows:
+    """(…, 2) goal positions (m) of robot rows (…, 9)."""
+    return robot[..., RobotField.GX : RobotField.GY + 1]  # type: ignore[return-value]
+
+
+def v_pref(robot: Rows) -> Rows:
+    """(…,) preferred speeds (m/s) of robot rows (…, 9)."""
+    return robot[..., RobotField.V_PREF]  # type: ignore[return-value]
+
+
 SELF_DIM = 6
 """The first six ego features describe the robot; the remaining seven one human."""
 EGO_DIM = len(EGO_FIELDS)
@@ -45,7 +112,8 @@ class JointObservation:
 def goal_heading(robot: NDArray[np.floating]) -> NDArray[np.float64]:
     """(…,) world angle (rad) of the robot→goal direction: the ego frame's x axis."""
     robot = np.asarray(robot, dtype=np.float64)
-    return np.arctan2(robot[..., 6] - robot[..., 1], robot[..., 5] - robot[..., 0])
+    to_goal = goal(robot) - position(robot)
+    return np.arctan2(to_goal[..., 1], to_goal[..., 0])
 
 
 def ego_rows(robot: NDArray[np.floating], humans: NDArray[np.floating]) -> NDArray[np.floating]:

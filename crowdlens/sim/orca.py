@@ -396,10 +396,27 @@ def _orca_kernel(
     proj_d = np.empty((k, 2), dtype=np.float64)
     for m in range(pos.shape[0]):
         _solve_episode(
-            m, pos, vel, rad, pref, vmax, safety, hidden, inactive,
-            neighbor_dist_sq, max_neighbors, inv_time_horizon, inv_time_step, out,
-            nb_dsq, nb_idx, lp, ld, proj_p, proj_d,
-        )  # fmt: skip
+            m,
+            pos,
+            vel,
+            rad,
+            pref,
+            vmax,
+            safety,
+            hidden,
+            inactive,
+            neighbor_dist_sq,
+            max_neighbors,
+            inv_time_horizon,
+            inv_time_step,
+            out,
+            nb_dsq,
+            nb_idx,
+            lp,
+            ld,
+            proj_p,
+            proj_d,
+        )
 
 
 # ------------------------------------------------------------------------ wrapper

@@ -8,9 +8,9 @@ from typing import Protocol
 import numpy as np
 from numpy.typing import NDArray
 
-from crowdlens.config import OrcaParams, SocialForceParams
+from crowdlens.config import OrcaParams, SimConfig, SocialForceParams
 from crowdlens.sim.dynamics import clip_speed
-from crowdlens.sim.observe import JointObservation
+from crowdlens.sim.observe import JointObservation, goal, position, radius, v_pref, velocity
 from crowdlens.sim.orca import orca_velocities
 from crowdlens.sim.social_force import social_force_velocities
 
@@ -44,16 +44,16 @@ class OrcaExpert:
         velocities = np.empty((batch, n_agents, 2))
         radii = np.empty((batch, n_agents))
         active = np.empty((batch, n_agents), dtype=bool)
-        positions[:, 0], positions[:, 1:] = robot[:, 0:2], humans[:, :, 0:2]
-        velocities[:, 0], velocities[:, 1:] = robot[:, 2:4], humans[:, :, 2:4]
-        radii[:, 0], radii[:, 1:] = robot[:, 4], humans[:, :, 4]
+        positions[:, 0], positions[:, 1:] = position(robot), position(humans)
+        velocities[:, 0], velocities[:, 1:] = velocity(robot), velocity(humans)
+        radii[:, 0], radii[:, 1:] = radius(robot), radius(humans)
         active[:, 0], active[:, 1:] = True, obs.human_mask
         # Only the robot's own row matters: others' preferred velocities and speeds do not
         # enter agent 0's result, so they are left at zero.
         pref = np.zeros_like(positions)
-        pref[:, 0] = clip_speed(robot[:, 5:7] - robot[:, 0:2], robot[:, 7])
+        pref[:, 0] = clip_speed(goal(robot) - position(robot), v_pref(robot))
         max_speeds = np.zeros((batch, n_agents))
-        max_speeds[:, 0] = robot[:, 7]
+        max_speeds[:, 0] = v_pref(robot)
         new = orca_velocities(
             positions,
             velocities,
@@ -80,3 +80,19 @@ class SocialForcePolicy:
 
     def __call__(self, obs: JointObservation) -> NDArray[np.float64]:
         return social_force_velocities(obs, self.params, self.dt)
+
+
+def make_policy(name: str, cfg: SimConfig, *, safety_space: float = 0.0, social_force: SocialForceParams | None = None) -> RobotPolicy:
+    """A rule-based robot policy by name.
+
+    Args:
+        name: ``orca`` (the ORCA expert) or ``force`` (the social-force policy).
+        cfg: the simulator (its step and the humans' ORCA parameters).
+        safety_space: the ORCA expert's extra clearance (m).
+        social_force: the force policy's gains (None: ``SocialForceParams()``).
+    """
+    if name == "orca":
+        return OrcaExpert(dt=cfg.dt, orca=cfg.orca, safety_space=safety_space)
+    if name == "force":
+        return SocialForcePolicy(dt=cfg.dt, params=social_force if social_force is not None else SocialForceParams())
+    raise ValueError(f"unknown policy {name!r}")

@@ -13,7 +13,7 @@ from crowdlens.config import SimConfig
 from crowdlens.sim.actions import quantize_to_action_velocities
 from crowdlens.sim.dynamics import Event
 from crowdlens.sim.env import CrowdEnv
-from crowdlens.sim.observe import JointObservation
+from crowdlens.sim.observe import JointObservation, position, v_pref
 from crowdlens.sim.policies import RobotPolicy
 
 OUTCOMES: tuple[str, ...] = ("success", "collision", "timeout")
@@ -74,7 +74,7 @@ class EpisodeRecord:
     @property
     def path_length(self) -> float:
         """Distance travelled by the robot (m)."""
-        return float(np.linalg.norm(np.diff(self.robot[:, 0:2], axis=0), axis=1).sum())
+        return float(np.linalg.norm(np.diff(position(self.robot), axis=0), axis=1).sum())
 
     @property
     def min_separation(self) -> float:
@@ -112,7 +112,7 @@ def policy_controller(policy: RobotPolicy, *, quantize: bool) -> Controller:
     def control(obs: JointObservation) -> Command:
         velocity = policy(obs)
         if quantize:
-            actions, velocity = quantize_to_action_velocities(velocity, obs.robot[:, 7])
+            actions, velocity = quantize_to_action_velocities(velocity, v_pref(obs.robot))
             return Command(velocity, actions)
         return Command(velocity, np.full(obs.batch_size, -1, dtype=np.int64))
 

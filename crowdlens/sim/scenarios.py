@@ -27,7 +27,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from crowdlens.config import SimConfig
-from crowdlens.provenance import CrowdlensError
+from crowdlens.errors import CrowdlensError
 
 MAX_ATTEMPTS = 10_000
 BLOCK = 16
@@ -124,10 +124,7 @@ def sample_episodes(cfg: SimConfig, rngs: Sequence[np.random.Generator]) -> list
         starts[:, agent], goals[:, agent] = cand_starts[rows, first], cand_goals[rows, first]
         for e in np.flatnonzero(~valid.any(axis=1)):
             starts[e, agent], goals[e, agent] = _redraw(cfg, agent, static[e, agent], rngs[e], placed[e], min_gap[e])
-    return [
-        EpisodeInit(starts=starts[e], goals=goals[e], radii=radii[e], v_pref=v_pref[e], static=static[e])
-        for e in range(n_eps)
-    ]
+    return [EpisodeInit(starts=starts[e], goals=goals[e], radii=radii[e], v_pref=v_pref[e], static=static[e]) for e in range(n_eps)]
 
 
 def _valid(
@@ -155,9 +152,7 @@ def _redraw(
         if valid.any():
             first = int(np.argmax(valid))
             return starts[0, first], goals[0, first]
-    raise CrowdlensError(
-        f"could not place {cfg.n_humans} humans in scenario {cfg.scenario!r} without overlap; use fewer humans"
-    )
+    raise CrowdlensError(f"could not place {cfg.n_humans} humans in scenario {cfg.scenario!r} without overlap; use fewer humans")
 
 
 def sample_episode(cfg: SimConfig, rng: np.random.Generator) -> EpisodeInit:

@@ -18,28 +18,28 @@ import numpy as np
 from numpy.typing import NDArray
 
 from crowdlens.config import SocialForceParams
-from crowdlens.sim.observe import JointObservation
+from crowdlens.sim.observe import JointObservation, goal, position, radius, v_pref, velocity
 
 
 def social_force_velocities(obs: JointObservation, params: SocialForceParams, dt: float) -> NDArray[np.float64]:
     """(B, 2) robot velocities (m/s, world frame) from the joint observation."""
     robot = obs.robot
-    position, velocity, radius = robot[:, 0:2], robot[:, 2:4], robot[:, 4]
-    to_goal = robot[:, 5:7] - position
+    robot_position, robot_velocity = position(robot), velocity(robot)
+    to_goal = goal(robot) - robot_position
     goal_dist = np.linalg.norm(to_goal, axis=1)
-    v_des = params.speed_fraction * robot[:, 7]
+    v_des = params.speed_fraction * v_pref(robot)
     e_goal = to_goal / np.maximum(goal_dist, 1e-6)[:, None]
-    force = params.goal_gain * (v_des[:, None] * e_goal - velocity)  # (B, 2)
+    force = params.goal_gain * (v_des[:, None] * e_goal - robot_velocity)  # (B, 2)
 
-    away = position[:, None, :] - obs.humans[:, :, 0:2]  # (B, N, 2) human → robot
+    away = robot_position[:, None, :] - position(obs.humans)  # (B, N, 2) human → robot
     centre_dist = np.maximum(np.linalg.norm(away, axis=2), 1e-6)
     normal = away / centre_dist[..., None]
-    surface = centre_dist - radius[:, None] - obs.humans[:, :, 4]
+    surface = centre_dist - radius(robot)[:, None] - radius(obs.humans)
     near = obs.human_mask & (surface < params.cutoff)
     magnitude = np.where(near, params.repulsion_strength * np.exp(-surface / params.repulsion_range), 0.0)
     force = force + np.sum(magnitude[..., None] * normal, axis=1)
 
-    new_velocity = velocity + dt * force
+    new_velocity = robot_velocity + dt * force
     speed = np.linalg.norm(new_velocity, axis=1)
     new_velocity *= np.minimum(1.0, v_des / np.maximum(speed, 1e-12))[:, None]
 

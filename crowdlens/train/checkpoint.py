@@ -1,12 +1,10 @@
-"""Checkpoints: one safetensors file of weights whose metadata holds the JSON description.
+"""Checkpoint files: safetensors weights whose metadata holds a JSON description; resumable state.
 
 A checkpoint (kind ``policy`` / ``ensemble`` / ``flow`` / ``ldm``) is a single ``.safetensors``
-file; its metadata key ``crowdlens/checkpoint`` holds sorted-key JSON with the schema version,
-kind, crowdlens and torch versions, the resolved training config, the model dimensions, the
-dataset hashes, the parents (a flow names the sha256 of its policy file, an LDM its policy's and
-its flow's), seed, steps and the statistics the model needs at run time (standardization,
-m and σ of the energy). Loaders rebuild the model from that JSON; nothing is ever unpickled.
-The identity of a checkpoint is the sha256 of its file.
+file; its metadata key ``crowdlens/checkpoint`` holds sorted-key JSON: the schema version, the
+kind, the crowdlens and torch versions and the description of ``crowdlens.train.artifacts``
+(config, model dimensions, datasets, parents, statistics), from which the loaders there rebuild
+the model. Nothing is ever unpickled. The identity of a checkpoint is the sha256 of its file.
 
 Resumable training state is a directory of ``state.safetensors`` (module weights + JSON with
 the step and the metrics so far) and ``optimizer-<step>.pt`` (the optimizer's state dict, read
@@ -31,12 +29,14 @@ from safetensors.torch import save_file
 from torch import Tensor, nn
 
 from crowdlens import __version__
-from crowdlens.provenance import CrowdlensError, atomic_path, file_sha256
+from crowdlens.errors import CrowdlensError
+from crowdlens.provenance import atomic_path, file_sha256
 
 logger = logging.getLogger(__name__)
 
-CHECKPOINT_SCHEMA_VERSION = 1
-"""Bumped whenever the tensor names or the JSON layout change; other versions are refused."""
+CHECKPOINT_SCHEMA_VERSION = 2
+"""Bumped whenever the tensor names or the JSON layout change; other versions are refused.
+Version 2: the typed ``CheckpointMeta`` layout (``crowdlens.train.artifacts``)."""
 METADATA_KEY = "crowdlens/checkpoint"
 CHECKPOINT_KINDS: tuple[str, ...] = ("policy", "ensemble", "flow", "ldm")
 STATE_FILE = "state.safetensors"
@@ -59,10 +59,6 @@ class Checkpoint:
     meta: dict[str, Any]
     sha256: str
     tensors: dict[str, Tensor] = field(repr=False)
-
-    def parent_record(self) -> dict[str, str]:
-        """How a child checkpoint names this one."""
-        return {"kind": self.kind, "sha256": self.sha256, "file": self.path.name}
 
 
 def module_tensors(module: nn.Module, prefix: str = "") -> dict[str, Tensor]:
@@ -150,23 +146,10 @@ def read_checkpoint(path: str | Path, *, kind: str | None = None) -> Checkpoint:
         raise CrowdlensError(f"{file} is a {found} checkpoint, expected a {kind} checkpoint")
     if meta.get("crowdlens_version") != __version__:
         logger.warning("%s was written by crowdlens %s (this is %s)", file, meta.get("crowdlens_version"), __version__)
+    bad = [name for name, tensor in tensors.items() if tensor.is_floating_point() and not bool(torch.isfinite(tensor).all())]
+    if bad:
+        raise CrowdlensError(f"{file} holds non-finite weights ({bad[0]}); the training diverged: retrain it")
     return Checkpoint(path=file, kind=str(found), meta=meta, sha256=file_sha256(file), tensors=tensors)
-
-
-def require_parent(child: Checkpoint, role: str, parent: Checkpoint) -> None:
-    """Refuse ``child`` unless it was built on exactly ``parent`` (its ``role`` parent).
-
-    Raises:
-        CrowdlensError: the recorded parent's sha256 differs from the given file's.
-    """
-    recorded = child.meta.get("parents", {}).get(role)
-    if recorded is None:
-        raise CrowdlensError(f"{child.path} records no {role} parent")
-    if recorded.get("sha256") != parent.sha256:
-        raise CrowdlensError(
-            f"{child.path} was built on {role} {recorded.get('file')} (sha256 {recorded.get('sha256', '')[:12]}), "
-            f"not on {parent.path} (sha256 {parent.sha256[:12]}): retrain it or pass its own {role}"
-        )
 
 
 # --------------------------------------------------------------------------- resumable state
@@ -248,8 +231,7 @@ def load_resume_state(directory: str | Path, *, fingerprint: str) -> ResumeState
         raise CrowdlensError(f"the resume state in {root} is unreadable; delete it or run without --resume") from error
     if header.get("fingerprint") != fingerprint or header.get("schema_version") != CHECKPOINT_SCHEMA_VERSION:
         raise CrowdlensError(
-            f"the resume state in {root} belongs to another run (config, seed, data or parents differ); "
-            "delete it or run without --resume"
+            f"the resume state in {root} belongs to another run (config, seed, data or parents differ); delete it or run without --resume"
         )
     rows = [(int(s), str(n), float(v)) for s, n, v in header["rows"]]
     return ResumeState(step=int(header["step"]), tensors=tensors, optimizer=optimizer, rows=rows, extra=header["extra"])

@@ -20,103 +20,41 @@ is exact and cheaper than a target forward pass per step.
 
 from __future__ import annotations
 
-import concurrent.futures
 import copy
 import dataclasses
-import logging
-import multiprocessing
-import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, NamedTuple
+from typing import NamedTuple
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from crowdlens.config import config_hash, from_dict, to_dict
+from crowdlens.config import CQLConfig, EncoderKind
 from crowdlens.data.transitions import TransitionArrays
-from crowdlens.models.encoders import GCNEncoder, SARLEncoder
+from crowdlens.models.build import build_q_network
+from crowdlens.models.ensemble import ensemble_choice
+from crowdlens.models.inputs import HUMAN_DIM
 from crowdlens.models.q_network import QNetwork
-from crowdlens.provenance import CrowdlensError, build_manifest
-from crowdlens.sim.actions import N_ACTIONS
-from crowdlens.train.checkpoint import (
-    Checkpoint,
-    clear_resume_state,
-    load_module_tensors,
-    load_resume_state,
-    module_tensors,
-    read_checkpoint,
-    run_fingerprint,
-    save_checkpoint,
-    save_resume_state,
-)
-from crowdlens.train.config import ENCODER_KINDS, CQLConfig, EncoderKind
+from crowdlens.sim.observe import SELF_DIM
+from crowdlens.train.artifacts import Member, ModelDims
+from crowdlens.train.checkpoint import load_module_tensors, module_tensors
 from crowdlens.train.features import (
-    HUMAN_DIM,
-    SELF_DIM,
+    CHUNK_SIZE,
     TransitionTensors,
     batch_indices,
+    dataset_q_values,
     episode_ranges,
-    in_chunks,
     torch_init_scope,
     transition_tensors,
 )
-from crowdlens.train.sinks import (
-    MetricSink,
-    MetricsLog,
-    ParquetSink,
-    PhaseTimer,
-    RerunSink,
-    RunningMeans,
-    TrainProgress,
-    format_status,
-    torch_threads,
-)
+from crowdlens.train.loop import LoopState, Schedule, TrainingRun, TrainResult
+from crowdlens.train.sinks import MetricSink, PhaseTimer
 
-logger = logging.getLogger(__name__)
-
-CHUNK_SIZE = 4096
-"""Rows per no-grad forward pass when a whole dataset is evaluated."""
-
-
-# --------------------------------------------------------------------------- model
-
-
-def build_q_network(
-    encoder: str, cfg: CQLConfig, *, self_dim: int = SELF_DIM, human_dim: int = HUMAN_DIM, n_actions: int = N_ACTIONS
-) -> QNetwork:
-    """The DQN with the ``encoder`` (``sarl`` or ``gcn``) sized by ``cfg`` (uses torch's global RNG)."""
-    if encoder == "sarl":
-        enc: SARLEncoder | GCNEncoder = SARLEncoder(
-            self_dim=self_dim,
-            human_dim=human_dim,
-            mlp1_dims=cfg.sarl_mlp1_dims,
-            mlp2_dims=cfg.sarl_mlp2_dims,
-            attention_dims=cfg.sarl_attention_dims,
-        )
-    elif encoder == "gcn":
-        enc = GCNEncoder(
-            self_dim=self_dim,
-            human_dim=human_dim,
-            embed_dims=cfg.gcn_embed_dims,
-            num_layers=cfg.gcn_layers,
-            randn_init=cfg.gcn_randn_init,
-        )
-    else:
-        raise CrowdlensError(f"unknown encoder {encoder!r}; choose one of {', '.join(ENCODER_KINDS)}")
-    return QNetwork(enc, head_dims=cfg.head_dims, n_actions=n_actions)
-
-
-def _model_meta(net: QNetwork, encoder: str) -> dict[str, Any]:
-    return {
-        "encoder": encoder,
-        "self_dim": SELF_DIM,
-        "human_dim": HUMAN_DIM,
-        "n_actions": net.n_actions,
-        "latent_dim": net.latent_dim,
-    }
+NOVELTY_QUANTILES = np.arange(101) / 100
+"""Quantiles of the ensemble's novelty over the training states stored in its checkpoint."""
 
 
 # --------------------------------------------------------------------------- functional core
@@ -132,9 +70,7 @@ class CQLTerms(NamedTuple):
     logsumexp: Tensor
 
 
-def double_dqn_targets(
-    reward: Tensor, discount: Tensor, terminal: Tensor, next_q_online: Tensor, next_q_target: Tensor
-) -> Tensor:
+def double_dqn_targets(reward: Tensor, discount: Tensor, terminal: Tensor, next_q_online: Tensor, next_q_target: Tensor) -> Tensor:
     """TD targets y (B,) = r + γ_s · Q_targ(s', argmax_a' Q_online(s', a')) · (1 − terminal).
 
     Args:
@@ -235,164 +171,128 @@ def cql_update(
     )
 
 
-def dataset_q_values(net: QNetwork, obs: Tensor, mask: Tensor, chunk_size: int = CHUNK_SIZE) -> Tensor:
-    """Q(s, ·) (M, A) of a whole dataset's states, in no-grad chunks."""
-    index = torch.arange(obs.shape[0])
-    return in_chunks(lambda idx: net.q_values(obs[idx], mask[idx]), index, chunk_size)
+# --------------------------------------------------------------------------- the step
 
 
-def dataset_latents(net: QNetwork, obs: Tensor, mask: Tensor, chunk_size: int = CHUNK_SIZE) -> Tensor:
-    """h = f_θ(s) (M, latent_dim) of a whole dataset's states, in no-grad chunks."""
-    index = torch.arange(obs.shape[0])
-    return in_chunks(lambda idx: net.latent(obs[idx], mask[idx]), index, chunk_size)
+class CQLTraining:
+    """K DQNs trained with CQL in lockstep: one policy (K = 1) or an ensemble.
 
-
-# --------------------------------------------------------------------------- results and loading
-
-
-@dataclass(frozen=True, slots=True)
-class PolicyTrainResult:
-    """What ``train_policy`` produced.
-
-    Attributes:
-        checkpoint: the ``policy.safetensors`` file.
-        sha256: its sha256.
-        encoder: ``sarl`` or ``gcn``.
-        seed: training seed.
-        steps: gradient steps.
-        final_metrics: the last logged row plus ``final/*`` whole-dataset diagnostics
-            (``final/agreement``: share of states whose greedy action is the data action;
-            ``final/q_data``, ``final/q_max``: mean Q at the data / greedy action).
-        wall_time_s: seconds, including dataset evaluation and writing.
-        timing_s: seconds per phase (sample, forward, backward, optimizer, target_table, …).
-        metrics_path: ``metrics.parquet``.
-        recording_path: ``train.rrd``.
+    Member k has its own initialisation (``torch_init_scope(seeds[k])``), its own batches
+    (``batch_indices(seeds[k], step, …)``), optimizer and target network, so it is the policy a
+    K = 1 run with that seed trains. The target net is a hard copy every
+    ``target_update_interval`` steps; its Q at every next state of the dataset is tabled once
+    per copy. Metrics are ``train/cql/<name>`` (K = 1) or ``train/cql/member<k>/<name>``.
     """
 
-    checkpoint: Path
-    sha256: str
-    encoder: str
-    seed: int
-    steps: int
-    final_metrics: dict[str, float]
-    wall_time_s: float
-    timing_s: dict[str, float]
-    metrics_path: Path
-    recording_path: Path
+    status_keys = ("train/cql/td_loss", "train/cql/gap", "train/cql/q_data")
 
-    def summary(self) -> dict[str, Any]:
-        """A flat, printable summary."""
-        keys = ("train/cql/td_loss", "train/cql/cql_term", "train/cql/q_data", "train/cql/gap", "final/agreement")
-        return {
-            "kind": "policy",
-            "encoder": self.encoder,
-            "seed": self.seed,
-            "steps": self.steps,
-            **{k: self.final_metrics[k] for k in keys if k in self.final_metrics},
-            "wall_time_s": round(self.wall_time_s, 1),
-            "checkpoint": str(self.checkpoint),
-        }
+    def __init__(self, data: TransitionTensors, cfg: CQLConfig, *, encoder: str, seeds: Sequence[int], timer: PhaseTimer) -> None:
+        self.data, self.cfg, self.seeds, self.timer = data, cfg, tuple(seeds), timer
+        self.nets: list[QNetwork] = []
+        self.targets: list[QNetwork] = []
+        self.optimizers: list[torch.optim.Optimizer] = []
+        for seed in self.seeds:
+            with torch_init_scope(seed):
+                net = build_q_network(encoder, cfg)
+            target = copy.deepcopy(net)
+            for p in target.parameters():
+                p.requires_grad_(False)
+            self.nets.append(net)
+            self.targets.append(target)
+            self.optimizers.append(torch.optim.Adam(net.parameters(), lr=cfg.lr, eps=cfg.adam_eps, fused=True))
+        self.tables: list[Tensor | None] = [None] * len(self.seeds)
+        if len(self.seeds) > 1:
+            self.status_keys = tuple(f"train/cql/member0/{k.rsplit('/', 1)[-1]}" for k in CQLTraining.status_keys)
 
+    def _names(self, k: int, metrics: CQLStepMetrics) -> dict[str, Tensor]:
+        named = metrics.named()
+        if len(self.seeds) == 1:
+            return named
+        return {name.replace("train/cql/", f"train/cql/member{k}/"): value for name, value in named.items()}
 
-@dataclass(frozen=True, slots=True)
-class EnsembleTrainResult:
-    """What ``train_ensemble`` produced: the ensemble file and each member's result."""
+    def update(self, step: int) -> Mapping[str, Tensor]:
+        interval, n = self.cfg.target_update_interval, len(self.data)
+        out: dict[str, Tensor] = {}
+        for k, (net, target, optimizer) in enumerate(zip(self.nets, self.targets, self.optimizers, strict=True)):
+            if step % interval == 0 or self.tables[k] is None:
+                with self.timer("target_table"):
+                    if step % interval == 0:
+                        target.load_state_dict(net.state_dict())
+                    self.tables[k] = dataset_q_values(target, self.data.next_obs, self.data.next_mask)
+            table = self.tables[k]
+            assert table is not None
+            with self.timer("sample"):
+                idx = batch_indices(self.seeds[k], step, n, self.cfg.batch_size)
+                batch = self.data.take(idx)
+            out.update(self._names(k, cql_update(net, optimizer, batch, table[idx], self.cfg, self.timer)))
+        return out
 
-    checkpoint: Path
-    sha256: str
-    members: tuple[PolicyTrainResult, ...]
-    wall_time_s: float
+    def log_row(self, step: int, means: dict[str, float]) -> dict[str, float]:
+        return means
 
-    def summary(self) -> dict[str, Any]:
-        """A flat, printable summary."""
-        tds = [m.final_metrics.get("train/cql/td_loss", float("nan")) for m in self.members]
-        return {
-            "kind": "ensemble",
-            "encoder": self.members[0].encoder,
-            "members": len(self.members),
-            "seeds": [m.seed for m in self.members],
-            "td_loss_per_member": [round(v, 5) for v in tds],
-            "wall_time_s": round(self.wall_time_s, 1),
-            "checkpoint": str(self.checkpoint),
-        }
+    def stopped(self) -> bool:
+        return False
 
+    def state(self) -> LoopState:
+        tensors: dict[str, Tensor] = {}
+        for k, (net, target) in enumerate(zip(self.nets, self.targets, strict=True)):
+            tensors.update(module_tensors(net, f"m{k}.online."))
+            tensors.update(module_tensors(target, f"m{k}.target."))
+        return LoopState(tensors=tensors, optimizer={f"m{k}": o.state_dict() for k, o in enumerate(self.optimizers)})
 
-@dataclass(frozen=True, slots=True)
-class LoadedPolicy:
-    """A policy rebuilt from its checkpoint (in eval mode)."""
-
-    net: QNetwork
-    encoder: str
-    config: CQLConfig
-    checkpoint: Checkpoint
-
-
-@dataclass(frozen=True, slots=True)
-class LoadedEnsemble:
-    """An ensemble rebuilt from its checkpoint (members in eval mode, in seed order)."""
-
-    members: tuple[QNetwork, ...]
-    seeds: tuple[int, ...]
-    encoder: str
-    config: CQLConfig
-    checkpoint: Checkpoint
+    def restore(self, state: LoopState) -> None:
+        for k, (net, target, optimizer) in enumerate(zip(self.nets, self.targets, self.optimizers, strict=True)):
+            load_module_tensors(net, state.tensors, f"m{k}.online.")
+            load_module_tensors(target, state.tensors, f"m{k}.target.")
+            optimizer.load_state_dict(state.optimizer[f"m{k}"])
 
 
-def _rebuild(meta: Mapping[str, Any]) -> tuple[CQLConfig, str]:
-    try:
-        cfg = from_dict(CQLConfig, meta["config"])
-        encoder = str(meta["model"]["encoder"])
-    except (KeyError, TypeError, ValueError) as error:
-        raise CrowdlensError(f"the checkpoint's config cannot be rebuilt: {error}") from error
-    return cfg, encoder
+def final_diagnostics(net: QNetwork, data: TransitionTensors) -> dict[str, float]:
+    """Whole-dataset diagnostics of a trained policy.
+
+    ``final/agreement``: share of states whose greedy action is the data action;
+    ``final/q_data``, ``final/q_max``: mean Q at the data / greedy action.
+    """
+    q_all = dataset_q_values(net, data.obs, data.mask)
+    q_data = q_all.gather(1, data.action.unsqueeze(1)).squeeze(1)
+    return {
+        "final/agreement": float((q_all.argmax(dim=1) == data.action).float().mean()),
+        "final/q_data": float(q_data.mean()),
+        "final/q_max": float(q_all.max(dim=1).values.mean()),
+    }
 
 
-def _net_from(ckpt: Checkpoint, cfg: CQLConfig, encoder: str, prefix: str) -> QNetwork:
-    model = ckpt.meta["model"]
-    dims = {name: int(model[name]) for name in ("self_dim", "human_dim", "n_actions")}
-    net = build_q_network(encoder, cfg, **dims)
-    load_module_tensors(net, ckpt.tensors, prefix)
-    return net.eval()
-
-
-def policy_from_checkpoint(ckpt: Checkpoint) -> LoadedPolicy:
-    """Rebuild the policy of an already read ``policy`` checkpoint."""
-    if ckpt.kind != "policy":
-        raise CrowdlensError(f"{ckpt.path} is a {ckpt.kind} checkpoint, expected a policy checkpoint")
-    cfg, encoder = _rebuild(ckpt.meta)
-    return LoadedPolicy(net=_net_from(ckpt, cfg, encoder, "q."), encoder=encoder, config=cfg, checkpoint=ckpt)
-
-
-def load_policy(path: str | Path) -> LoadedPolicy:
-    """Read a ``policy`` checkpoint (file or run directory) and rebuild its network."""
-    return policy_from_checkpoint(read_checkpoint(path, kind="policy"))
-
-
-def load_ensemble(path: str | Path) -> LoadedEnsemble:
-    """Read an ``ensemble`` checkpoint (file or run directory) and rebuild its members."""
-    ckpt = read_checkpoint(path, kind="ensemble")
-    cfg, encoder = _rebuild(ckpt.meta)
-    seeds = tuple(int(m["seed"]) for m in ckpt.meta["members"])
-    members = tuple(_net_from(ckpt, cfg, encoder, f"member{k}.") for k in range(len(seeds)))
-    return LoadedEnsemble(members=members, seeds=seeds, encoder=encoder, config=cfg, checkpoint=ckpt)
+def dataset_novelty(members: Sequence[QNetwork], data: TransitionTensors) -> Tensor:
+    """The ensemble's novelty (M,) at every dataset state (``crowdlens.models.ensemble``)."""
+    spreads = []
+    with torch.inference_mode():
+        for start in range(0, len(data), CHUNK_SIZE):
+            obs, mask = data.obs[start : start + CHUNK_SIZE], data.mask[start : start + CHUNK_SIZE]
+            _, spread = ensemble_choice(torch.stack([m(obs, mask).q for m in members]))
+            spreads.append(spread)
+    return torch.cat(spreads)
 
 
 # --------------------------------------------------------------------------- training shell
+
+
+def _dims(net: QNetwork, encoder: str) -> ModelDims:
+    return ModelDims(encoder=encoder, self_dim=SELF_DIM, human_dim=HUMAN_DIM, n_actions=net.n_actions, latent_dim=net.latent_dim)
 
 
 def train_policy(
     transitions: TransitionArrays,
     cfg: CQLConfig,
     *,
-    encoder: EncoderKind = "sarl",
-    seed: int = 0,
+    encoder: EncoderKind,
+    seed: int,
     out_dir: str | Path,
     dataset_hashes: Mapping[str, str],
     resume: bool = False,
     progress: bool = True,
     sinks: Sequence[MetricSink] = (),
     threads: int | None = None,
-) -> PolicyTrainResult:
+) -> TrainResult:
     """Train one DQN with CQL and write ``policy.safetensors``, ``metrics.parquet`` and ``train.rrd``.
 
     Args:
@@ -400,282 +300,106 @@ def train_policy(
         cfg: hyperparameters.
         encoder: ``sarl`` or ``gcn``.
         seed: root seed (initialisation and batches derive from it).
-        out_dir: run directory (created); a ``resume/`` subdirectory holds periodic state.
+        out_dir: run directory (created).
         dataset_hashes: dataset file name → sha256, recorded in the checkpoint.
-        resume: continue from ``out_dir/resume`` if present (same config, seed and data).
+        resume: continue from the saved state if present (same config, seed and data).
         progress: show a progress bar on stderr.
         sinks: extra metric sinks (the parquet and rerun sinks are always attached).
-        threads: ``torch.set_num_threads`` for the run (None: leave it).
-
-    Returns:
-        The summary (checkpoint path, final metrics, wall time, time per phase).
+        threads: torch threads (None: the cores no other crowdlens training holds).
 
     Raises:
         CrowdlensError: bad dataset, or a resume state of another run.
     """
-    with torch_threads(threads):
-        data = transition_tensors(transitions, cfg.gamma)
-        return _train_policy_on(
-            data, cfg, encoder=encoder, seed=seed, out_dir=Path(out_dir), dataset_hashes=dict(dataset_hashes),
-            resume=resume, progress=progress, sinks=sinks,
-        )  # fmt: skip
-
-
-def _train_policy_on(
-    data: TransitionTensors,
-    cfg: CQLConfig,
-    *,
-    encoder: str,
-    seed: int,
-    out_dir: Path,
-    dataset_hashes: dict[str, str],
-    resume: bool,
-    progress: bool,
-    sinks: Sequence[MetricSink],
-    description: str | None = None,
-) -> PolicyTrainResult:
-    start_time = time.perf_counter()
-    if encoder not in ENCODER_KINDS:
-        raise CrowdlensError(f"unknown encoder {encoder!r}; choose one of {', '.join(ENCODER_KINDS)}")
-    timer = PhaseTimer()
-    cfg_dict = to_dict(cfg)
-    fingerprint = run_fingerprint(kind="policy", config=cfg_dict, encoder=encoder, seed=seed, datasets=dataset_hashes)
-    resume_dir = out_dir / "resume"
-    manifest = build_manifest(
-        kind="policy", config=cfg_dict, config_hash=config_hash(cfg), seed=seed, inputs=dataset_hashes,
-        extra={"encoder": encoder, "torch": torch.__version__},
-    )  # fmt: skip
-    log = MetricsLog(
-        [
-            ParquetSink(out_dir / "metrics.parquet", manifest),
-            RerunSink(out_dir / "train.rrd", recording_id=f"policy-{encoder}-{config_hash(cfg)}-s{seed}"),
-            *sinks,
-        ]
+    run = TrainingRun(
+        kind="policy",
+        out_dir=out_dir,
+        config=cfg,
+        seed=seed,
+        datasets=dataset_hashes,
+        resume=resume,
+        progress=progress,
+        sinks=sinks,
+        threads=threads,
+        label=f"cql {encoder} s{seed}",
+        identity={"encoder": encoder},
     )
-
-    with torch_init_scope(seed):
-        net = build_q_network(encoder, cfg)
-    target_net = copy.deepcopy(net)
-    for p in target_net.parameters():
-        p.requires_grad_(False)
-    optimizer = torch.optim.Adam(net.parameters(), lr=cfg.lr, eps=cfg.adam_eps, fused=True)
-
-    logger.info(
-        "CQL %s seed %d: %d steps, batch %d, lr %g, alpha %g, hard target sync every %d steps",
-        encoder, seed, cfg.n_steps, cfg.batch_size, cfg.lr, cfg.alpha, cfg.target_update_interval,
-    )  # fmt: skip
-    start_step = 0
-    if not resume:
-        clear_resume_state(resume_dir)
-    state = load_resume_state(resume_dir, fingerprint=fingerprint) if resume else None
-    if state is not None:
-        load_module_tensors(net, state.tensors, "online.")
-        load_module_tensors(target_net, state.tensors, "target.")
-        optimizer.load_state_dict(state.optimizer)
-        start_step = state.step
-        log.replay(state.rows)
-        logger.info("resuming %s policy in %s at step %d", encoder, out_dir, start_step)
-    elif resume:
-        logger.info("no resume state in %s; starting from step 0", resume_dir)
-
-    n = len(data)
-    next_q_table: Tensor | None = None
-    means = RunningMeans()
-    label = description or f"cql {encoder} s{seed}"
-    with TrainProgress(label, cfg.n_steps, enabled=progress, completed=start_step) as bar:
-        for step in range(start_step, cfg.n_steps):
-            if step % cfg.target_update_interval == 0 or next_q_table is None:
-                with timer("target_table"):
-                    if step % cfg.target_update_interval == 0:
-                        target_net.load_state_dict(net.state_dict())
-                    next_q_table = dataset_q_values(target_net, data.next_obs, data.next_mask)
-            with timer("sample"):
-                idx = batch_indices(seed, step, n, cfg.batch_size)
-                batch = data.take(idx)
-                next_q_target = next_q_table[idx]
-            means.add(cql_update(net, optimizer, batch, next_q_target, cfg, timer).named())
-            done = step + 1
-            if done % cfg.log_every == 0 or done == cfg.n_steps:
-                log.write(done, means.pop())
-                bar.update(done, format_status(log.last, ("train/cql/td_loss", "train/cql/gap", "train/cql/q_data")))
-            if done % cfg.checkpoint_every == 0 and done < cfg.n_steps:
-                with timer("checkpoint"):
-                    save_resume_state(
-                        resume_dir, fingerprint=fingerprint, step=done,
-                        tensors={**module_tensors(net, "online."), **module_tensors(target_net, "target.")},
-                        optimizer=optimizer.state_dict(), rows=log.rows,
-                    )  # fmt: skip
-
-    with timer("final_eval"):
-        net.eval()
-        q_all = dataset_q_values(net, data.obs, data.mask)
-        q_data = q_all.gather(1, data.action.unsqueeze(1)).squeeze(1)
-        final = {
-            **log.last,
-            "final/agreement": float((q_all.argmax(dim=1) == data.action).float().mean()),
-            "final/q_data": float(q_data.mean()),
-            "final/q_max": float(q_all.max(dim=1).values.mean()),
-        }
-    with timer("write"):
-        checkpoint = out_dir / "policy.safetensors"
-        sha = save_checkpoint(
-            checkpoint,
-            kind="policy",
-            tensors=module_tensors(net, "q."),
-            meta={
-                "config": cfg_dict, "config_hash": config_hash(cfg), "model": _model_meta(net, encoder),
-                "datasets": dataset_hashes, "dataset_episode_seeds": episode_ranges(data.episode), "parents": {},
-                "seed": seed, "steps": cfg.n_steps, "final_metrics": final, "manifest": manifest,
-            },
-        )  # fmt: skip
-        log.close()
-        clear_resume_state(resume_dir)
-    wall = time.perf_counter() - start_time
-    logger.info("trained %s policy (seed %d) in %.1f s: %s", encoder, seed, wall, checkpoint)
-    return PolicyTrainResult(
-        checkpoint=checkpoint, sha256=sha, encoder=encoder, seed=seed, steps=cfg.n_steps, final_metrics=final,
-        wall_time_s=wall, timing_s=timer.as_dict(), metrics_path=out_dir / "metrics.parquet",
-        recording_path=out_dir / "train.rrd",
-    )  # fmt: skip
-
-
-def _member_worker(
-    transitions: TransitionArrays,
-    cfg: CQLConfig,
-    encoder: str,
-    seed: int,
-    out_dir: Path,
-    dataset_hashes: dict[str, str],
-    resume: bool,
-) -> PolicyTrainResult:
-    """One ensemble member in a worker process (one torch thread)."""
-    with torch_threads(1):
-        data = transition_tensors(transitions, cfg.gamma)
-        return _train_policy_on(
-            data, cfg, encoder=encoder, seed=seed, out_dir=out_dir, dataset_hashes=dataset_hashes, resume=resume,
-            progress=False, sinks=(),
-        )  # fmt: skip
+    with run:
+        with run.phase("tensors"):
+            data = transition_tensors(transitions, cfg.gamma)
+        algo = CQLTraining(data, cfg, encoder=encoder, seeds=[seed], timer=run.timer)
+        steps = run.fit(algo, Schedule(cfg.n_steps, cfg.log_every, cfg.checkpoint_every))
+        net = algo.nets[0].eval()
+        with run.phase("final_eval"):
+            final = {**run.log.last, **final_diagnostics(net, data)}
+        meta = run.describe(model=_dims(net, encoder), steps=steps, dataset_episode_seeds=episode_ranges(data.episode), final_metrics=final)
+        keys = ("train/cql/td_loss", "train/cql/cql_term", "train/cql/q_data", "train/cql/gap", "final/agreement")
+        return run.finish(module_tensors(net, "q."), meta, summary_keys=keys)
 
 
 def train_ensemble(
     transitions: TransitionArrays,
     cfg: CQLConfig,
     *,
-    encoder: EncoderKind = "sarl",
-    seed: int = 0,
+    encoder: EncoderKind,
+    seed: int,
+    members: int,
     out_dir: str | Path,
     dataset_hashes: Mapping[str, str],
-    members: int = 4,
     resume: bool = False,
     progress: bool = True,
     sinks: Sequence[MetricSink] = (),
     threads: int | None = None,
-    workers: int = 1,
-) -> EnsembleTrainResult:
+) -> TrainResult:
     """Train ``members`` policies with seeds seed + 0 … seed + members − 1 into ``ensemble.safetensors``.
 
-    Each member is a full ``train_policy`` run in ``out_dir/member<k>/`` (own metrics and resume
-    state); the ensemble file holds their weights under the prefixes ``member<k>.``. With
-    ``resume=True`` a member whose checkpoint already exists is reused, not retrained.
+    The members train together (``CQLTraining``); member k is the policy ``train_policy`` trains
+    with seed + k. The checkpoint holds their weights under the prefixes ``member<k>.`` and the
+    quantiles of the ensemble's novelty over the training states (ESM-NE thresholds).
 
     Args:
-        transitions, cfg, encoder, seed, out_dir, dataset_hashes, resume, progress, threads:
-            as in ``train_policy``.
         members: ensemble size (the paper: 4).
-        sinks: extra sinks for every member (serial mode only).
-        workers: members trained concurrently in worker processes with one torch thread each
-            (2 uses both cores of a 2-core machine better than 2 threads for one member). A
-            member's result depends on the thread count, so change ``workers`` only together with
-            the expectation of bitwise-identical weights.
+        other arguments: as in ``train_policy``.
 
     Raises:
         CrowdlensError: bad dataset or resume state.
-        ValueError: ``members`` < 1, or ``sinks`` with ``workers`` > 1.
+        ValueError: ``members`` < 1.
     """
     if members < 1:
         raise ValueError("an ensemble needs at least one member")
-    if workers > 1 and sinks:
-        raise ValueError("extra sinks cannot be sent to worker processes; use workers=1")
-    start_time = time.perf_counter()
-    out = Path(out_dir)
-    hashes = dict(dataset_hashes)
     seeds = [seed + k for k in range(members)]
-    results: dict[int, PolicyTrainResult] = {}
-
-    def reuse(k: int) -> PolicyTrainResult | None:
-        existing = out / f"member{k}" / "policy.safetensors"
-        if not (resume and existing.is_file()):
-            return None
-        loaded = load_policy(existing)
-        meta = loaded.checkpoint.meta
-        if loaded.config != cfg or meta["seed"] != seeds[k] or meta["datasets"] != hashes or loaded.encoder != encoder:
-            return None
-        logger.info("reusing ensemble member %d from %s", k, existing)
-        return PolicyTrainResult(
-            checkpoint=existing, sha256=loaded.checkpoint.sha256, encoder=encoder, seed=seeds[k],
-            steps=int(meta["steps"]), final_metrics=dict(meta["final_metrics"]), wall_time_s=0.0, timing_s={},
-            metrics_path=existing.parent / "metrics.parquet", recording_path=existing.parent / "train.rrd",
-        )  # fmt: skip
-
-    todo = []
-    for k in range(members):
-        reused = reuse(k)
-        if reused is None:
-            todo.append(k)
-        else:
-            results[k] = reused
-
-    with torch_threads(threads):
-        if workers <= 1:
-            data = transition_tensors(transitions, cfg.gamma)
-            for k in todo:
-                results[k] = _train_policy_on(
-                    data, cfg, encoder=encoder, seed=seeds[k], out_dir=out / f"member{k}", dataset_hashes=hashes,
-                    resume=resume, progress=progress, sinks=sinks,
-                    description=f"cql {encoder} member {k + 1}/{members}",
-                )  # fmt: skip
-        else:
-            context = multiprocessing.get_context("spawn")
-            with (
-                concurrent.futures.ProcessPoolExecutor(max_workers=workers, mp_context=context) as pool,
-                TrainProgress(f"cql {encoder} ensemble", members, enabled=progress, completed=len(results)) as bar,
-            ):
-                futures = {
-                    pool.submit(
-                        _member_worker, transitions, cfg, encoder, seeds[k], out / f"member{k}", hashes, resume
-                    ): k
-                    for k in todo
-                }
-                for future in concurrent.futures.as_completed(futures):
-                    results[futures[future]] = future.result()
-                    bar.update(len(results), f"member {futures[future]} done")
-
-    ordered = tuple(results[k] for k in range(members))
-    tensors: dict[str, Tensor] = {}
-    for k, result in enumerate(ordered):
-        ckpt = read_checkpoint(result.checkpoint, kind="policy")
-        tensors.update({f"member{k}.{name[len('q.') :]}": t for name, t in ckpt.tensors.items()})
-        model = ckpt.meta["model"]
-    checkpoint = out / "ensemble.safetensors"
-    manifest = build_manifest(
-        kind="ensemble", config=to_dict(cfg), config_hash=config_hash(cfg), seed=seed, inputs=hashes,
-        extra={"encoder": encoder, "torch": torch.__version__, "members": members},
-    )  # fmt: skip
-    sha = save_checkpoint(
-        checkpoint,
+    run = TrainingRun(
         kind="ensemble",
-        tensors=tensors,
-        meta={
-            "config": to_dict(cfg), "config_hash": config_hash(cfg), "model": model, "datasets": hashes, "parents": {},
-            "dataset_episode_seeds": episode_ranges(transitions.episode), "seed": seed, "steps": cfg.n_steps,
-            "manifest": manifest,
-            "members": [
-                {"seed": r.seed, "sha256": r.sha256, "file": f"member{k}/policy.safetensors",
-                 "final_metrics": r.final_metrics}
-                for k, r in enumerate(ordered)
-            ],
-        },
-    )  # fmt: skip
-    return EnsembleTrainResult(
-        checkpoint=checkpoint, sha256=sha, members=ordered, wall_time_s=time.perf_counter() - start_time
+        out_dir=out_dir,
+        config=cfg,
+        seed=seed,
+        datasets=dataset_hashes,
+        resume=resume,
+        progress=progress,
+        sinks=sinks,
+        threads=threads,
+        label=f"cql {encoder} ensemble ×{members}",
+        identity={"encoder": encoder, "members": members},
     )
+    with run:
+        with run.phase("tensors"):
+            data = transition_tensors(transitions, cfg.gamma)
+        algo = CQLTraining(data, cfg, encoder=encoder, seeds=seeds, timer=run.timer)
+        steps = run.fit(algo, Schedule(cfg.n_steps, cfg.log_every, cfg.checkpoint_every))
+        nets = [net.eval() for net in algo.nets]
+        with run.phase("final_eval"):
+            per_member = [final_diagnostics(net, data) for net in nets]
+            novelty = dataset_novelty(nets, data).numpy()
+            quantiles = tuple(float(v) for v in np.quantile(novelty, NOVELTY_QUANTILES))
+        final = {key: float(np.mean([m[key] for m in per_member])) for key in per_member[0]}
+        meta = run.describe(
+            model=_dims(nets[0], encoder),
+            steps=steps,
+            dataset_episode_seeds=episode_ranges(data.episode),
+            final_metrics={**run.log.last, **final},
+            members=tuple(Member(seed=s, final_metrics=m) for s, m in zip(seeds, per_member, strict=True)),
+            novelty_quantiles=quantiles,
+        )
+        tensors: dict[str, Tensor] = {}
+        for k, net in enumerate(nets):
+            tensors.update(module_tensors(net, f"member{k}."))
+        return run.finish(tensors, meta, summary_keys=("final/agreement", "final/q_data"))

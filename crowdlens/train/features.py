@@ -1,6 +1,6 @@
 """The data side of training: TransitionArrays → torch tensors, batches, splits and seed streams.
 
-States become CrowdNav's ego-centric rows (``crowdlens.sim.observe.ego_rows``) once, for the
+States become CrowdNav's ego-centric rows (``crowdlens.models.inputs.ego_tensor``) once, for the
 whole dataset. Every random choice of a training run derives from its seed by name (init,
 batch at step t, split), so a run interrupted and resumed at step t draws the same batches as
 an uninterrupted one.
@@ -19,19 +19,20 @@ from torch import Tensor
 
 from crowdlens.data.loader import EPISODE_FILE_STRIDE
 from crowdlens.data.transitions import TransitionArrays
-from crowdlens.provenance import CrowdlensError
+from crowdlens.errors import CrowdlensError
+from crowdlens.models.inputs import ego_tensor
+from crowdlens.models.q_network import QNetwork
 from crowdlens.seeding import named_rng
-from crowdlens.sim.actions import N_ACTIONS, action_velocities, goal_frame_actions, quantize_velocities
-from crowdlens.sim.observe import EGO_DIM, SELF_DIM, ego_rows, goal_heading
-
-HUMAN_DIM = EGO_DIM - SELF_DIM
-"""Human features per ego row (7)."""
+from crowdlens.sim.actions import N_ACTIONS, action_velocities, goal_frame_actions
+from crowdlens.sim.observe import goal_heading, v_pref
 
 # Named random streams of a training run (``crowdlens.seeding.named_rng``).
 STREAM_INIT = "torch_init"
 STREAM_BATCH = "batch"
 STREAM_SPLIT = "heldout_split"
-STREAM_SYNTHETIC = "synthetic_data"
+
+CHUNK_SIZE = 4096
+"""Rows per no-grad forward pass when a whole dataset is evaluated."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -79,21 +80,13 @@ class TransitionTensors:
         )
 
 
-def ego_tensor(robot: NDArray[np.floating], humans: NDArray[np.floating], mask: NDArray[np.bool_]) -> Tensor:
-    """Ego rows (…, N, 13) float32 of world-frame states, padding rows zeroed (the networks' input)."""
-    rows = ego_rows(robot.astype(np.float32), humans.astype(np.float32))
-    # Padding rows are garbage after the transform; zero them so nothing non-finite survives.
-    rows = np.where(mask[..., None], rows, 0.0).astype(np.float32)
-    return torch.from_numpy(np.ascontiguousarray(rows))
-
-
 def transition_tensors(transitions: TransitionArrays, gamma: float) -> TransitionTensors:
     """Ego rows, masks and per-step discounts of every transition.
 
     Args:
         transitions: world-frame transitions (see ``TransitionArrays``).
         gamma: discount per second at v_pref; the step discount is gamma^(dt·v_pref) with v_pref
-            the robot's preferred speed (robot[:, 7]) [paper eq. 1].
+            the robot's preferred speed [paper eq. 1].
 
     Returns:
         The tensors; states are float32.
@@ -111,17 +104,16 @@ def transition_tensors(transitions: TransitionArrays, gamma: float) -> Transitio
     if world_action.min() < 0 or world_action.max() >= N_ACTIONS:
         raise CrowdlensError(f"the dataset holds action indices outside [0, {N_ACTIONS})")
     # Datasets record world-frame actions; the networks see the goal frame (sim.actions).
-    v_pref_f = transitions.robot[:, 7].astype(np.float64)
+    speed = v_pref(transitions.robot).astype(np.float64)
     heading = goal_heading(transitions.robot)
-    action = goal_frame_actions(action_velocities(world_action, v_pref_f), v_pref_f, heading)
+    action = goal_frame_actions(action_velocities(world_action, speed), speed, heading)
     for name, robot, humans, mask in (
         ("state", transitions.robot, transitions.humans, transitions.human_mask),
         ("next state", transitions.next_robot, transitions.next_humans, transitions.next_human_mask),
     ):
         if not (np.isfinite(robot).all() and np.isfinite(humans[mask]).all()):
             raise CrowdlensError(f"the dataset holds a non-finite {name}")
-    v_pref = transitions.robot[:, 7].astype(np.float64)
-    discount = np.power(gamma, transitions.dt * v_pref).astype(np.float32)
+    discount = np.power(gamma, transitions.dt * speed).astype(np.float32)
 
     return TransitionTensors(
         obs=ego_tensor(transitions.robot, transitions.humans, transitions.human_mask),
@@ -184,7 +176,7 @@ def episode_split(episode: NDArray[np.integer] | Tensor, fraction: float, seed: 
     return ~heldout, heldout
 
 
-def episode_ranges(episode: NDArray[np.integer] | Tensor) -> list[list[int]]:
+def episode_ranges(episode: NDArray[np.integer] | Tensor) -> tuple[tuple[int, int], ...]:
     """The dataset's episode seeds as sorted, merged half-open ranges [[start, stop), …].
 
     Checkpoints record them so an evaluation can refuse test seeds the model was trained on.
@@ -198,7 +190,7 @@ def episode_ranges(episode: NDArray[np.integer] | Tensor) -> list[list[int]]:
             ranges[-1][1] = value + 1
         else:
             ranges.append([value, value + 1])
-    return ranges
+    return tuple((start, stop) for start, stop in ranges)
 
 
 def in_chunks(fn: Callable[[Tensor], Tensor], index: Tensor, chunk_size: int) -> Tensor:
@@ -210,106 +202,13 @@ def in_chunks(fn: Callable[[Tensor], Tensor], index: Tensor, chunk_size: int) ->
     return torch.cat(outputs, dim=0)
 
 
-# --------------------------------------------------------------------------- synthetic data
+def dataset_q_values(net: QNetwork, obs: Tensor, mask: Tensor, chunk_size: int = CHUNK_SIZE) -> Tensor:
+    """Q(s, ·) (M, A) of a whole dataset's states, in no-grad chunks."""
+    index = torch.arange(obs.shape[0])
+    return in_chunks(lambda idx: net.q_values(obs[idx], mask[idx]), index, chunk_size)
 
 
-def synthetic_transitions(
-    n_episodes: int,
-    *,
-    n_humans: int = 4,
-    seed: int = 0,
-    dt: float = 0.25,
-    max_steps: int = 100,
-    radius: float = 4.0,
-) -> TransitionArrays:
-    """A circle-crossing-like dataset for tests and benchmarks (no simulator, no ORCA).
-
-    The robot starts on a circle of ``radius`` and heads for the opposite point with the
-    quantized goal direction plus noise (so the data covers a few actions per state); humans
-    cross the circle at constant noisy velocity without reacting. Episodes end at the goal
-    (reward 1, terminal), in a collision (−0.25, terminal) or after ``max_steps`` (timeout).
-    The data is only shaped like CrowdNav's: use the simulator's rollouts for experiments.
-    """
-    rng = named_rng(seed, STREAM_SYNTHETIC)
-    e = n_episodes
-    angle = rng.uniform(0, 2 * np.pi, size=e)
-    r_pos = np.stack([radius * np.cos(angle), radius * np.sin(angle)], -1)
-    r_goal = -r_pos
-    h_angle = rng.uniform(0, 2 * np.pi, size=(e, n_humans))
-    h_pos = np.stack([radius * np.cos(h_angle), radius * np.sin(h_angle)], -1) + rng.normal(0, 0.3, (e, n_humans, 2))
-    h_speed = rng.uniform(0.5, 1.5, size=(e, n_humans, 1))
-    h_target = radius * np.stack([np.cos(h_angle + np.pi), np.sin(h_angle + np.pi)], -1)
-    h_target = h_target + rng.normal(0, 1.5, h_target.shape)
-    h_dir = h_target - h_pos
-    h_vel = h_dir / np.linalg.norm(h_dir, axis=-1, keepdims=True) * h_speed
-    r_speed = rng.uniform(0.5, 1.0, size=(e, 1))
-    r_vel = np.zeros((e, 2))
-    alive = np.ones(e, dtype=bool)
-    rows: dict[str, list[NDArray[np.generic]]] = {k: [] for k in ("robot", "humans", "action", "reward",
-                                                                   "next_robot", "next_humans", "terminal",
-                                                                   "timeout", "episode", "step")}  # fmt: skip
-
-    def robot_state(
-        pos: NDArray[np.float64], vel: NDArray[np.float64], goal: NDArray[np.float64]
-    ) -> NDArray[np.float64]:
-        n = pos.shape[0]
-        return np.concatenate([pos, vel, np.full((n, 1), 0.3), goal, np.ones((n, 1)), np.zeros((n, 1))], axis=-1)
-
-    for t in range(max_steps):
-        alive_idx = np.flatnonzero(alive)
-        if alive_idx.size == 0:
-            break
-        pos, vel = r_pos[alive_idx], r_vel[alive_idx]
-        to_goal = r_goal[alive_idx] - pos
-        dist = np.linalg.norm(to_goal, axis=-1, keepdims=True)
-        hp, hv = h_pos[alive_idx], h_vel[alive_idx]
-        desired = to_goal / np.maximum(dist, 1e-9) * np.minimum(r_speed[alive_idx], dist / dt)
-        # A crude expert: repulsion from humans closer than 2 m, then action noise.
-        away = pos[:, None, :] - hp  # (E, H, 2)
-        d_h = np.linalg.norm(away, axis=-1, keepdims=True)
-        desired = desired + (away / np.maximum(d_h, 1e-6) ** 2 * (d_h < 2.0)).sum(axis=1)
-        desired = desired + rng.normal(0, 0.2, desired.shape)
-        action = quantize_velocities(desired, 1.0)
-        new_vel = action_velocities(action, 1.0)
-        new_pos = pos + new_vel * dt
-        new_hv = hv + rng.normal(0, 0.05, hv.shape)
-        new_hp = hp + new_hv * dt
-        reached = np.linalg.norm(r_goal[alive_idx] - new_pos, axis=-1) < 0.3
-        collided = (np.linalg.norm(new_hp - new_pos[:, None, :], axis=-1) < 0.6).any(axis=-1) & ~reached
-        timeout = ~(reached | collided) & (t == max_steps - 1)
-        robot_now = robot_state(pos, vel, r_goal[alive_idx])
-        humans_now = np.concatenate([hp, hv, np.full(hp.shape[:-1] + (1,), 0.3)], axis=-1)
-        rows["robot"].append(robot_now)
-        rows["humans"].append(humans_now)
-        rows["action"].append(action)
-        rows["reward"].append(np.where(reached, 1.0, np.where(collided, -0.25, 0.0)))
-        rows["next_robot"].append(robot_state(new_pos, new_vel, r_goal[alive_idx]))
-        rows["next_humans"].append(np.concatenate([new_hp, new_hv, np.full(hp.shape[:-1] + (1,), 0.3)], axis=-1))
-        rows["terminal"].append(reached | collided)
-        rows["timeout"].append(timeout)
-        rows["episode"].append(alive_idx.astype(np.int64))
-        rows["step"].append(np.full(alive_idx.size, t, dtype=np.int64))
-        r_pos[alive_idx], r_vel[alive_idx] = new_pos, new_vel
-        h_pos[alive_idx], h_vel[alive_idx] = new_hp, new_hv
-        alive[alive_idx[reached | collided]] = False
-
-    cat = {k: np.concatenate(v, axis=0) for k, v in rows.items()}
-    order = np.lexsort((cat["step"], cat["episode"]))
-    cat = {k: v[order] for k, v in cat.items()}
-    m = order.size
-    mask = np.ones((m, n_humans), dtype=bool)
-    return TransitionArrays(
-        robot=cat["robot"].astype(np.float32),
-        humans=cat["humans"].astype(np.float32),
-        human_mask=mask,
-        action=cat["action"].astype(np.int64),
-        reward=cat["reward"].astype(np.float32),
-        next_robot=cat["next_robot"].astype(np.float32),
-        next_humans=cat["next_humans"].astype(np.float32),
-        next_human_mask=mask.copy(),
-        terminal=cat["terminal"].astype(bool),
-        timeout=cat["timeout"].astype(bool),
-        episode=cat["episode"].astype(np.int64),
-        step=cat["step"].astype(np.int64),
-        dt=dt,
-    )
+def dataset_latents(net: QNetwork, obs: Tensor, mask: Tensor, chunk_size: int = CHUNK_SIZE) -> Tensor:
+    """h = f_θ(s) (M, latent_dim) of a whole dataset's states, in no-grad chunks."""
+    index = torch.arange(obs.shape[0])
+    return in_chunks(lambda idx: net.latent(obs[idx], mask[idx]), index, chunk_size)

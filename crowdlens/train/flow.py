@@ -17,45 +17,31 @@ detector threshold δ = m + kσ (paper §V.B).
 Metrics (one row per evaluation, all NLLs in nats of h, i.e. −log p(h | a)):
 ``train/flow/nll_batch`` (mean training-batch NLL since the last row, jittered inputs),
 ``train/flow/heldout_nll``, ``train/flow/best_heldout_nll``, ``train/flow/lr``,
-``train/flow/grad_norm``; at the end ``final/flow/{train_nll, heldout_nll, m, sigma,
-heldout_mean_energy}`` of the kept state.
+``train/flow/grad_norm`` (mean since the last row); at the end ``final/flow/{train_nll,
+heldout_nll, m, sigma, heldout_mean_energy}`` of the kept state.
 """
 
 from __future__ import annotations
 
 import copy
-import logging
 import math
-import time
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import torch
 from torch import Tensor
 
-from crowdlens.config import config_hash, from_dict, to_dict
+from crowdlens.config import FlowConfig
 from crowdlens.data.transitions import TransitionArrays
+from crowdlens.models.build import build_flow
 from crowdlens.models.flow import LatentFlow
-from crowdlens.provenance import CrowdlensError, build_manifest
 from crowdlens.sim.actions import N_ACTIONS
-from crowdlens.train.checkpoint import (
-    Checkpoint,
-    clear_resume_state,
-    load_module_tensors,
-    load_resume_state,
-    module_tensors,
-    read_checkpoint,
-    require_parent,
-    run_fingerprint,
-    save_checkpoint,
-    save_resume_state,
-)
-from crowdlens.train.config import FlowConfig
-from crowdlens.train.cql import CHUNK_SIZE, LoadedPolicy, dataset_latents, policy_from_checkpoint
+from crowdlens.train.artifacts import EnergyStats, LoadedPolicy, ModelDims, load_policy, parent_of
+from crowdlens.train.checkpoint import load_module_tensors, module_tensors
 from crowdlens.train.features import (
+    CHUNK_SIZE,
     batch_indices,
+    dataset_latents,
     episode_ranges,
     episode_split,
     in_chunks,
@@ -63,37 +49,13 @@ from crowdlens.train.features import (
     torch_init_scope,
     transition_tensors,
 )
-from crowdlens.train.sinks import (
-    MetricSink,
-    MetricsLog,
-    ParquetSink,
-    PhaseTimer,
-    RerunSink,
-    TrainProgress,
-    format_status,
-    torch_threads,
-)
-
-logger = logging.getLogger(__name__)
+from crowdlens.train.loop import LoopState, Schedule, TrainingRun, TrainResult
+from crowdlens.train.sinks import MetricSink, PhaseTimer
 
 STREAM_JITTER = "flow_jitter"
 
 
 # --------------------------------------------------------------------------- functional core
-
-
-def build_flow(latent_dim: int, cfg: FlowConfig, n_actions: int = N_ACTIONS) -> LatentFlow:
-    """The conditional spline flow sized by ``cfg`` (uses torch's global RNG)."""
-    return LatentFlow(
-        latent_dim=latent_dim,
-        n_actions=n_actions,
-        num_layers=cfg.num_layers,
-        hidden_features=cfg.hidden_features,
-        num_blocks=cfg.num_blocks,
-        num_bins=cfg.num_bins,
-        tail_bound=cfg.tail_bound,
-        context_dim=cfg.context_dim,
-    )
 
 
 def latent_standardization(latents: Tensor, min_std: float) -> tuple[Tensor, Tensor]:
@@ -126,124 +88,95 @@ def dataset_energies(flow: LatentFlow, latents: Tensor, actions: Tensor, chunk_s
     return in_chunks(lambda idx: flow.energy(latents[idx], actions[idx]), index, chunk_size)
 
 
-@dataclass(frozen=True, slots=True)
-class EnergyStats:
-    """Statistics of E = −log p(h, a) over the flow's training pairs (nats).
-
-    Attributes:
-        m: mean of E (the paper's m).
-        sigma: std of E (the paper's σ).
-        e_min: smallest E.
-        e_max: largest E.
-    """
-
-    m: float
-    sigma: float
-    e_min: float
-    e_max: float
-
-    def threshold(self, k: float) -> float:
-        """δ = m + kσ (nats)."""
-        return self.m + k * self.sigma
-
-    @property
-    def mean(self) -> float:
-        """Alias of ``m``."""
-        return self.m
-
-    @property
-    def std(self) -> float:
-        """Alias of ``sigma``."""
-        return self.sigma
-
-    @staticmethod
-    def of(energies: Tensor) -> EnergyStats:
-        """The statistics of a (M,) tensor of energies."""
-        values = energies.to(torch.float64)
-        return EnergyStats(
-            m=float(values.mean()),
-            sigma=float(values.std(correction=0)),
-            e_min=float(values.min()),
-            e_max=float(values.max()),
-        )
+def mean_nll(flow: LatentFlow, latents: Tensor, actions: Tensor) -> float:
+    """−mean log p(h | a) over pairs (nats), in no-grad chunks."""
+    index = torch.arange(latents.shape[0])
+    return float(in_chunks(lambda idx: -flow.log_prob(latents[idx], actions[idx]), index, CHUNK_SIZE).mean())
 
 
-# --------------------------------------------------------------------------- results and loading
+# --------------------------------------------------------------------------- the step
 
 
-@dataclass(frozen=True, slots=True)
-class FlowTrainResult:
-    """What ``train_flow`` produced.
+class FlowTraining:
+    """Maximum likelihood on jittered standardized latents with held-out early stopping."""
 
-    Attributes:
-        checkpoint: the ``flow.safetensors`` file.
-        sha256: its sha256.
-        steps: steps run (≤ max_steps; early stopping), best_step: the kept state's step.
-        train_nll, heldout_nll: −mean log p(h | a) of the kept state (nats).
-        stats: E statistics over the training pairs (m, σ …).
-        heldout_mean_energy: mean E over the held-out pairs.
-        wall_time_s, timing_s: seconds in total and per phase.
-    """
+    status_keys = ("train/flow/nll_batch", "train/flow/heldout_nll")
 
-    checkpoint: Path
-    sha256: str
-    steps: int
-    best_step: int
-    train_nll: float
-    heldout_nll: float
-    stats: EnergyStats
-    heldout_mean_energy: float
-    wall_time_s: float
-    timing_s: dict[str, float]
-    metrics_path: Path
-    recording_path: Path
+    def __init__(
+        self,
+        flow: LatentFlow,
+        cfg: FlowConfig,
+        *,
+        seed: int,
+        z_train: Tensor,
+        a_train: Tensor,
+        h_held: Tensor,
+        a_held: Tensor,
+        timer: PhaseTimer,
+    ) -> None:
+        self.flow, self.cfg, self.seed, self.timer = flow, cfg, seed, timer
+        self.z_train, self.a_train, self.h_held, self.a_held = z_train, a_train, h_held, a_held
+        self.optimizer = torch.optim.Adam(flow.parameters(), lr=cfg.lr, fused=True)
+        # the batch loss is in z units; adding Σ log s puts it in h units like the held-out NLL
+        self.log_det_std = float(torch.log(flow.latent_std).sum())
+        self.best_state = copy.deepcopy(flow.state_dict())
+        self.best_nll, self.best_step, self.bad_evals = math.inf, 0, 0
 
-    def summary(self) -> dict[str, Any]:
-        """A flat, printable summary."""
+    def update(self, step: int) -> Mapping[str, Tensor]:
+        cfg = self.cfg
+        with self.timer("sample"):
+            idx = batch_indices(self.seed, step, int(self.z_train.shape[0]), cfg.batch_size)
+            z = self.z_train[idx]
+            if cfg.jitter > 0:
+                noise_gen = torch.Generator().manual_seed(stream_seed(self.seed, STREAM_JITTER, step))
+                z = z + cfg.jitter * torch.randn(z.shape, generator=noise_gen)
+            for group in self.optimizer.param_groups:
+                group["lr"] = cosine_lr(step, cfg.max_steps, cfg.lr, cfg.lr_final)
+        with self.timer("forward"):
+            loss = flow_nll(self.flow, z, self.a_train[idx])
+        with self.timer("backward"):
+            self.optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+        with self.timer("optimizer"):
+            grad_norm = torch.nn.utils.clip_grad_norm_(self.flow.parameters(), cfg.grad_clip_norm)
+            self.optimizer.step()
+        return {"loss": loss.detach(), "grad_norm": grad_norm.detach()}
+
+    def log_row(self, step: int, means: dict[str, float]) -> dict[str, float]:
+        with self.timer("eval"):
+            self.flow.eval()
+            held = mean_nll(self.flow, self.h_held, self.a_held)
+            self.flow.train()
+        if held < self.best_nll:
+            self.best_nll, self.best_step, self.bad_evals = held, step, 0
+            self.best_state = copy.deepcopy(self.flow.state_dict())
+        else:
+            self.bad_evals += 1
         return {
-            "kind": "flow",
-            "steps": self.steps,
-            "best_step": self.best_step,
-            "train_nll": round(self.train_nll, 3),
-            "heldout_nll": round(self.heldout_nll, 3),
-            "m": round(self.stats.m, 3),
-            "sigma": round(self.stats.sigma, 3),
-            "wall_time_s": round(self.wall_time_s, 1),
-            "checkpoint": str(self.checkpoint),
+            "train/flow/nll_batch": means["loss"] + self.log_det_std,
+            "train/flow/heldout_nll": held,
+            "train/flow/best_heldout_nll": self.best_nll,
+            "train/flow/lr": self.optimizer.param_groups[0]["lr"],
+            "train/flow/grad_norm": means["grad_norm"],
         }
 
+    def stopped(self) -> bool:
+        return self.bad_evals >= self.cfg.patience
 
-@dataclass(frozen=True, slots=True)
-class LoadedFlow:
-    """A flow rebuilt from its checkpoint (eval mode), with its energy statistics."""
+    def state(self) -> LoopState:
+        best = {f"best.{k}": v.detach().clone().contiguous() for k, v in self.best_state.items()}
+        return LoopState(
+            tensors={**module_tensors(self.flow, "flow."), **best},
+            optimizer=self.optimizer.state_dict(),
+            extra={"best_nll": self.best_nll, "best_step": self.best_step, "bad_evals": self.bad_evals},
+        )
 
-    flow: LatentFlow
-    config: FlowConfig
-    stats: EnergyStats
-    checkpoint: Checkpoint
-
-
-def _as_checkpoint(policy: str | Path | Checkpoint, kind: str) -> Checkpoint:
-    return policy if isinstance(policy, Checkpoint) else read_checkpoint(policy, kind=kind)
-
-
-def load_flow(path: str | Path, *, policy: str | Path | Checkpoint) -> LoadedFlow:
-    """Read a ``flow`` checkpoint and rebuild it; refuse it unless built on ``policy``.
-
-    Raises:
-        CrowdlensError: not a flow checkpoint, or another policy was its parent.
-    """
-    ckpt = read_checkpoint(path, kind="flow")
-    require_parent(ckpt, "policy", _as_checkpoint(policy, "policy"))
-    try:
-        cfg = from_dict(FlowConfig, ckpt.meta["config"])
-        model = ckpt.meta["model"]
-        stats = EnergyStats(**ckpt.meta["energy_stats"])
-    except (KeyError, TypeError, ValueError) as error:
-        raise CrowdlensError(f"the flow checkpoint's config cannot be rebuilt: {error}") from error
-    flow = build_flow(int(model["latent_dim"]), cfg, int(model["n_actions"]))
-    load_module_tensors(flow, ckpt.tensors, "flow.")
-    return LoadedFlow(flow=flow.eval(), config=cfg, stats=stats, checkpoint=ckpt)
+    def restore(self, state: LoopState) -> None:
+        load_module_tensors(self.flow, state.tensors, "flow.")
+        self.best_state = {k[len("best.") :]: v for k, v in state.tensors.items() if k.startswith("best.")}
+        self.optimizer.load_state_dict(state.optimizer)
+        self.best_nll = float(state.extra["best_nll"])
+        self.best_step, self.bad_evals = int(state.extra["best_step"]), int(state.extra["bad_evals"])
 
 
 # --------------------------------------------------------------------------- training shell
@@ -254,14 +187,14 @@ def train_flow(
     transitions: TransitionArrays,
     cfg: FlowConfig,
     *,
-    seed: int = 0,
+    seed: int,
     out_dir: str | Path,
     dataset_hashes: Mapping[str, str],
     resume: bool = False,
     progress: bool = True,
     sinks: Sequence[MetricSink] = (),
     threads: int | None = None,
-) -> FlowTrainResult:
+) -> TrainResult:
     """Fit the flow on the frozen policy's latents; write ``flow.safetensors`` and the metrics.
 
     Args:
@@ -271,194 +204,72 @@ def train_flow(
         seed: root seed (split, initialisation, batches, jitter).
         out_dir: run directory.
         dataset_hashes: dataset file name → sha256.
-        resume: continue from ``out_dir/resume`` if present.
+        resume: continue from the saved state if present.
         progress: progress bar on stderr.
         sinks: extra metric sinks.
-        threads: ``torch.set_num_threads`` for the run.
+        threads: torch threads (None: the free cores).
 
     Raises:
         CrowdlensError: bad checkpoint, dataset or resume state.
     """
-    with torch_threads(threads):
-        policy = policy_from_checkpoint(read_checkpoint(policy_checkpoint, kind="policy"))
-        return _train_flow(
-            policy, transitions, cfg, seed=seed, out_dir=Path(out_dir), dataset_hashes=dict(dataset_hashes),
-            resume=resume, progress=progress, sinks=sinks,
-        )  # fmt: skip
-
-
-def _train_flow(
-    policy: LoadedPolicy,
-    transitions: TransitionArrays,
-    cfg: FlowConfig,
-    *,
-    seed: int,
-    out_dir: Path,
-    dataset_hashes: dict[str, str],
-    resume: bool,
-    progress: bool,
-    sinks: Sequence[MetricSink],
-) -> FlowTrainResult:
-    start_time = time.perf_counter()
-    timer = PhaseTimer()
-    with timer("latents"):
-        data = transition_tensors(transitions, policy.config.gamma)
-        latents = dataset_latents(policy.net, data.obs, data.mask)  # (M, D)
-    train_mask, held_mask = episode_split(data.episode, cfg.heldout_fraction, seed)
-    mean, std = latent_standardization(latents[train_mask], cfg.min_std)
-    log_prior = action_log_prior(data.action[train_mask], N_ACTIONS)
-
-    cfg_dict = to_dict(cfg)
-    parent = policy.checkpoint.parent_record()
-    fingerprint = run_fingerprint(kind="flow", config=cfg_dict, seed=seed, datasets=dataset_hashes, parent=parent)
-    manifest = build_manifest(
-        kind="flow", config=cfg_dict, config_hash=config_hash(cfg), seed=seed,
-        inputs={**dataset_hashes, "policy": policy.checkpoint.sha256}, extra={"torch": torch.__version__},
-    )  # fmt: skip
-    log = MetricsLog(
-        [
-            ParquetSink(out_dir / "metrics.parquet", manifest),
-            RerunSink(
-                out_dir / "train.rrd", recording_id=f"flow-{config_hash(cfg)}-s{seed}-{policy.checkpoint.sha256[:8]}"
-            ),
-            *sinks,
-        ]
+    policy: LoadedPolicy = load_policy(policy_checkpoint)
+    run = TrainingRun(
+        kind="flow",
+        out_dir=out_dir,
+        config=cfg,
+        seed=seed,
+        datasets=dataset_hashes,
+        parents={"policy": parent_of(policy.checkpoint)},
+        resume=resume,
+        progress=progress,
+        sinks=sinks,
+        threads=threads,
     )
-    with torch_init_scope(seed):
-        flow = build_flow(latents.shape[1], cfg)
-    flow.set_statistics(mean, std, log_prior)
-    optimizer = torch.optim.Adam(flow.parameters(), lr=cfg.lr, fused=True)
+    with run:
+        with run.phase("latents"):
+            data = transition_tensors(transitions, policy.config.gamma)
+            latents = dataset_latents(policy.net, data.obs, data.mask)  # (M, D)
+        train_mask, held_mask = episode_split(data.episode, cfg.heldout_fraction, seed)
+        mean, std = latent_standardization(latents[train_mask], cfg.min_std)
+        with torch_init_scope(seed):
+            flow = build_flow(latents.shape[1], cfg)
+        flow.set_statistics(mean, std, action_log_prior(data.action[train_mask], N_ACTIONS))
+        algo = FlowTraining(
+            flow,
+            cfg,
+            seed=seed,
+            z_train=flow.standardize(latents[train_mask]),
+            a_train=data.action[train_mask],
+            h_held=latents[held_mask],
+            a_held=data.action[held_mask],
+            timer=run.timer,
+        )
+        steps = run.fit(algo, Schedule(cfg.max_steps, cfg.eval_every, cfg.eval_every))
 
-    z_train = flow.standardize(latents[train_mask])
-    a_train = data.action[train_mask]
-    h_held, a_held = latents[held_mask], data.action[held_mask]
-    h_train_eval, a_train_eval = latents[train_mask], a_train
-
-    def nll(h: Tensor, a: Tensor) -> float:
-        index = torch.arange(h.shape[0])
-        return float(in_chunks(lambda idx: -flow.log_prob(h[idx], a[idx]), index, CHUNK_SIZE).mean())
-
-    resume_dir = out_dir / "resume"
-    start_step, best_nll, best_step, bad_evals = 0, math.inf, 0, 0
-    best_state = copy.deepcopy(flow.state_dict())
-    if not resume:
-        clear_resume_state(resume_dir)
-    state = load_resume_state(resume_dir, fingerprint=fingerprint) if resume else None
-    if state is not None:
-        load_module_tensors(flow, state.tensors, "flow.")
-        best_state = {k[len("best.") :]: v for k, v in state.tensors.items() if k.startswith("best.")}
-        optimizer.load_state_dict(state.optimizer)
-        start_step = state.step
-        best_nll = float(state.extra["best_nll"])
-        best_step, bad_evals = int(state.extra["best_step"]), int(state.extra["bad_evals"])
-        log.replay(state.rows)
-        logger.info("resuming flow in %s at step %d", out_dir, start_step)
-
-    n_train = int(z_train.shape[0])
-    log_det_std = float(torch.log(std).sum())
-    step = start_step
-    loss_sum = torch.zeros(())
-    loss_count = 0
-    stopped = bad_evals >= cfg.patience
-    with TrainProgress("flow", cfg.max_steps, enabled=progress, completed=start_step) as bar:
-        while step < cfg.max_steps and not stopped:
-            with timer("sample"):
-                idx = batch_indices(seed, step, n_train, cfg.batch_size)
-                z = z_train[idx]
-                if cfg.jitter > 0:
-                    noise_gen = torch.Generator().manual_seed(stream_seed(seed, STREAM_JITTER, step))
-                    z = z + cfg.jitter * torch.randn(z.shape, generator=noise_gen)
-                for group in optimizer.param_groups:
-                    group["lr"] = cosine_lr(step, cfg.max_steps, cfg.lr, cfg.lr_final)
-            with timer("forward"):
-                loss = flow_nll(flow, z, a_train[idx])
-            with timer("backward"):
-                optimizer.zero_grad(set_to_none=True)
-                loss.backward()
-            with timer("optimizer"):
-                grad_norm = torch.nn.utils.clip_grad_norm_(flow.parameters(), cfg.grad_clip_norm)
-                optimizer.step()
-            loss_sum = loss_sum + loss.detach()
-            loss_count += 1
-            step += 1
-            if step % cfg.eval_every == 0 or step == cfg.max_steps:
-                with timer("eval"):
-                    flow.eval()
-                    held = nll(h_held, a_held)
-                    flow.train()
-                if held < best_nll:
-                    best_nll, best_step, bad_evals = held, step, 0
-                    best_state = copy.deepcopy(flow.state_dict())
-                else:
-                    bad_evals += 1
-                stopped = bad_evals >= cfg.patience
-                log.write(step, {
-                    # the batch loss is in z units; adding Σ log s puts it in h units like the held-out NLL
-                    "train/flow/nll_batch": float(loss_sum) / max(loss_count, 1) + log_det_std,
-                    "train/flow/heldout_nll": held,
-                    "train/flow/best_heldout_nll": best_nll,
-                    "train/flow/lr": optimizer.param_groups[0]["lr"],
-                    "train/flow/grad_norm": float(grad_norm),
-                })  # fmt: skip
-                loss_sum, loss_count = torch.zeros(()), 0
-                bar.update(step, format_status(log.last, ("train/flow/nll_batch", "train/flow/heldout_nll")))
-                if step < cfg.max_steps and not stopped:
-                    with timer("checkpoint"):
-                        save_resume_state(
-                            resume_dir, fingerprint=fingerprint, step=step,
-                            tensors={**module_tensors(flow, "flow."),
-                                     **{f"best.{k}": v.detach().clone().contiguous() for k, v in best_state.items()}},
-                            optimizer=optimizer.state_dict(), rows=log.rows,
-                            extra={"best_nll": best_nll, "best_step": best_step, "bad_evals": bad_evals},
-                        )  # fmt: skip
-    if stopped:
-        logger.info("flow: held-out NLL did not improve for %d evaluations; stopped at step %d", cfg.patience, step)
-
-    flow.load_state_dict(best_state)
-    flow.eval()
-    with timer("labels"):
-        energies = dataset_energies(flow, latents, data.action)
-        stats = EnergyStats.of(energies[train_mask])
-        train_nll = nll(h_train_eval, a_train_eval)
-        held_nll = nll(h_held, a_held)
-    final = {
-        "final/flow/train_nll": train_nll,
-        "final/flow/heldout_nll": held_nll,
-        "final/flow/m": stats.m,
-        "final/flow/sigma": stats.sigma,
-        "final/flow/heldout_mean_energy": float(energies[held_mask].mean()),
-    }
-    log.write(step, final)
-    with timer("write"):
-        checkpoint = out_dir / "flow.safetensors"
-        sha = save_checkpoint(
-            checkpoint,
-            kind="flow",
-            tensors=module_tensors(flow, "flow."),
-            meta={
-                "config": cfg_dict, "config_hash": config_hash(cfg),
-                "model": {"latent_dim": int(latents.shape[1]), "n_actions": N_ACTIONS,
-                          "encoder": policy.encoder},
-                "datasets": dataset_hashes, "dataset_episode_seeds": episode_ranges(data.episode),
-                "parents": {"policy": parent}, "seed": seed, "steps": step,
-                "best_step": best_step, "energy_stats": _stats_dict(stats),
-                "standardization": {"mean": mean.tolist(), "std": std.tolist()},
-                "log_prior": log_prior.tolist(),
-                "heldout_episodes": sorted(int(e) for e in torch.unique(data.episode[held_mask]).tolist()),
-                "final_metrics": final, "manifest": manifest,
-            },
-        )  # fmt: skip
-        log.close()
-        clear_resume_state(resume_dir)
-    wall = time.perf_counter() - start_time
-    logger.info("trained flow in %.1f s (held-out NLL %.3f): %s", wall, held_nll, checkpoint)
-    return FlowTrainResult(
-        checkpoint=checkpoint, sha256=sha, steps=step, best_step=best_step, train_nll=train_nll,
-        heldout_nll=held_nll, stats=stats, heldout_mean_energy=final["final/flow/heldout_mean_energy"],
-        wall_time_s=wall, timing_s=timer.as_dict(), metrics_path=out_dir / "metrics.parquet",
-        recording_path=out_dir / "train.rrd",
-    )  # fmt: skip
-
-
-def _stats_dict(stats: EnergyStats) -> dict[str, float]:
-    return {"m": stats.m, "sigma": stats.sigma, "e_min": stats.e_min, "e_max": stats.e_max}
+        flow.load_state_dict(algo.best_state)
+        flow.eval()
+        with run.phase("labels"):
+            energies = dataset_energies(flow, latents, data.action)
+            stats = EnergyStats.of(energies[train_mask])
+            final = {
+                "final/flow/train_nll": mean_nll(flow, latents[train_mask], data.action[train_mask]),
+                "final/flow/heldout_nll": mean_nll(flow, latents[held_mask], data.action[held_mask]),
+                "final/flow/m": stats.m,
+                "final/flow/sigma": stats.sigma,
+                "final/flow/heldout_mean_energy": float(energies[held_mask].mean()),
+            }
+        run.log.write(steps, final)
+        meta = run.describe(
+            model=ModelDims(latent_dim=int(latents.shape[1]), n_actions=N_ACTIONS, encoder=policy.encoder),
+            steps=steps,
+            dataset_episode_seeds=episode_ranges(data.episode),
+            final_metrics=final,
+            energy=stats,
+            heldout_episodes=tuple(sorted(int(e) for e in torch.unique(data.episode[held_mask]).tolist())),
+            best_step=algo.best_step,
+        )
+        return run.finish(
+            module_tensors(flow, "flow."),
+            meta,
+            summary_keys=("final/flow/train_nll", "final/flow/heldout_nll", "final/flow/m", "final/flow/sigma"),
+        )

@@ -1,4 +1,4 @@
-"""Training output and run-time plumbing: metric sinks, the progress bar, phase timers, threads.
+"""Training output: metric sinks, the metrics log, running means, the progress bar and phase timers.
 
 A training loop hands ``(step, {name: value})`` rows to a ``MetricsLog``, which keeps them (they
 are part of a resumable state) and forwards them to injected sinks. ``ParquetSink`` writes the
@@ -205,9 +205,7 @@ class TrainProgress:
                 transient=False,
             )
             self._progress.start()
-            self._task = self._progress.add_task(
-                self._description, total=self._total, completed=self._completed, status=""
-            )
+            self._task = self._progress.add_task(self._description, total=self._total, completed=self._completed, status="")
         return self
 
     def update(self, completed: int, status: str = "") -> None:
@@ -218,20 +216,6 @@ class TrainProgress:
     def __exit__(self, *exc: object) -> None:
         if self._progress is not None:
             self._progress.stop()
-
-
-@contextlib.contextmanager
-def torch_threads(threads: int | None) -> Iterator[None]:
-    """Run the block with ``torch.set_num_threads(threads)`` (None: leave it), then restore."""
-    if threads is None:
-        yield
-        return
-    previous = torch.get_num_threads()
-    torch.set_num_threads(threads)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(previous)
 
 
 def format_status(metrics: Mapping[str, float], names: Sequence[str]) -> str:

@@ -50,9 +50,7 @@ def episode_blueprint(*, half_extent: float = 6.0, playback_fps: float = 4.0) ->
     )
 
 
-def save_blueprint(
-    directory: str | Path, *, blueprint: rrb.Blueprint | None = None, application_id: str = APPLICATION_ID
-) -> Path:
+def save_blueprint(directory: str | Path, *, blueprint: rrb.Blueprint | None = None, application_id: str = APPLICATION_ID) -> Path:
     """Save the blueprint once as ``crowdlens.rbl`` in ``directory`` (atomically).
 
     Opening the .rbl together with the episode files (``rerun DIR/*.rrd DIR/crowdlens.rbl``)

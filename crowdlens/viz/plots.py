@@ -174,8 +174,16 @@ def tradeoff_figure(panels: Sequence[TradeoffPanel]) -> Figure:
                     ax.annotate(p.label, (p.rt, 100 * p.cr), textcoords="offset points", xytext=(4, 3), fontsize=6, color=curve.color)
             for m in panel.markers:
                 face = "none" if m.hollow else m.color
-                ax.plot([m.rt], [100 * m.cr], linestyle="none", marker=m.marker, markersize=7,
-                        markerfacecolor=face, markeredgecolor=m.color, label=m.name)  # fmt: skip
+                ax.plot(
+                    [m.rt],
+                    [100 * m.cr],
+                    linestyle="none",
+                    marker=m.marker,
+                    markersize=7,
+                    markerfacecolor=face,
+                    markeredgecolor=m.color,
+                    label=m.name,
+                )
             if panel.cr_level is not None:
                 ax.axhline(100 * panel.cr_level, color="0.5", linestyle=":", linewidth=0.8, label=f"CR = {100 * panel.cr_level:g} %")
             ax.set_xlabel("RT: navigation time of successful episodes [s]")
@@ -216,8 +224,15 @@ def _time_labels(ax: Axes, xy: NDArray[np.float64], dt: float | None, every_s: f
     stride = max(1, int(round(every_s / dt))) if dt else 8
     for step in range(0, len(xy), stride):
         text = f"{step * dt:g}" if dt else str(step)
-        ax.annotate(text, xy[step], textcoords="offset points", xytext=(4, 4), fontsize=6, color="0.1",
-                    bbox={"boxstyle": "round,pad=0.1", "facecolor": "white", "edgecolor": "none", "alpha": 0.7})  # fmt: skip
+        ax.annotate(
+            text,
+            xy[step],
+            textcoords="offset points",
+            xytext=(4, 4),
+            fontsize=6,
+            color="0.1",
+            bbox={"boxstyle": "round,pad=0.1", "facecolor": "white", "edgecolor": "none", "alpha": 0.7},
+        )
 
 
 def trajectories_figure(panels: Sequence[TrajectoryPanel]) -> Figure:
@@ -269,8 +284,7 @@ def latent_figure(train_xy: NDArray[np.float64] | None, paths: Sequence[LatentPa
         fig = Figure(figsize=(4.6, 4.4), layout="constrained")
         ax = fig.subplots()
         if train_xy is not None and len(train_xy):
-            ax.scatter(train_xy[:, 0], train_xy[:, 1], s=3, color=LATENT_COLORS["train"], alpha=0.35,
-                       linewidths=0, label="training data")  # fmt: skip
+            ax.scatter(train_xy[:, 0], train_xy[:, 1], s=3, color=LATENT_COLORS["train"], alpha=0.35, linewidths=0, label="training data")
         for path in paths:
             ax.plot(path.xy[:, 0], path.xy[:, 1], "-o", color=path.color, markersize=2.5, linewidth=0.9, label=path.label)
             if path.fallback is not None and path.fallback.any():

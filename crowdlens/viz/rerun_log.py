@@ -51,6 +51,7 @@ from numpy.typing import NDArray
 from crowdlens.eval.metrics import CONTROLLER, EVENT
 from crowdlens.eval.records import Controller, EvalEpisode
 from crowdlens.provenance import atomic_path
+from crowdlens.sim.observe import HUMAN_FIELDS, goal, position
 from crowdlens.viz.blueprints import APPLICATION_ID
 
 # The same names as the steps table's Enums, indexed by Controller / Event code.
@@ -215,29 +216,25 @@ def _log_scene(rec: rr.RecordingStream, ep: EvalEpisode) -> None:
     # The 2D view is y-down; flipping y on the parent of every scene entity draws the world y up.
     rec.log("/world/scene", rr.Transform3D(scale=[1.0, -1.0, 1.0]), static=True)
 
-    agents = np.concatenate([robot[:, None, [0, 1, 2, 3, 4]], humans], axis=1)  # (T+1, N+1, 5), robot first
+    agents = np.concatenate([robot[:, None, : len(HUMAN_FIELDS)], humans], axis=1)  # (T+1, N+1, 5), robot first
     flat = agents.reshape(states * (n + 1), 5)  # row-major by step: (T+1)·(N+1) instances
     # The robot's colour follows the controller; the final state keeps the last decision's colour.
     controller = np.append(ep.controller, ep.controller[-1:]).astype(np.int64)  # (T+1,)
     colors = np.repeat(_agent_colors(record.human_static, 255)[None], states, axis=0)  # (T+1, N+1, 4)
     colors[:, 0] = _CONTROLLER_COLORS[controller]
     labels = ["robot", *(f"h{i + 1}" for i in range(n))] * states
-    strips, strip_controllers, strip_counts = _trail(robot[:, 0:2], ep.controller, ep.switches)
+    strips, strip_controllers, strip_counts = _trail(position(robot), ep.controller, ep.switches)
     agent_lengths = np.full(states, n + 1, dtype=np.int64)
     rec.send_columns(
         "/world/scene/agents",
         indexes=times,
         columns=[
-            *rr.Points2D.columns(
-                positions=flat[:, 0:2], radii=flat[:, 4], colors=colors.reshape(-1, 4), labels=labels
-            ).partition(agent_lengths),
-            # Velocity arrows (m/s) drawn as the displacement in one second.
-            *rr.Arrows2D.columns(origins=flat[:, 0:2], vectors=flat[:, 2:4], colors=colors.reshape(-1, 4)).partition(
+            *rr.Points2D.columns(positions=flat[:, 0:2], radii=flat[:, 4], colors=colors.reshape(-1, 4), labels=labels).partition(
                 agent_lengths
             ),
-            *rr.LineStrips2D.columns(strips=strips, colors=_CONTROLLER_COLORS[strip_controllers]).partition(
-                strip_counts
-            ),
+            # Velocity arrows (m/s) drawn as the displacement in one second.
+            *rr.Arrows2D.columns(origins=flat[:, 0:2], vectors=flat[:, 2:4], colors=colors.reshape(-1, 4)).partition(agent_lengths),
+            *rr.LineStrips2D.columns(strips=strips, colors=_CONTROLLER_COLORS[strip_controllers]).partition(strip_counts),
         ],
     )
     goal_labels = ["goal", *(f"g{i + 1}" for i in range(n))]
@@ -246,7 +243,7 @@ def _log_scene(rec: rr.RecordingStream, ep: EvalEpisode) -> None:
     rec.log(
         "/world/scene/goals",
         rr.Points2D(
-            np.concatenate([robot[0:1, 5:7], record.human_goals]),
+            np.concatenate([goal(robot[:1]), record.human_goals]),
             radii=[0.12] + [0.08] * n,
             colors=goal_colors,
             labels=goal_labels,
@@ -426,11 +423,7 @@ def read_episode_recording(path: str | Path) -> EpisodeRecording:
 
     contents = ["/metrics/ldm", "/metrics/novelty", "/step_info", "/events"]
     timed = pl.DataFrame(store.reader(index="step", contents=contents).to_arrow_table())
-    decisions = (
-        timed.filter(pl.col("/step_info:controller").is_not_null())
-        if "/step_info:controller" in timed.columns
-        else timed.clear()
-    )
+    decisions = timed.filter(pl.col("/step_info:controller").is_not_null()) if "/step_info:controller" in timed.columns else timed.clear()
     steps = decisions.select(
         pl.col("step").cast(pl.Int64),
         _list_item(decisions, "/metrics/ldm:Scalars:scalars", 0, "ldm_value", pl.Float64),
@@ -443,11 +436,7 @@ def read_episode_recording(path: str | Path) -> EpisodeRecording:
         _list_item(decisions, "/step_info:event", 0, "event", pl.String),
         _list_item(decisions, "/step_info:d_min", 0, "d_min", pl.Float64),
     ).sort("step")
-    logged = (
-        timed.filter(pl.col("/events:TextLog:text").is_not_null())
-        if "/events:TextLog:text" in timed.columns
-        else timed.clear()
-    )
+    logged = timed.filter(pl.col("/events:TextLog:text").is_not_null()) if "/events:TextLog:text" in timed.columns else timed.clear()
     events = logged.select(
         pl.col("step").cast(pl.Int64),
         (pl.col("sim_time").dt.total_nanoseconds() / 1e9).alias("sim_time"),

@@ -123,9 +123,7 @@ def conditional_affinities(
         b = beta[active]
         lo[active] = np.where(too_flat, b, lo[active])
         hi[active] = np.where(too_flat, hi[active], b)
-        new_beta = np.where(
-            np.isinf(hi[active]), b * 2.0, np.where(too_flat, (b + hi[active]) / 2.0, (b + lo[active]) / 2.0)
-        )
+        new_beta = np.where(np.isinf(hi[active]), b * 2.0, np.where(too_flat, (b + hi[active]) / 2.0, (b + lo[active]) / 2.0))
         beta[active] = np.where(done, b, new_beta)
         active = active[~done]
         if active.size == 0:
@@ -162,9 +160,7 @@ def _initial_map(x: NDArray[np.float64], cfg: TSNEConfig, rng: np.random.Generat
     return (1e-4 * y / scale if scale > 0 else 1e-4 * rng.standard_normal((n, 2))).astype(np.float32)
 
 
-def _gradient(
-    p: NDArray[np.float32], y: NDArray[np.float32], exaggeration: float, block_rows: int
-) -> NDArray[np.float32]:
+def _gradient(p: NDArray[np.float32], y: NDArray[np.float32], exaggeration: float, block_rows: int) -> NDArray[np.float32]:
     """∂KL/∂y (N, 2) for affinities P × exaggeration."""
     n = y.shape[0]
     sq = np.einsum("ij,ij->i", y, y)

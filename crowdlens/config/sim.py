@@ -1,20 +1,17 @@
-"""Frozen configuration dataclasses: the one source of defaults for the simulator.
+"""The simulator's configuration: scenario, agents, step rules, rewards, the humans' ORCA and presets.
 
-Every artifact embeds the resolved config as sorted-key JSON (``to_dict``) and its
-``config_hash``. Units are SI (metres, seconds, m/s) unless a field says otherwise.
+Units are SI (metres, seconds, m/s) unless a field says otherwise. ``SimConfig()`` is the
+paper's environment — the one every command evaluates by default — and presets change it.
 """
 
 from __future__ import annotations
 
-import dataclasses
-import hashlib
-import json
-import types
 import typing
 from dataclasses import dataclass, field
-from typing import Any, Literal, TypeVar
+from typing import Any, Literal
 
-CONFIG_SCHEMA_VERSION = 1
+from crowdlens.config.core import override
+from crowdlens.errors import CrowdlensError
 
 Scenario = Literal["circle", "street", "static"]
 SCENARIOS: tuple[str, ...] = typing.get_args(Scenario)
@@ -66,12 +63,20 @@ class SocialForceParams:
     cutoff: float = 3.0
     """Humans farther than this (m, surface to surface) exert no force."""
 
+    def __post_init__(self) -> None:
+        if self.repulsion_range <= 0 or not 0.0 < self.speed_fraction <= 1.0:
+            raise ValueError("repulsion_range must be positive and speed_fraction in (0, 1]")
+        if self.goal_gain < 0 or self.repulsion_strength < 0 or self.stop_distance < 0 or self.cutoff < 0:
+            raise ValueError("goal_gain, repulsion_strength, stop_distance and cutoff must be non-negative")
+
 
 @dataclass(frozen=True, kw_only=True, slots=True)
 class SimConfig:
     """The crowd simulator: scenario, agents, step rules and rewards (paper §III, §V.A; CrowdNav).
 
-    Choices the paper leaves open are documented on each field and in the README.
+    The defaults are the paper's setting, demonstrations and test episodes alike: visible robot,
+    human actions quantized to the 81 velocities (§V.B). Choices the paper leaves open are
+    documented on each field and in the README.
     """
 
     scenario: Scenario = "circle"
@@ -108,8 +113,8 @@ class SimConfig:
     """``random``: the robot is placed like the scenario's agents; ``fixed``: (0, −R) → (0, R), CrowdNav's rule."""
     robot_visible: bool = True
     """Humans see (and avoid) the robot. The paper: visible; CrowdNav's own results: invisible."""
-    human_action_quantization: bool = False
-    """Humans execute the nearest of the 81 discrete velocities (paper §V.B, demonstrations)."""
+    human_action_quantization: bool = True
+    """Humans execute the nearest of the 81 discrete velocities (paper §V.B: "to add suboptimality")."""
     orca: OrcaParams = field(default_factory=OrcaParams)
     success_reward: float = 1.0
     collision_penalty: float = -0.25
@@ -136,64 +141,28 @@ class SimConfig:
         return int(round(self.time_limit / self.dt))
 
 
+Preset = Literal["paper", "crowdnav"]
 PRESETS: dict[str, dict[str, Any]] = {
     "paper": {},
-    # CrowdNav's env.config: robot fixed at (0, -4) -> (0, 4), invisible, 5 humans, no speed noise.
+    # CrowdNav's env.config: robot fixed at (0, -4) -> (0, 4), invisible, 5 humans, no speed noise,
+    # humans driven by unquantized ORCA.
     "crowdnav": {
         "robot_start": "fixed",
         "robot_visible": False,
         "n_humans": 5,
         "human_v_pref_noise": 0.0,
-        "perturbation": 0.5,
+        "human_action_quantization": False,
     },
 }
+"""Named changes to ``SimConfig()``: ``paper`` (the defaults) and ``crowdnav`` (CrowdNav's own setting)."""
 
 
-def sim_config_from_preset(preset: str, **overrides: Any) -> SimConfig:
-    """The preset's SimConfig with ``overrides`` applied (None values are ignored)."""
+def sim_config(preset: str = "paper", **overrides: Any) -> SimConfig:
+    """The preset's SimConfig with ``overrides`` applied (None values are ignored).
+
+    Raises:
+        CrowdlensError: an unknown preset or field, or a value the config refuses.
+    """
     if preset not in PRESETS:
-        raise ValueError(f"unknown preset {preset!r}; choose one of {', '.join(PRESETS)}")
-    values = {**PRESETS[preset], **{k: v for k, v in overrides.items() if v is not None}}
-    return SimConfig(**values)
-
-
-# --------------------------------------------------------------------------- serialization
-
-T = TypeVar("T")
-
-
-def to_dict(cfg: Any) -> dict[str, Any]:
-    """A config dataclass as a plain nested dict."""
-    return dataclasses.asdict(cfg)
-
-
-def to_json(cfg: Any) -> str:
-    """Canonical sorted-key JSON of a config."""
-    return json.dumps(to_dict(cfg), sort_keys=True, separators=(",", ":"))
-
-
-def config_hash(cfg: Any) -> str:
-    """sha256 of the canonical JSON, 12 hex characters."""
-    return hashlib.sha256(to_json(cfg).encode()).hexdigest()[:12]
-
-
-def from_dict(cls: type[T], data: dict[str, Any]) -> T:
-    """Rebuild a config dataclass from ``to_dict`` output; unknown or missing keys are errors."""
-    hints = typing.get_type_hints(cls)
-    names = {f.name for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
-    unknown = set(data) - names
-    if unknown:
-        raise ValueError(f"{cls.__name__}: unknown keys {sorted(unknown)}")
-    missing = names - set(data)
-    if missing:
-        raise ValueError(f"{cls.__name__}: missing keys {sorted(missing)}")
-    values: dict[str, Any] = {}
-    for name in names:
-        value = data[name]
-        hint = hints[name]
-        if dataclasses.is_dataclass(hint) and isinstance(value, dict):
-            value = from_dict(hint, value)  # type: ignore[arg-type]
-        elif typing.get_origin(hint) in (tuple,) or (isinstance(hint, types.GenericAlias) and hint.__origin__ is tuple):
-            value = tuple(value)
-        values[name] = value
-    return cls(**values)
+        raise CrowdlensError(f"unknown preset {preset!r}; choose one of {', '.join(PRESETS)}")
+    return override(override(SimConfig(), PRESETS[preset]), overrides)

@@ -11,8 +11,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-Key = tuple[str, str | None, str, int, float | None]
-"""(method, encoder, scenario, humans, k) of one evaluated configuration."""
+from crowdlens.protocol.cells import Key
 
 
 @dataclass(frozen=True, kw_only=True, slots=True)

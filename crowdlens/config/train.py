@@ -1,18 +1,19 @@
-"""Frozen training configs: the one source of defaults for CQL, the flow and the LDM.
+"""Frozen training configs: the one source of defaults for CQL, the flow, the LDM and the training runs.
 
 Each field's docstring gives its unit and the source of its default:
 [P] the paper (§IV–V), [CN] CrowdNav / RGL configs, [D3] d3rlpy, [LDM2] the LDM authors' code,
 [ALG] ``shared/reference/algorithms.md`` recommendations, [MEAS] our timing measurements on the
-2-core CPU (the whole paper training set must fit in ≈ 20 min, see ``benchmarks/train.py``).
+2-core CPU (the whole paper training set must fit in a few minutes, see ``benchmarks/train.py``).
 """
 
 from __future__ import annotations
 
+import typing
 from dataclasses import dataclass
 from typing import Literal
 
 EncoderKind = Literal["sarl", "gcn"]
-ENCODER_KINDS: tuple[str, ...] = ("sarl", "gcn")
+ENCODER_KINDS: tuple[str, ...] = typing.get_args(EncoderKind)
 
 
 def _check_cadence(log_every: int, checkpoint_every: int) -> None:
@@ -193,3 +194,30 @@ class LDMConfig:
     def total_steps(self) -> int:
         """Warm-start plus backup steps."""
         return self.warm_start_steps + self.n_steps
+
+
+@dataclass(frozen=True, kw_only=True, slots=True)
+class TrainSettings:
+    """What a training run is, besides its hyperparameters: encoder, seeds, ensemble size, threads."""
+
+    encoder: EncoderKind = "sarl"
+    """State encoder of the policies: ``sarl`` (the paper's attention encoder, "Att") or ``gcn``."""
+    seed: int = 0
+    """Seed of a policy, flow or LDM run; initialisation, batches and splits derive from it."""
+    ensemble_seed: int = 100
+    """Member k of an ensemble uses seed ``ensemble_seed + k`` (distinct from the policy's)."""
+    ensemble_members: int = 4
+    """Policies in the ESM ensemble [P §V.B: 4]."""
+    threads: int | None = None
+    """torch threads per training; None picks the cores no other crowdlens training holds
+    (``crowdlens.train.resources``). A result depends on the thread count (see the README)."""
+
+    def __post_init__(self) -> None:
+        if self.encoder not in ENCODER_KINDS:
+            raise ValueError(f"unknown encoder {self.encoder!r}; choose one of {', '.join(ENCODER_KINDS)}")
+        if self.seed < 0 or self.ensemble_seed < 0:
+            raise ValueError("seeds must be non-negative")
+        if self.ensemble_members < 1:
+            raise ValueError("an ensemble needs at least one member")
+        if self.threads is not None and self.threads < 1:
+            raise ValueError("threads must be at least 1")

@@ -1,0 +1,65 @@
+"""Every configuration of crowdlens: frozen dataclasses, the one source of defaults.
+
+* ``crowdlens.config.sim`` — the simulator (``SimConfig``, the humans' ``OrcaParams``, the
+  robot's ``SocialForceParams``) and its presets;
+* ``crowdlens.config.data`` — dataset generation (``GenerateConfig``);
+* ``crowdlens.config.train`` — CQL, flow and LDM hyperparameters and ``TrainSettings``;
+* ``crowdlens.config.eval`` — evaluation and ``simulate`` runs (a method's own parameters live
+  on its spec, ``crowdlens.eval.methods``);
+* ``crowdlens.config.pipeline`` — ``reproduce`` / ``quickstart``.
+
+Serialization (``to_dict``, ``from_dict``, ``config_hash``) and the one override helper
+(``override``, fed by the CLI's flags and ``--set``) are in ``crowdlens.config.core``. Nothing
+here imports torch, numpy or the simulator.
+"""
+
+from crowdlens.config.core import (
+    CONFIG_SCHEMA_VERSION,
+    config_hash,
+    default,
+    from_dict,
+    override,
+    parse_assignments,
+    to_dict,
+    to_json,
+)
+from crowdlens.config.data import EXPERTS, Expert, GenerateConfig
+from crowdlens.config.eval import DEFAULT_EVAL_SEED, RECORD_MODES, EvalConfig, RecordMode, SimulateConfig
+from crowdlens.config.pipeline import PROTOCOLS, PipelineConfig, quickstart_config
+from crowdlens.config.sim import PRESETS, SCENARIOS, OrcaParams, Scenario, SimConfig, SocialForceParams, sim_config
+from crowdlens.config.train import ENCODER_KINDS, CQLConfig, EncoderKind, FlowConfig, LDMConfig, TrainSettings
+
+__all__ = [
+    "CONFIG_SCHEMA_VERSION",
+    "DEFAULT_EVAL_SEED",
+    "ENCODER_KINDS",
+    "EXPERTS",
+    "PRESETS",
+    "PROTOCOLS",
+    "RECORD_MODES",
+    "SCENARIOS",
+    "CQLConfig",
+    "EncoderKind",
+    "EvalConfig",
+    "Expert",
+    "FlowConfig",
+    "GenerateConfig",
+    "LDMConfig",
+    "OrcaParams",
+    "PipelineConfig",
+    "RecordMode",
+    "Scenario",
+    "SimConfig",
+    "SimulateConfig",
+    "SocialForceParams",
+    "TrainSettings",
+    "config_hash",
+    "default",
+    "from_dict",
+    "override",
+    "parse_assignments",
+    "quickstart_config",
+    "sim_config",
+    "to_dict",
+    "to_json",
+]

@@ -1,0 +1,64 @@
+"""``crowdlens reproduce`` and ``crowdlens quickstart``: everything the pipeline does, in one config.
+
+``PipelineConfig()`` is the paper's protocol (§V); ``quickstart_config()`` the small version
+that runs in a few minutes. Both are embedded in ``reproduce.json``.
+"""
+
+from __future__ import annotations
+
+import typing
+from dataclasses import dataclass, field, replace
+from typing import Literal
+
+from crowdlens.config.data import GenerateConfig
+from crowdlens.config.eval import EvalConfig
+from crowdlens.config.train import CQLConfig, FlowConfig, LDMConfig, TrainSettings
+
+Protocol = Literal["paper", "quickstart"]
+PROTOCOLS: tuple[str, ...] = typing.get_args(Protocol)
+
+
+@dataclass(frozen=True, kw_only=True, slots=True)
+class PipelineConfig:
+    """The stages of a run: dataset → trainings → evaluation cells → report."""
+
+    protocol: Protocol = "paper"
+    """``paper`` (every cell of Tables I–II, Figs. 3–5) or ``quickstart`` (Att-CQL, Att-CQL-LDM, Force)."""
+    dataset: GenerateConfig = field(default_factory=GenerateConfig)
+    """The demonstrations (paper: 500 ORCA episodes of 4-human circle crossing)."""
+    cql: CQLConfig = field(default_factory=CQLConfig)
+    flow: FlowConfig = field(default_factory=FlowConfig)
+    ldm: LDMConfig = field(default_factory=LDMConfig)
+    train: TrainSettings = field(default_factory=TrainSettings)
+    """Encoder-independent training settings (seeds, ensemble size, threads)."""
+    eval: EvalConfig = field(default_factory=lambda: EvalConfig(record="failures"))
+    """Settings of every evaluation cell (the cells' scenario and crowd size replace ``eval.sim``'s;
+    the Table III cells always record every episode with latents and steps)."""
+
+    def __post_init__(self) -> None:
+        if self.protocol not in PROTOCOLS:
+            raise ValueError(f"unknown protocol {self.protocol!r}; choose one of {', '.join(PROTOCOLS)}")
+
+
+def quickstart_config(*, tiny: bool = False) -> PipelineConfig:
+    """The quickstart: a small dataset and short training, ≤ 5 min on 2 cores (``tiny``: seconds, for tests)."""
+    base = PipelineConfig()
+    if tiny:
+        return replace(
+            base,
+            protocol="quickstart",
+            dataset=replace(base.dataset, episodes=12, viz_topics=False),
+            cql=replace(base.cql, n_steps=40, log_every=10, checkpoint_every=20, target_update_interval=10, batch_size=32),
+            flow=replace(base.flow, max_steps=20, eval_every=10, batch_size=64),
+            ldm=replace(base.ldm, n_steps=40, warm_start_steps=10, log_every=10, checkpoint_every=20, batch_size=32),
+            eval=replace(base.eval, episodes=6, record="all"),
+        )
+    return replace(
+        base,
+        protocol="quickstart",
+        dataset=replace(base.dataset, episodes=300),
+        cql=replace(base.cql, n_steps=4_000),
+        flow=replace(base.flow, max_steps=400),
+        ldm=replace(base.ldm, n_steps=3_000, warm_start_steps=1_000),
+        eval=replace(base.eval, episodes=200, record="all"),
+    )

@@ -1,0 +1,184 @@
+"""Reading a run directory: every cell's summary, the manifests, ``reproduce.json``; the cells found.
+
+:class:`Metrics` holds our numbers for one cell; published rows are matched to cells by
+(method, encoder, scenario, humans, k), summary rows to cells by run_id (the cell's directory name).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import polars as pl
+
+from crowdlens.errors import CrowdlensError
+from crowdlens.eval.methods import method_spec
+from crowdlens.eval.metrics import SUMMARY_SCHEMA, scan_runs, summarize
+from crowdlens.protocol.cells import Cell, Key
+
+logger = logging.getLogger(__name__)
+
+
+K_TOLERANCE = 1e-4
+"""k and thresholds are stored as float32; keys match within this."""
+
+
+@dataclass(frozen=True, kw_only=True, slots=True)
+class Metrics:
+    """Our numbers for one cell (one :data:`SUMMARY_SCHEMA` row)."""
+
+    episodes: int
+    sr: float
+    tr: float
+    cr: float
+    rt: float | None
+    """s, successful episodes only; None without success."""
+    ct: float | None
+    """ms per decision."""
+    fallback: float | None
+    """Share of the decisions taken by the fallback."""
+    novelty_threshold: float | None = None
+
+
+def finite(value: Any) -> float | None:
+    return None if value is None or not math.isfinite(float(value)) else float(value)
+
+
+def results_by_cell(summary: pl.DataFrame) -> dict[str, Metrics]:
+    """Cell name (run_id) → its metrics, from a :func:`~crowdlens.eval.metrics.summarize` table."""
+    out: dict[str, Metrics] = {}
+    for row in summary.iter_rows(named=True):
+        out[row["run_id"]] = Metrics(
+            episodes=int(row["episodes"]),
+            sr=float(row["success_rate"]),
+            tr=float(row["timeout_rate"]),
+            cr=float(row["collision_rate"]),
+            rt=finite(row["nav_time"]),
+            ct=finite(row["decision_ms"]),
+            fallback=finite(row["fallback_share"]),
+            novelty_threshold=finite(row["novelty_threshold"]),
+        )
+    return out
+
+
+def same_threshold(a: float | None, b: float | None) -> bool:
+    return (a is None and b is None) or (a is not None and b is not None and abs(a - b) <= K_TOLERANCE)
+
+
+def find_cell(cells: Sequence[Cell], key: Key) -> Cell | None:
+    """The first cell with ``key`` = (method, encoder, scenario, humans, k), or None."""
+    method, encoder, scenario, humans, k = key
+    for cell in cells:
+        if cell.key[:4] == (method, encoder, scenario, humans) and same_threshold(cell.k, k):
+            return cell
+    return None
+
+
+def quantile_of(threshold: float | None, thresholds: Mapping[float, float]) -> float | None:
+    """The quantile whose absolute threshold is ``threshold``, or None."""
+    if threshold is None:
+        return None
+    for quantile, value in thresholds.items():
+        if math.isclose(value, threshold, rel_tol=1e-4, abs_tol=1e-7):
+            return quantile
+    return None
+
+
+def infer_cells(summary: pl.DataFrame, novelty_thresholds: Mapping[float, float]) -> list[Cell]:
+    """One cell per summary row; an ESM-NE cell's quantile is looked up in ``novelty_thresholds``."""
+    cells = []
+    for row in summary.iter_rows(named=True):
+        params: dict[str, Any] = {}
+        if row["method"] == "cql-ldm":
+            params["k"] = finite(row["k"])
+        elif row["method"] == "cql-esm-ne":
+            threshold = finite(row["novelty_threshold"])
+            quantile = quantile_of(threshold, novelty_thresholds)
+            params = {"novelty_quantile": quantile} if quantile is not None else {"novelty_threshold": threshold}
+        try:
+            method = method_spec(row["method"], params)
+        except CrowdlensError as exc:
+            logger.warning("skipping summary row %s: %s", row["run_id"], exc)
+            continue
+        cells.append(Cell(row["run_id"], method, row["encoder"], row["scenario"], int(row["humans"])))
+    return cells
+
+
+@dataclass(frozen=True, slots=True)
+class RunData:
+    """What :func:`load_run` found in a run directory."""
+
+    summary: pl.DataFrame
+    """:data:`SUMMARY_SCHEMA`, one row per evaluated cell, run_id = the cell's directory name."""
+    reproduce: dict[str, Any] | None
+    reproduce_error: str | None
+    manifests: dict[str, dict[str, Any]]
+
+
+def _cell_dirs(eval_dir: Path) -> list[Path]:
+    if not eval_dir.is_dir():
+        return []
+    # Dot-directories are an evaluation's staging area (renamed into place when complete).
+    return sorted(d for d in eval_dir.iterdir() if d.is_dir() and not d.name.startswith(".") and (d / "episodes.parquet").is_file())
+
+
+def load_run(run_dir: str | Path) -> RunData:
+    """Read the summary of every cell under ``run_dir/eval``, reproduce.json and the cells' manifests."""
+    run = Path(run_dir)
+    frames = []
+    manifests: dict[str, dict[str, Any]] = {}
+    for cell_dir in _cell_dirs(run / "eval"):
+        try:
+            # The directory name identifies the cell, whatever run_id the file carries.
+            frames.append(summarize(scan_runs(cell_dir / "episodes.parquet").with_columns(run_id=pl.lit(cell_dir.name))))
+        except (OSError, pl.exceptions.PolarsError, CrowdlensError) as exc:
+            logger.warning("skipping %s: %s", cell_dir, exc)
+            continue
+        manifest_path = cell_dir / "manifest.json"
+        if manifest_path.is_file():
+            try:
+                manifests[cell_dir.name] = dict(json.loads(manifest_path.read_text()))
+            except (OSError, ValueError) as exc:
+                logger.warning("unreadable %s: %s", manifest_path, exc)
+    summary = pl.concat(frames) if frames else SUMMARY_SCHEMA.to_frame()
+    summary = summary.filter(pl.col("episodes") > 0)
+    reproduce: dict[str, Any] | None = None
+    error: str | None = None
+    path = run / "reproduce.json"
+    if path.is_file():
+        try:
+            reproduce = dict(json.loads(path.read_text()))
+        except (OSError, ValueError) as exc:
+            error = f"unreadable: {exc}"
+    else:
+        error = "missing"
+    return RunData(summary=summary, reproduce=reproduce, reproduce_error=error, manifests=manifests)
+
+
+def read_optional(path: Path) -> pl.DataFrame | None:
+    if not path.is_file():
+        return None
+    try:
+        return pl.read_parquet(path)
+    except (OSError, pl.exceptions.PolarsError) as exc:
+        logger.warning("unreadable %s: %s", path, exc)
+        return None
+
+
+def novelty_thresholds_of(reproduce: Mapping[str, Any] | None) -> dict[float, float]:
+    """reproduce.json's quantile → absolute ESM-NE threshold map (empty when absent or malformed)."""
+    raw = reproduce.get("novelty_thresholds") if reproduce else None
+    if not isinstance(raw, Mapping):
+        return {}
+    out = {}
+    for q, v in raw.items():
+        try:
+            out[float(q)] = float(v)
+        except (TypeError, ValueError):
+            logger.warning("ignoring novelty threshold %r: %r", q, v)
+    return out
