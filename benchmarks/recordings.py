@@ -19,11 +19,11 @@ import time
 from pathlib import Path
 
 import numpy as np
-from crowdlens.sim.summary import run_policy_episodes
 
 from crowdlens.config import SimConfig
 from crowdlens.eval.records import Controller, EvalEpisode
-from crowdlens.sim.rollout import EpisodeRecord
+from crowdlens.sim.policies import make_policy
+from crowdlens.sim.rollout import EpisodeRecord, policy_controller, run_episodes
 from crowdlens.viz.blueprints import episode_blueprint, save_blueprint
 from crowdlens.viz.rerun_log import write_episode_recording
 
@@ -81,7 +81,8 @@ def main() -> None:
     args = parser.parse_args()
     cfg = SimConfig(scenario="circle", n_humans=args.humans)
     rng = np.random.default_rng(0)
-    episodes = [synthetic_episode(r, rng) for r in run_policy_episodes(cfg, "orca", np.arange(args.episodes))]
+    controller = policy_controller(make_policy("orca", cfg), quantize=False)
+    episodes = [synthetic_episode(r, rng) for r in run_episodes(cfg, controller, np.arange(args.episodes))]
     records = []
     with tempfile.TemporaryDirectory() as tmp:
         measure(episodes[:5], Path(tmp) / "warmup", embed=False)

@@ -654,24 +654,31 @@ def train_ldm_command(
 
 
 @contextmanager
-def _stage_display(total_label: str) -> Iterator[Callable[[str, int, int, bool], None]]:
-    """One progress display over a whole pipeline: a bar of stages with the current one named."""
+def _task_display(total_label: str) -> Iterator[Callable[[Any], None]]:
+    """One progress display over a whole pipeline: a bar of tasks with the running ones named."""
     from rich.console import Console
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
     console = Console(stderr=True)
     columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn())
+    running: list[str] = []
     with Progress(*columns, console=console, transient=False, disable=not console.is_terminal) as progress:
-        task = progress.add_task(total_label, total=None)
+        bar = progress.add_task(total_label, total=None)
 
-        def on_stage(name: str, index: int, total: int, skipped: bool) -> None:
-            done = " (done)" if skipped else ""
-            progress.update(task, total=total, completed=index, description=f"{total_label}: {name}{done}")
+        def on_event(event: Any) -> None:
+            name = event.task.name
+            if event.kind == "started":
+                running.append(name)
+            elif name in running:
+                running.remove(name)
+            description = f"{total_label}: {', '.join(running) or name}"
+            progress.update(bar, total=event.total, completed=event.finished, description=description)
             if not console.is_terminal:
-                typer.echo(f"[{index + 1}/{total}] {name}{' — already done' if skipped else ''}", err=True)
+                note = {"skipped": " — already done", "started": "", "finished": f" — {event.seconds:.1f} s"}[event.kind]
+                typer.echo(f"[{event.finished}/{event.total}] {event.kind} {name}{note}", err=True)
 
-        yield on_stage
-        progress.update(task, completed=progress.tasks[0].total or 0)
+        yield on_event
+        progress.update(bar, completed=progress.tasks[0].total or 0)
 
 
 def _closing_lines(root: Any, readme: Any) -> None:
@@ -693,8 +700,8 @@ def quickstart(
     from crowdlens.experiments.pipeline import Pipeline
 
     pipeline = Pipeline(quickstart_config(tiny=tiny), out)
-    with _stage_display("quickstart") as on_stage:
-        readme = pipeline.run(on_stage=on_stage)
+    with _task_display("quickstart") as on_event:
+        readme = pipeline.run(on_event=on_event)
     _closing_lines(pipeline.root, readme)
 
 
@@ -713,8 +720,8 @@ def reproduce(
 
     cfg = override(PipelineConfig(), {"eval.episodes": episodes, "eval.record": record.value if record else None})
     pipeline = Pipeline(cfg, out)
-    with _stage_display("reproduce") as on_stage:
-        readme = pipeline.run(on_stage=on_stage)
+    with _task_display("reproduce") as on_event:
+        readme = pipeline.run(on_event=on_event)
     _closing_lines(pipeline.root, readme)
 
 

@@ -24,6 +24,7 @@ from typing import Any
 import gymnasium
 import numpy as np
 from gymnasium import spaces
+from numpy.typing import NDArray
 
 from crowdlens.config import SimConfig, override
 from crowdlens.sim.actions import N_ACTIONS, action_velocities
@@ -76,7 +77,8 @@ class CrowdNavEnv(gymnasium.Env[np.ndarray, np.int64]):
 
     def _observation(self) -> np.ndarray:
         assert self._obs is not None
-        return ego_rows(self._obs.robot, self._obs.humans)[0].astype(np.float32)
+        rows: NDArray[np.float32] = ego_rows(self._obs.robot, self._obs.humans)[0].astype(np.float32)
+        return rows
 
 
 if ENV_ID not in gymnasium.registry:

@@ -26,7 +26,7 @@ from crowdlens.config.core import (
 from crowdlens.config.data import EXPERTS, Expert, GenerateConfig
 from crowdlens.config.eval import DEFAULT_EVAL_SEED, RECORD_MODES, EvalConfig, RecordMode, SimulateConfig
 from crowdlens.config.pipeline import PROTOCOLS, PipelineConfig, quickstart_config
-from crowdlens.config.sim import PRESETS, SCENARIOS, OrcaParams, Scenario, SimConfig, SocialForceParams, sim_config
+from crowdlens.config.sim import PRESETS, SCENARIOS, OrcaParams, Scenario, SimConfig, SocialForceParams, is_scenario, sim_config
 from crowdlens.config.train import ENCODER_KINDS, CQLConfig, EncoderKind, FlowConfig, LDMConfig, TrainSettings
 
 __all__ = [
@@ -56,6 +56,7 @@ __all__ = [
     "config_hash",
     "default",
     "from_dict",
+    "is_scenario",
     "override",
     "parse_assignments",
     "quickstart_config",

@@ -174,7 +174,12 @@ def default(cls: type[Any], dotted: str) -> Any:
     head, _, rest = dotted.partition(".")
     for f in dataclasses.fields(cls):
         if f.name == head:
-            value = f.default if f.default is not dataclasses.MISSING else f.default_factory()  # type: ignore[misc]
+            if f.default is not dataclasses.MISSING:
+                value = f.default
+            elif f.default_factory is not dataclasses.MISSING:
+                value = f.default_factory()
+            else:
+                raise KeyError(f"{dotted}: {cls.__name__}.{head} has no default")
             for part in rest.split(".") if rest else ():
                 value = getattr(value, part)
             return value

@@ -8,13 +8,18 @@ from __future__ import annotations
 
 import typing
 from dataclasses import dataclass, field
-from typing import Any, Literal
+from typing import Any, Literal, TypeGuard
 
 from crowdlens.config.core import override
 from crowdlens.errors import CrowdlensError
 
 Scenario = Literal["circle", "street", "static"]
-SCENARIOS: tuple[str, ...] = typing.get_args(Scenario)
+SCENARIOS: tuple[Scenario, ...] = typing.get_args(Scenario)
+
+
+def is_scenario(name: str) -> TypeGuard[Scenario]:
+    """Whether ``name`` is one of :data:`SCENARIOS`."""
+    return name in SCENARIOS
 
 
 @dataclass(frozen=True, kw_only=True, slots=True)

@@ -138,7 +138,8 @@ def encode_episode(record: EpisodeRecord, episode_id: int) -> bytes:
         human_v_pref=record.human_v_pref.tolist(),
         human_static=record.human_static.tolist(),
     )
-    return msg.SerializeToString()
+    payload: bytes = msg.SerializeToString()  # protobuf ships no type information
+    return payload
 
 
 def episode_end_text(record: EpisodeRecord, episode_id: int) -> str:
@@ -278,7 +279,7 @@ class DatasetWriter:
             raise ValueError(f"metadata keys owned by the writer: {sorted(clash)}")
         record = {**owned, **metadata}
         self._writer.add_metadata(METADATA_NAME, dict(sorted(record.items())))
-        self._writer.finish()
+        self._writer.finish()  # type: ignore[no-untyped-call]  # mcap's Writer.finish is unannotated
         self._finished = True
         return WriteTotals(episodes, transitions, owned["content_sha256"], record)
 
@@ -506,7 +507,7 @@ def _chunk_bytes(dataset: OpenDataset, index: Any) -> bytes:
 
             data = zstandard.decompress(chunk.data, chunk.uncompressed_size)
         elif chunk.compression == "lz4":
-            import lz4.frame  # type: ignore[import-not-found]
+            import lz4.frame
 
             data = lz4.frame.decompress(chunk.data)
         elif chunk.compression == "":

@@ -40,7 +40,7 @@ LOG_LEVELS = {"success": 2, "timeout": 3, "collision": 4}
 
 def _sentinel(k: int) -> float:
     """A double with a bit pattern that cannot occur by accident in a template (~1e308, unique k)."""
-    return struct.unpack("<d", struct.pack("<Q", 0x7FE1_2345_0000_0000 + k))[0]
+    return float(struct.unpack("<d", struct.pack("<Q", 0x7FE1_2345_0000_0000 + k))[0])
 
 
 def _point_fields() -> list[Any]:
@@ -227,7 +227,8 @@ def episode_log(message: str, outcome: str, log_time_ns: int) -> bytes:
 
     msg = Log(level=LOG_LEVELS[outcome], message=message, name="crowdlens")  # type: ignore[arg-type]
     msg.timestamp.FromNanoseconds(log_time_ns)
-    return msg.SerializeToString()
+    payload: bytes = msg.SerializeToString()  # protobuf ships no type information
+    return payload
 
 
 def viewer_message_classes() -> dict[str, Any]:

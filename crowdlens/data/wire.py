@@ -95,8 +95,8 @@ def decode_flat(
     if count and (int(ends.max()) > len(buf) or (starts > ends).any()):
         raise WireError("message ranges outside the buffer")
     out: dict[int, NDArray[np.generic]] = {}
-    for number, kind in fields.items():
-        dtype = {"uint": np.uint64, "sint": np.int64, "bool": np.bool_, "double": np.float64, "float": np.float32}.get(kind)
+    for number, field_kind in fields.items():
+        dtype = {"uint": np.uint64, "sint": np.int64, "bool": np.bool_, "double": np.float64, "float": np.float32}.get(field_kind)
         if dtype is not None:
             out[number] = np.zeros(count, dtype=dtype)
     packed: dict[int, list[tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.int64]]]] = {

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -36,7 +36,13 @@ OUTCOME = pl.Enum(list(OUTCOMES))
 CONTROLLER = pl.Enum([c.name.lower() for c in sorted(Controller)])  # policy, fallback
 EVENT = pl.Enum([e.name.lower() for e in sorted(Event)])  # none, discomfort, collision, goal, timeout
 
-EPISODES_SCHEMA = pl.Schema(
+
+def _schema(columns: Mapping[str, pl.DataType | type[pl.DataType]]) -> pl.Schema:
+    """``pl.Schema(columns)``; the typed parameter lets mypy check a literal mixing dtype classes and instances."""
+    return pl.Schema(columns)
+
+
+EPISODES_SCHEMA = _schema(
     {
         "run_id": pl.String,
         "method": pl.String,
@@ -62,7 +68,7 @@ EPISODES_SCHEMA = pl.Schema(
 )
 """Schema of ``episodes.parquet``: one row per episode."""
 
-STEPS_SCHEMA = pl.Schema(
+STEPS_SCHEMA = _schema(
     {
         "run_id": pl.String,
         "episode_seed": pl.Int64,
@@ -85,7 +91,7 @@ STEPS_SCHEMA = pl.Schema(
 GROUP_KEYS: tuple[str, ...] = ("run_id", "method", "encoder", "scenario", "humans", "k", "novelty_threshold")
 """What identifies one evaluated configuration in a summary."""
 
-SUMMARY_SCHEMA = pl.Schema(
+SUMMARY_SCHEMA = _schema(
     {
         "run_id": pl.String,
         "method": pl.String,

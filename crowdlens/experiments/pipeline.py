@@ -1,10 +1,12 @@
 """``crowdlens reproduce`` and ``crowdlens quickstart``: the whole method, stage by stage.
 
-Stages: generate the ORCA dataset → train the SARL and GCN policies, the SARL ensemble, the
+Tasks: generate the ORCA dataset → train the SARL and GCN policies, the SARL ensemble, the
 flows and the LDMs → sample training latents → evaluate every cell of the protocol → write the
-report. Every stage writes its output atomically and is skipped when the output exists, so an
+report. Every task writes its output atomically and is skipped when the output exists, so an
 interrupted run resumes where it stopped (training itself resumes from its last checkpoint).
-``reproduce.json`` records the config, the equivalent command of each stage and its time.
+Tasks run in worker processes, as many at a time as there are cores, each with its fixed
+thread count (``crowdlens.experiments.tasks``). ``reproduce.json`` records the config, the
+equivalent command of each task and its wall time.
 
 Layout of ``<out>``::
 
@@ -32,14 +34,25 @@ import polars as pl
 import torch
 
 from crowdlens import __version__
-from crowdlens.config import CQLConfig, FlowConfig, LDMConfig, PipelineConfig, config_hash, to_dict
+from crowdlens.config import (
+    CQLConfig,
+    EvalConfig,
+    FlowConfig,
+    GenerateConfig,
+    LDMConfig,
+    PipelineConfig,
+    TrainSettings,
+    config_hash,
+    to_dict,
+)
 from crowdlens.data.generate import generate_dataset
 from crowdlens.data.loader import LoadedDataset, load_dataset
 from crowdlens.errors import CrowdlensError
-from crowdlens.eval.methods import CQLESMNE, CQLLDM, CheckpointPaths
+from crowdlens.eval.methods import CQLESMNE, CQLLDM, CheckpointPaths, MethodSpec
 from crowdlens.eval.metrics import write_parquet_atomic
 from crowdlens.experiments.evaluate import evaluate
 from crowdlens.experiments.sweep import remove_interrupted
+from crowdlens.experiments.tasks import Task, TaskEvent, run_tasks
 from crowdlens.protocol.cells import NOVELTY_QUANTILES, Cell, protocol_cells, table3_cells
 from crowdlens.provenance import atomic_write_bytes, file_sha256
 from crowdlens.report.build import build_report
@@ -49,6 +62,7 @@ from crowdlens.train.cql import train_ensemble, train_policy
 from crowdlens.train.features import dataset_latents, transition_tensors
 from crowdlens.train.flow import train_flow
 from crowdlens.train.ldm import train_ldm
+from crowdlens.train.resources import usable_cores
 
 LATENT_SAMPLE = 2_000
 """Training states whose latents form the t-SNE background of Table III."""
@@ -65,17 +79,92 @@ def run_cells(run_dir: Path) -> list[Cell] | None:
         return None
 
 
-# --------------------------------------------------------------------------- stages
+# --------------------------------------------------------------------------- jobs (picklable: they run in worker processes)
 
 
 @dataclass(frozen=True, slots=True)
-class Stage:
-    """One resumable step: done when ``output`` exists."""
+class GenerateJob:
+    """``crowdlens generate``: the demonstrations."""
 
-    name: str
-    output: Path
-    command: str
-    run: Callable[[], Any]
+    path: Path
+    cfg: GenerateConfig
+
+    def __call__(self) -> None:
+        generate_dataset(self.path, self.cfg)
+
+
+@dataclass(frozen=True, slots=True)
+class TrainJob:
+    """One training of the pipeline: ``policy``, ``ensemble``, ``flow`` or ``ldm`` (resumable)."""
+
+    kind: str
+    data: Path
+    out_dir: Path
+    cfg: CQLConfig | FlowConfig | LDMConfig
+    settings: TrainSettings
+    seed: int
+    policy: Path | None = None
+    flow: Path | None = None
+
+    def __call__(self) -> None:
+        dataset = load_dataset([self.data])
+        kw: dict[str, Any] = {
+            "dataset_hashes": dataset.inputs,
+            "resume": True,
+            "progress": False,
+            "threads": self.settings.threads,
+            "out_dir": self.out_dir,
+            "seed": self.seed,
+        }
+        if self.kind == "policy":
+            assert isinstance(self.cfg, CQLConfig)
+            train_policy(dataset.transitions, self.cfg, encoder=self.settings.encoder, **kw)
+        elif self.kind == "ensemble":
+            assert isinstance(self.cfg, CQLConfig)
+            train_ensemble(dataset.transitions, self.cfg, encoder=self.settings.encoder, members=self.settings.ensemble_members, **kw)
+        elif self.kind == "flow":
+            assert isinstance(self.cfg, FlowConfig) and self.policy is not None
+            train_flow(self.policy, dataset.transitions, self.cfg, **kw)
+        elif self.kind == "ldm":
+            assert isinstance(self.cfg, LDMConfig) and self.policy is not None and self.flow is not None
+            train_ldm(self.policy, self.flow, dataset.transitions, self.cfg, **kw)
+        else:
+            raise ValueError(f"unknown training {self.kind!r}")
+
+
+@dataclass(frozen=True, slots=True)
+class SampleLatentsJob:
+    """A sample of the policy's training latents: the t-SNE background of Table III."""
+
+    data: Path
+    policy: Path
+    out: Path
+    seed: int
+
+    def __call__(self) -> None:
+        policy = load_policy(self.policy)
+        data = transition_tensors(load_dataset([self.data]).transitions, policy.config.gamma)
+        rng = named_rng(self.seed, "tsne-latents")
+        index = torch.from_numpy(np.sort(rng.choice(len(data), size=min(LATENT_SAMPLE, len(data)), replace=False)))
+        latents = dataset_latents(policy.net, data.obs[index], data.mask[index]).numpy().astype(np.float32)
+        frame = pl.DataFrame({"latent": pl.Series(latents).cast(pl.Array(pl.Float32, latents.shape[1]))})
+        write_parquet_atomic(frame, self.out, {"crowdlens.policy_sha256": policy.checkpoint.sha256})
+
+
+@dataclass(frozen=True, slots=True)
+class EvaluateJob:
+    """``crowdlens evaluate``: one cell."""
+
+    method: MethodSpec
+    cfg: EvalConfig
+    paths: CheckpointPaths
+    out: Path
+
+    def __call__(self) -> None:
+        evaluate(self.method, self.cfg, self.paths, self.out)
+
+
+# --------------------------------------------------------------------------- the ledger
 
 
 @dataclass
@@ -85,6 +174,8 @@ class Ledger:
     path: Path
     cfg: PipelineConfig
     stages: dict[str, dict[str, Any]] = field(default_factory=dict)
+    order: list[str] = field(default_factory=list)
+    """Task names in the graph's order (stages are listed in it, whatever order they ran in)."""
     extra: dict[str, Any] = field(default_factory=dict)
     """Top-level facts recomputed at the end of every run (dataset, models, novelty thresholds)."""
 
@@ -98,18 +189,20 @@ class Ledger:
             ledger.stages = {s["name"]: s for s in old.get("stages", [])}
         return ledger
 
-    def record(self, stage: Stage, seconds: float) -> None:
-        self.stages[stage.name] = {"name": stage.name, "seconds": round(seconds, 3), "command": stage.command}
+    def record(self, task: Task, seconds: float) -> None:
+        self.stages[task.name] = {"name": task.name, "seconds": round(seconds, 3), "command": task.command}
         self.save()
 
     def save(self) -> None:
+        rank = {name: i for i, name in enumerate(self.order)}
+        stages = sorted(self.stages.values(), key=lambda s: rank.get(s["name"], len(rank)))
         body = {
             "crowdlens_version": __version__,
             "config": to_dict(self.cfg),
             "config_hash": config_hash(self.cfg),
-            "stages": list(self.stages.values()),
-            "commands": [s["command"] for s in self.stages.values()],
-            "total_seconds": round(sum(s["seconds"] for s in self.stages.values()), 3),
+            "stages": stages,
+            "commands": [s["command"] for s in stages],
+            "total_seconds": round(sum(s["seconds"] for s in stages), 3),
             **self.extra,
         }
         atomic_write_bytes(self.path, (json.dumps(body, indent=2, sort_keys=True) + "\n").encode())
@@ -160,63 +253,56 @@ class Pipeline:
             self._dataset = load_dataset([self.data_path])
         return self._dataset
 
-    def _train_kwargs(self) -> dict[str, Any]:
-        return {"dataset_hashes": self.dataset().inputs, "resume": True, "progress": False, "threads": self.cfg.train.threads}
-
-    # ---- stages
-    def stages(self) -> list[Stage]:
+    # ---- tasks
+    def tasks(self) -> list[Task]:
+        """Every task of the run, dependencies first."""
         cfg, data = self.cfg, self.data_path
         d, train = cfg.dataset, cfg.train
         generate_cmd = (
             f"crowdlens generate --scenario {d.sim.scenario} --humans {d.sim.n_humans} --episodes {d.episodes} "
             f"--seed {d.seed} --out {data}" + ("" if d.viz_topics else " --no-viz-topics")
         )
-        stages = [Stage("generate", data, generate_cmd, lambda: generate_dataset(data, d))]
+        tasks = [Task("generate", data, generate_cmd, GenerateJob(data, d))]
         cql_set, flow_set, ldm_set = _set_args(cfg.cql, CQLConfig()), _set_args(cfg.flow, FlowConfig()), _set_args(cfg.ldm, LDMConfig())
+        # A fixed thread count per training (1 unless set): the pipeline fills the cores with
+        # parallel tasks instead, so no result depends on what else runs.
+        cpus = train.threads or 1
+        train = dataclasses.replace(train, threads=cpus)
+        threads = f" --threads {cpus}"
         for enc in self.encoders:
             out = self.model(enc, "policy")
-            command = f"crowdlens train policy --dataset {data} --encoder {enc} --seed {train.seed} --out {out.parent}{cql_set}"
-            run = lambda enc=enc, out=out: train_policy(  # noqa: E731
-                self.dataset().transitions, cfg.cql, encoder=enc, seed=train.seed, out_dir=out.parent, **self._train_kwargs()
-            )
-            stages.append(Stage(f"train {enc} policy", out, command, run))
+            settings = dataclasses.replace(train, encoder=enc)
+            command = f"crowdlens train policy --dataset {data} --encoder {enc} --seed {train.seed} --out {out.parent}{cql_set}{threads}"
+            job = TrainJob("policy", data, out.parent, cfg.cql, settings, train.seed)
+            tasks.append(Task(f"train {enc} policy", out, command, job, deps=("generate",), cpus=cpus))
         for enc in self.ensemble_encoders:
             out = self.model(f"{enc}-ensemble", "ensemble")
+            settings = dataclasses.replace(train, encoder=enc)
             command = (
                 f"crowdlens train ensemble --members {train.ensemble_members} --dataset {data} --encoder {enc} "
-                f"--seed {train.ensemble_seed} --out {out.parent}{cql_set}"
+                f"--seed {train.ensemble_seed} --out {out.parent}{cql_set}{threads}"
             )
-            run = lambda enc=enc, out=out: train_ensemble(  # noqa: E731
-                self.dataset().transitions,
-                cfg.cql,
-                encoder=enc,
-                seed=train.ensemble_seed,
-                members=train.ensemble_members,
-                out_dir=out.parent,
-                **self._train_kwargs(),
-            )
-            stages.append(Stage(f"train {enc} ensemble", out, command, run))
+            job = TrainJob("ensemble", data, out.parent, cfg.cql, settings, train.ensemble_seed)
+            tasks.append(Task(f"train {enc} ensemble", out, command, job, deps=("generate",), cpus=cpus))
         for enc in self.ldm_encoders:
             policy, flow, ldm = self.model(enc, "policy"), self.model(f"{enc}-flow", "flow"), self.model(f"{enc}-ldm", "ldm")
-            command = f"crowdlens train flow --policy {policy} --dataset {data} --seed {train.seed} --out {flow.parent}{flow_set}"
-            run = lambda policy=policy, flow=flow: train_flow(  # noqa: E731
-                policy, self.dataset().transitions, cfg.flow, seed=train.seed, out_dir=flow.parent, **self._train_kwargs()
-            )
-            stages.append(Stage(f"train {enc} flow", flow, command, run))
+            command = f"crowdlens train flow --policy {policy} --dataset {data} --seed {train.seed} --out {flow.parent}{flow_set}{threads}"
+            job = TrainJob("flow", data, flow.parent, cfg.flow, train, train.seed, policy=policy)
+            tasks.append(Task(f"train {enc} flow", flow, command, job, deps=(f"train {enc} policy",), cpus=cpus))
             command = (
-                f"crowdlens train ldm --policy {policy} --flow {flow} --dataset {data} --seed {train.seed} --out {ldm.parent}{ldm_set}"
+                f"crowdlens train ldm --policy {policy} --flow {flow} --dataset {data} --seed {train.seed} "
+                f"--out {ldm.parent}{ldm_set}{threads}"
             )
-            run = lambda policy=policy, flow=flow, ldm=ldm: train_ldm(  # noqa: E731
-                policy, flow, self.dataset().transitions, cfg.ldm, seed=train.seed, out_dir=ldm.parent, **self._train_kwargs()
-            )
-            stages.append(Stage(f"train {enc} ldm", ldm, command, run))
+            job = TrainJob("ldm", data, ldm.parent, cfg.ldm, train, train.seed, policy=policy, flow=flow)
+            tasks.append(Task(f"train {enc} ldm", ldm, command, job, deps=(f"train {enc} flow",), cpus=cpus))
         if "sarl" in self.encoders:
             out = self.root / "models" / "sarl" / "train_latents.parquet"
-            stages.append(Stage("sample training latents", out, "(part of crowdlens reproduce)", lambda out=out: self._sample_latents(out)))
-        stages += [self._cell_stage(cell) for cell in self.cells]
-        return stages
+            sample = SampleLatentsJob(data, self.model("sarl", "policy"), out, train.seed)
+            tasks.append(Task("sample training latents", out, "(part of crowdlens reproduce)", sample, deps=("train sarl policy",)))
+        tasks += [self._cell_task(cell) for cell in self.cells]
+        return tasks
 
-    def _cell_stage(self, cell: Cell) -> Stage:
+    def _cell_task(self, cell: Cell) -> Task:
         out = self.root / "eval" / cell.name
         table3 = cell.name in {c.name for c in table3_cells()}
         base = self.cfg.eval
@@ -238,16 +324,14 @@ class Pipeline:
         if isinstance(cell.method, CQLESMNE):
             command += f" --novelty-quantile {cell.method.novelty_quantile}"
         command += f" --record {cfg.record}" + (" --latents --steps" if table3 else "")
-        return Stage(f"evaluate {cell.name}", out, command, lambda: evaluate(cell.method, cfg, paths, out))
+        deps = tuple(self._producer(path) for path in (paths.policy, paths.ldm, paths.ensemble) if path is not None)
+        return Task(f"evaluate {cell.name}", out, command, EvaluateJob(cell.method, cfg, paths, out), deps=deps, cpus=cfg.threads)
 
-    def _sample_latents(self, out: Path) -> None:
-        policy = load_policy(self.model("sarl", "policy"))
-        data = transition_tensors(self.dataset().transitions, policy.config.gamma)
-        rng = named_rng(self.cfg.train.seed, "tsne-latents")
-        index = torch.from_numpy(np.sort(rng.choice(len(data), size=min(LATENT_SAMPLE, len(data)), replace=False)))
-        latents = dataset_latents(policy.net, data.obs[index], data.mask[index]).numpy().astype(np.float32)
-        frame = pl.DataFrame({"latent": pl.Series(latents).cast(pl.Array(pl.Float32, latents.shape[1]))})
-        write_parquet_atomic(frame, out, {"crowdlens.policy_sha256": policy.checkpoint.sha256})
+    def _producer(self, model: Path) -> str:
+        """The name of the task that writes a model file."""
+        name, kind = model.parent.name, model.stem  # models/<enc>[-flow|-ldm|-ensemble]/<kind>.safetensors
+        encoder = name.split("-")[0]
+        return f"train {encoder} {kind}"
 
     def novelty_thresholds(self) -> dict[str, float]:
         """The absolute ESM-NE thresholds of the protocol's quantiles, per ensemble encoder."""
@@ -259,23 +343,29 @@ class Pipeline:
 
     # ---- driver
     def run(
-        self, *, on_stage: Callable[[str, int, int, bool], None] | None = None, report: bool = True, discussion: str | None = None
+        self,
+        *,
+        on_event: Callable[[TaskEvent], None] | None = None,
+        report: bool = True,
+        discussion: str | None = None,
+        workers: int | None = None,
     ) -> Path:
-        """Run every stage not yet done; returns the report (or the run directory)."""
+        """Run every task not yet done on ``workers`` cores (None: all usable); returns the report (or the run directory)."""
         self.root.mkdir(parents=True, exist_ok=True)
         (self.root / "eval").mkdir(exist_ok=True)
         remove_interrupted(self.root / "eval")
         ledger = Ledger.open(self.root / "reproduce.json", self.cfg)
-        stages = self.stages()
-        for index, stage in enumerate(stages):
-            skipped = stage.output.exists()
-            if on_stage is not None:
-                on_stage(stage.name, index, len(stages), skipped)
-            if skipped:
-                continue
-            start = time.perf_counter()
-            stage.run()
-            ledger.record(stage, time.perf_counter() - start)
+        tasks = self.tasks()
+        by_name = {t.name: t for t in tasks}
+        ledger.order = [t.name for t in tasks]
+
+        def recorded(event: TaskEvent) -> None:
+            if event.kind == "finished":
+                ledger.record(by_name[event.task.name], event.seconds)
+            if on_event is not None:
+                on_event(event)
+
+        run_tasks(tasks, workers=workers or usable_cores(), on_event=recorded)
         if self.ensemble_encoders:
             ledger.extra["novelty_thresholds"] = self.novelty_thresholds()
         ledger.extra["dataset"] = {"path": str(self.data_path), "sha256": self.dataset().inputs}

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from crowdlens.config import EvalConfig
+from crowdlens.config import SCENARIOS, EvalConfig, is_scenario
 from crowdlens.eval.methods import CQLESMNE, CQLLDM, CheckpointPaths, MethodSpec, method_spec
 from crowdlens.experiments.evaluate import evaluate
 
@@ -60,9 +60,15 @@ def method_grid(methods: Sequence[str], params: Mapping[str, Sequence[Any]], opt
 
 
 def grid(base: EvalConfig, *, methods: Sequence[MethodSpec], scenarios: Sequence[str], humans: Sequence[int]) -> list[SweepCell]:
-    """Every (method, scenario, humans) cell, scenario-major."""
+    """Every (method, scenario, humans) cell, scenario-major.
+
+    Raises:
+        ValueError: an unknown scenario.
+    """
     cells = []
     for scenario in scenarios:
+        if not is_scenario(scenario):
+            raise ValueError(f"unknown scenario {scenario!r}; choose one of {', '.join(SCENARIOS)}")
         for n in humans:
             cfg = dataclasses.replace(base, sim=dataclasses.replace(base.sim, scenario=scenario, n_humans=n))
             cells += [SweepCell(cell_name(method, scenario, n), method, cfg) for method in methods]

@@ -100,7 +100,8 @@ class LatentFlow(nn.Module):
 
     def log_prob_standardized(self, z: Tensor, action: Tensor) -> Tensor:
         """log p(z | a) (B,) of standardized latents z (B, D); the training objective."""
-        return self.flow.log_prob(z, context=action)
+        log_prob: Tensor = self.flow.log_prob(z, context=action)
+        return log_prob
 
     def log_prob(self, latent: Tensor, action: Tensor) -> Tensor:
         """log p(h | a) (B,) in nats, a density over the raw latent h (B, D)."""

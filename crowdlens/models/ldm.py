@@ -41,4 +41,5 @@ class LDMNetwork(nn.Module):
 
     def forward(self, latent: Tensor) -> Tensor:
         """G(h, a) for every action, (B, n_actions) nats."""
-        return self.net(latent)
+        g: Tensor = self.net(latent)
+        return g

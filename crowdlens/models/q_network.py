@@ -57,4 +57,5 @@ class QNetwork(nn.Module):
 
     def q_values(self, obs: Tensor, mask: Tensor) -> Tensor:
         """Q(s, ·), (B, n_actions)."""
-        return self.head(self.encoder.encode(obs, mask).latent)
+        q: Tensor = self.head(self.encoder.encode(obs, mask).latent)
+        return q

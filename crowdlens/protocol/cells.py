@@ -10,10 +10,11 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from crowdlens.config import Scenario
 from crowdlens.errors import CrowdlensError
 from crowdlens.eval.methods import CQL, CQLESM, CQLESMNE, CQLLDM, Force, MethodSpec
 
-SCENARIOS = ("circle", "street", "static")
+SCENARIOS: tuple[Scenario, ...] = ("circle", "street", "static")
 HUMAN_COUNTS = (4, 6, 8)
 FIG4_K = (-1.5, -1.0, -0.5, 0.0, 0.5, 1.0)
 """Fig. 4: δ = m + kσ over k ∈ [−1.5, 1] at 4 humans."""
@@ -47,7 +48,7 @@ class Cell:
     name: str
     method: MethodSpec
     encoder: str | None
-    scenario: str
+    scenario: Scenario
     humans: int
 
     @property
@@ -65,7 +66,7 @@ class Cell:
         return (self.method.name, self.encoder, self.scenario, self.humans, self.k)
 
 
-def cell(method: MethodSpec, encoder: str | None, scenario: str, humans: int) -> Cell:
+def cell(method: MethodSpec, encoder: str | None, scenario: Scenario, humans: int) -> Cell:
     """A cell named ``[<encoder>-]<method>_<scenario><humans>[_k<k>][_q<quantile>]``."""
     parts = [method.name if encoder is None else f"{encoder}-{method.name}", f"{scenario}{humans}"]
     if isinstance(method, CQLLDM):

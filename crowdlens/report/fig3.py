@@ -79,10 +79,11 @@ def fig3_findings(settings: Sequence[SettingResult]) -> list[str]:
                 f"Att-CQL-LDM vs Force RT in {where}: ours LDM {abs(ours):.2f} s {'quicker' if ours > 0 else 'slower'} "
                 f"(paper: {claim.seconds:.2f} s quicker; difference {ours - claim.seconds:+.2f} s)."
             )
-    pairs = []
+    pairs: list[tuple[str, int, Metrics | None, Metrics | None, Metrics | None]] = []  # (scenario, humans, Att-CQL, LDM, Force)
     for scenario, _ in paper.FIG3_SCENARIOS:
         for humans in paper.FIG3_HUMANS:
-            pairs.append((scenario, humans, *(_setting(settings, scenario, humans, label) for label, *_ in paper.FIG3_METHODS)))
+            cql, ldm, force = (_setting(settings, scenario, humans, label) for label, *_ in paper.FIG3_METHODS)
+            pairs.append((scenario, humans, cql, ldm, force))
     both = [(s, h, c, l_) for s, h, c, l_, _ in pairs if c is not None and l_ is not None]
     if both:
         fewer = [f"{h}-human {s}" for s, h, c, l_ in both if l_.cr < c.cr]
@@ -91,9 +92,9 @@ def fig3_findings(settings: Sequence[SettingResult]) -> list[str]:
             f"Att-CQL-LDM collides less than Att-CQL in {len(fewer)} of {len(both)} settings run (paper: all 9)"
             + (f"; not in: {', '.join(others)}." if others else ".")
         )
-    quick = [(s, h, l_, f) for s, h, _, l_, f in pairs if l_ is not None and f is not None and l_.rt is not None and f.rt is not None]
+    quick = [(s, h, l_.rt, f.rt) for s, h, _, l_, f in pairs if l_ is not None and f is not None and l_.rt is not None and f.rt is not None]
     if quick:
-        slower = [f"{h}-human {s}" for s, h, l_, f in quick if not l_.rt < f.rt]  # type: ignore[operator]
+        slower = [f"{h}-human {s}" for s, h, ldm_rt, force_rt in quick if not ldm_rt < force_rt]
         lines.append(
             f"Att-CQL-LDM is quicker than Force in {len(quick) - len(slower)} of {len(quick)} settings with both RTs "
             f"(paper: all settings)" + (f"; not in: {', '.join(slower)}." if slower else ".")

@@ -186,14 +186,14 @@ def table3_section(run: Path, cells: Sequence[Cell], staging: Path, tsne_seed: i
             xy = embedding[offset : offset + len(x)]
             offset += len(x)
             p = paths.get(name)
-            fallback = None if p is None else p[1][: len(x)]
+            fallback_steps = None if p is None else p[1][: len(x)]
             with_ldm = name == ldm_cell.name
             latent_paths.append(
                 plots.LatentPath(
                     label="with LDM" if with_ldm else "without LDM",
                     xy=xy,
                     color=plots.LATENT_COLORS["with" if with_ldm else "without"],
-                    fallback=fallback,
+                    fallback=fallback_steps,
                 )
             )
         plots.save_png(plots.latent_figure(train_xy, latent_paths, dt=dt), staging / TABLE3_TSNE_PNG)

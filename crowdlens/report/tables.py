@@ -76,8 +76,8 @@ def metric_gaps(rows: Sequence[Compared]) -> list[str]:
     """Per metric: the range of ours − paper over the rows run, and the largest gap."""
     lines = []
     for header, attr, digits, _ in TABLE_METRICS:
-        gaps = [(row.paper.label, ours_value(row, attr), getattr(row.paper, attr)) for row in rows]
-        gaps = [(label, ours - published, published) for label, ours, published in gaps if ours is not None]
+        values = [(row.paper.label, ours_value(row, attr), getattr(row.paper, attr)) for row in rows]
+        gaps = [(label, ours - published, published) for label, ours, published in values if ours is not None]
         if not gaps:
             continue
         name = header.split(" ")[0]

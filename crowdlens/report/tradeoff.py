@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 from crowdlens.protocol import paper
 from crowdlens.protocol.cells import Cell
@@ -77,25 +78,33 @@ def tradeoff(cells: Sequence[Cell], results: Mapping[str, Metrics], humans: int,
     )
 
 
-def _plottable(points: Sequence[SweepPoint]) -> list[SweepPoint]:
-    return [p for p in points if p.ours is not None and p.ours.rt is not None]
+class _Plottable(NamedTuple):
+    """A sweep point that ran and has an RT, with its CR and RT."""
+
+    point: SweepPoint
+    cr: float
+    rt: float
+
+
+def _plottable(points: Sequence[SweepPoint]) -> list[_Plottable]:
+    return [_Plottable(p, p.ours.cr, p.ours.rt) for p in points if p.ours is not None and p.ours.rt is not None]
 
 
 def best_rt_below(points: Sequence[SweepPoint], cr_level: float) -> SweepPoint | None:
     """The point with the lowest RT among those with CR < ``cr_level`` (first in sweep order on ties)."""
-    below = [p for p in _plottable(points) if p.ours.cr < cr_level]  # type: ignore[union-attr]
-    return min(below, key=lambda p: p.ours.rt) if below else None  # type: ignore[union-attr]
+    below = [p for p in _plottable(points) if p.cr < cr_level]
+    return min(below, key=lambda p: p.rt).point if below else None
 
 
 def best_rt_at_or_above(points: Sequence[SweepPoint], cr_level: float) -> SweepPoint | None:
-    above = [p for p in _plottable(points) if p.ours.cr >= cr_level]  # type: ignore[union-attr]
-    return min(above, key=lambda p: p.ours.rt) if above else None  # type: ignore[union-attr]
+    above = [p for p in _plottable(points) if p.cr >= cr_level]
+    return min(above, key=lambda p: p.rt).point if above else None
 
 
 def lowest_cr(points: Sequence[SweepPoint]) -> SweepPoint | None:
     """The point with the lowest CR (the lowest RT among equals)."""
     run = _plottable(points)
-    return min(run, key=lambda p: (p.ours.cr, p.ours.rt)) if run else None  # type: ignore[union-attr]
+    return min(run, key=lambda p: (p.cr, p.rt)).point if run else None
 
 
 def point_text(point: SweepPoint | None) -> str:
@@ -171,8 +180,8 @@ def tradeoff_table(t: Tradeoff) -> str:
             [name, DASH]
             + ([DASH] * 4 + [NOT_RUN] if m is None else [f"{m.sr:.3f}", f"{m.cr:.3f}", num(m.rt, 2), pct(m.fallback), str(m.episodes)])
         )
-    for p in t.published:
-        rows.append([p.label, DASH, DASH, f"{p.cr:.2f}", f"{p.rt:.2f}", DASH, "paper"])
+    for pub in t.published:
+        rows.append([pub.label, DASH, DASH, f"{pub.cr:.2f}", f"{pub.rt:.2f}", DASH, "paper"])
     headers = ["detector", "threshold", "SR", "CR", "RT [s]", "fallback share", "episodes"]
     return md_table(headers, rows, numeric=[False, False, True, True, True, True, True])
 
@@ -180,7 +189,7 @@ def tradeoff_table(t: Tradeoff) -> str:
 def tradeoff_panel(t: Tradeoff) -> plots.TradeoffPanel:
     def curve(name: str, color: str, points: Sequence[SweepPoint]) -> plots.Curve:
         run = _plottable(points)
-        return plots.Curve(name=name, color=color, points=tuple(plots.CurvePoint(label=p.label, cr=p.ours.cr, rt=p.ours.rt) for p in run))  # type: ignore[union-attr,arg-type]
+        return plots.Curve(name=name, color=color, points=tuple(plots.CurvePoint(label=p.point.label, cr=p.cr, rt=p.rt) for p in run))
 
     markers = []
     if t.force is not None and t.force.rt is not None:

@@ -16,7 +16,7 @@ N_HEADINGS = 16
 
 SPEED_FRACTIONS: NDArray[np.float64] = (np.exp((np.arange(N_SPEEDS) + 1) / N_SPEEDS) - 1.0) / (np.e - 1.0)
 """The five speeds as fractions of v_pref: 0.128851, 0.286231, 0.478454, 0.713236, 1.0."""
-HEADINGS: NDArray[np.float64] = np.arange(N_HEADINGS) * (2.0 * np.pi / N_HEADINGS)
+HEADINGS: NDArray[np.float64] = np.arange(N_HEADINGS, dtype=np.float64) * (2.0 * np.pi / N_HEADINGS)
 
 
 def unit_action_table() -> NDArray[np.float64]:
@@ -44,7 +44,8 @@ def quantize_velocities(velocities: NDArray[np.floating], v_pref: NDArray[np.flo
     scale = np.asarray(v_pref, dtype=np.float64)[..., None, None]
     table = _UNIT_TABLE * scale  # (…, 81, 2)
     dist2 = np.sum((velocities[..., None, :] - table) ** 2, axis=-1)  # (…, 81)
-    return np.argmin(dist2, axis=-1)
+    nearest: NDArray[np.int64] = np.argmin(dist2, axis=-1)
+    return nearest
 
 
 def quantize_to_action_velocities(

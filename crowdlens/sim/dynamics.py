@@ -205,7 +205,7 @@ def transition(state: CrowdState, robot_command: NDArray[np.float64], cfg: SimCo
         static=state.static,
         active=state.active,
         theta=state.theta,
-        time=steps * cfg.dt,
+        time=steps * np.float64(cfg.dt),
         steps=steps,
         done=state.done | terminated | truncated,
     )

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import enum
 from dataclasses import dataclass
-from typing import TypeVar
+from typing import Any, TypeVar
 
 import numpy as np
 from numpy.typing import NDArray
@@ -57,7 +57,7 @@ class HumanField(enum.IntEnum):
     RADIUS = 4
 
 
-Rows = TypeVar("Rows", bound=np.ndarray)  # type: ignore[type-arg]
+Rows = TypeVar("Rows", bound=np.ndarray[Any, Any])
 
 
 def position(rows: Rows) -> Rows:

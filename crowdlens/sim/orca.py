@@ -52,6 +52,7 @@ or by ``±(1, 0)`` split by agent index if the centres coincide too.
 from __future__ import annotations
 
 import math
+from typing import TypeVar
 
 import numba
 import numpy as np
@@ -422,7 +423,10 @@ def _orca_kernel(
 # ------------------------------------------------------------------------ wrapper
 
 
-def _as_array(x: ArrayLike, shape: tuple[int, ...], dtype: type, name: str) -> np.ndarray:
+_Scalar = TypeVar("_Scalar", bound=np.generic)
+
+
+def _as_array(x: ArrayLike, shape: tuple[int, ...], dtype: type[_Scalar], name: str) -> NDArray[_Scalar]:
     """``x`` as a C-contiguous array of ``dtype`` and exactly ``shape`` (broadcasting if needed).
 
     The common cases (already the right array, or a scalar) avoid ``np.broadcast_to``,
@@ -518,7 +522,6 @@ def orca_velocities(
         np.logical_not(_as_array(active, ashape, np.bool_, "active"), out=inactive)
 
     out = np.empty(vshape, dtype=np.float64)
-    args = (pos, vel, rad, pref, vmax, safety, hidden, inactive)
     out3 = out
     if len(vshape) != 3:
         # Flatten the leading dims to one episode axis (views: everything is C-contiguous).
@@ -526,9 +529,10 @@ def orca_velocities(
         n_eps = pos.size // (2 * n_agents) if n_agents else 0
         shape3 = (n_eps, n_agents, 2)
         shape2 = (n_eps, n_agents)
-        args = tuple(a.reshape(shape3 if a.ndim == len(vshape) else shape2) for a in args)
-        out3 = out.reshape(shape3)
+        pos, vel, pref, out3 = (a.reshape(shape3) for a in (pos, vel, pref, out))
+        rad, vmax, safety = (a.reshape(shape2) for a in (rad, vmax, safety))
+        hidden, inactive = (a.reshape(shape2) for a in (hidden, inactive))
     nd = float(neighbor_dist)
     scalars = (nd * nd, max_neighbors, 1.0 / float(time_horizon), 1.0 / float(dt))
-    _orca_kernel(*args, *scalars, out3)
+    _orca_kernel(pos, vel, rad, pref, vmax, safety, hidden, inactive, *scalars, out3)
     return out

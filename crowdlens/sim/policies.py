@@ -18,7 +18,8 @@ from crowdlens.sim.social_force import social_force_velocities
 class RobotPolicy(Protocol):
     """Maps a batch of observations to commanded robot velocities (m/s, world frame)."""
 
-    name: str
+    @property
+    def name(self) -> str: ...
 
     def __call__(self, obs: JointObservation) -> NDArray[np.float64]: ...
 

@@ -123,7 +123,7 @@ def sample_episodes(cfg: SimConfig, rngs: Sequence[np.random.Generator]) -> list
         rows = np.arange(n_eps)
         starts[:, agent], goals[:, agent] = cand_starts[rows, first], cand_goals[rows, first]
         for e in np.flatnonzero(~valid.any(axis=1)):
-            starts[e, agent], goals[e, agent] = _redraw(cfg, agent, static[e, agent], rngs[e], placed[e], min_gap[e])
+            starts[e, agent], goals[e, agent] = _redraw(cfg, agent, static[e, agent], rngs[int(e)], placed[e], min_gap[e])
     return [EpisodeInit(starts=starts[e], goals=goals[e], radii=radii[e], v_pref=v_pref[e], static=static[e]) for e in range(n_eps)]
 
 
@@ -133,7 +133,8 @@ def _valid(
     """(E, K) candidates whose start and goal both keep ``min_gap`` (E, P) from every placed point (E, P, 2)."""
     gap_start = np.linalg.norm(starts[:, :, None] - placed[:, None], axis=-1)  # (E, K, P)
     gap_goal = np.linalg.norm(goals[:, :, None] - placed[:, None], axis=-1)
-    return np.all((gap_start >= min_gap[:, None]) & (gap_goal >= min_gap[:, None]), axis=-1)
+    valid: NDArray[np.bool_] = np.all((gap_start >= min_gap[:, None]) & (gap_goal >= min_gap[:, None]), axis=-1)
+    return valid
 
 
 def _redraw(

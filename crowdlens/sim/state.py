@@ -49,7 +49,8 @@ class CrowdState:
     @property
     def n_humans(self) -> NDArray[np.int64]:
         """(B,) number of real humans per episode."""
-        return self.active[:, 1:].sum(axis=1)
+        count: NDArray[np.int64] = self.active[:, 1:].sum(axis=1)
+        return count
 
 
 def initial_state(inits: Sequence[EpisodeInit]) -> CrowdState:

@@ -184,7 +184,7 @@ class CQLTraining:
     per copy. Metrics are ``train/cql/<name>`` (K = 1) or ``train/cql/member<k>/<name>``.
     """
 
-    status_keys = ("train/cql/td_loss", "train/cql/gap", "train/cql/q_data")
+    status_keys: tuple[str, ...] = ("train/cql/td_loss", "train/cql/gap", "train/cql/q_data")
 
     def __init__(self, data: TransitionTensors, cfg: CQLConfig, *, encoder: str, seeds: Sequence[int], timer: PhaseTimer) -> None:
         self.data, self.cfg, self.seeds, self.timer = data, cfg, tuple(seeds), timer

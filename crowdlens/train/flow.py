@@ -100,7 +100,7 @@ def mean_nll(flow: LatentFlow, latents: Tensor, actions: Tensor) -> float:
 class FlowTraining:
     """Maximum likelihood on jittered standardized latents with held-out early stopping."""
 
-    status_keys = ("train/flow/nll_batch", "train/flow/heldout_nll")
+    status_keys: tuple[str, ...] = ("train/flow/nll_batch", "train/flow/heldout_nll")
 
     def __init__(
         self,

@@ -192,7 +192,7 @@ def fallback_shares(g_data: Tensor, stats: EnergyStats, ks: Sequence[float]) -> 
 class LDMTraining:
     """Warm start (regress G onto E), then max backups with a Polyak target."""
 
-    status_keys = ("train/ldm/td_error", "train/ldm/g_data")
+    status_keys: tuple[str, ...] = ("train/ldm/td_error", "train/ldm/g_data")
 
     def __init__(self, data: LDMBatch, cfg: LDMConfig, *, n_actions: int, seed: int, timer: PhaseTimer) -> None:
         self.data, self.cfg, self.seed, self.timer = data, cfg, seed, timer

@@ -269,15 +269,15 @@ class TrainingRun:
                     bar.update(done, format_status(self.log.last, algo.status_keys))
                 if done % schedule.checkpoint_every == 0 and done < total and not algo.stopped():
                     with self.timer("checkpoint"):
-                        state = algo.state()
+                        saved = algo.state()
                         save_resume_state(
                             self.resume_dir,
                             fingerprint=self.fingerprint,
                             step=done,
-                            tensors=state.tensors,
-                            optimizer=state.optimizer,
+                            tensors=saved.tensors,
+                            optimizer=saved.optimizer,
                             rows=self.log.rows,
-                            extra=state.extra,
+                            extra=saved.extra,
                         )
         return done
 

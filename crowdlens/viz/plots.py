@@ -21,11 +21,12 @@ from matplotlib.axes import Axes
 from matplotlib.collections import PatchCollection
 from matplotlib.figure import Figure
 from matplotlib.patches import Circle, Patch
+from matplotlib.typing import RcKeyType
 from numpy.typing import NDArray
 
 from crowdlens.provenance import atomic_path
 
-STYLE: dict[str, object] = {
+STYLE: dict[RcKeyType, object] = {
     "font.size": 8.0,
     "axes.titlesize": 9.0,
     "axes.labelsize": 8.0,

@@ -383,7 +383,7 @@ def _log_step_info(rec: rr.RecordingStream, ep: EvalEpisode) -> None:
 # --- reading back ---------------------------------------------------------------------------------
 
 
-def _list_item(frame: pl.DataFrame, column: str, index: int, name: str, dtype: pl.DataType) -> pl.Expr:
+def _list_item(frame: pl.DataFrame, column: str, index: int, name: str, dtype: pl.DataType | type[pl.DataType]) -> pl.Expr:
     """Element ``index`` of a list cell (NaN → null), or a typed null column when never logged."""
     if column not in frame.columns:
         return pl.lit(None, dtype=dtype).alias(name)

@@ -70,7 +70,7 @@ class TSNEConfig:
 
 def _squared_distances(x: NDArray[np.float64]) -> NDArray[np.float64]:
     sq = np.einsum("ij,ij->i", x, x)
-    d = sq[:, None] + sq[None, :] - 2.0 * (x @ x.T)
+    d: NDArray[np.float64] = sq[:, None] + sq[None, :] - 2.0 * (x @ x.T)
     np.maximum(d, 0.0, out=d)  # cancellation can leave tiny negatives
     np.fill_diagonal(d, 0.0)
     return d
@@ -138,7 +138,7 @@ def joint_affinities(x: ArrayLike, perplexity: float) -> NDArray[np.float64]:
     """Symmetrized p_ij = (p_{j|i} + p_{i|j}) / 2N of points ``x`` (N, D), floored at 1e-12."""
     points = np.asarray(x, dtype=np.float64)
     cond = conditional_affinities(_squared_distances(points), perplexity)
-    p = (cond + cond.T) / (2.0 * points.shape[0])
+    p: NDArray[np.float64] = (cond + cond.T) / (2.0 * points.shape[0])
     np.maximum(p, 1e-12, out=p)
     np.fill_diagonal(p, 0.0)
     return p
@@ -188,7 +188,7 @@ def _gradient(p: NDArray[np.float32], y: NDArray[np.float32], exaggeration: floa
     # Σ_j c_ij (y_i − y_j) = y_i Σ_j c_ij − Σ_j c_ij y_j
     attract_force = attract[:, 2:3] * y - attract[:, :2]
     repulse_force = repulse[:, 2:3] * y - repulse[:, :2]
-    return 4.0 * (np.float32(exaggeration) * attract_force - repulse_force / np.float32(z))
+    return np.float32(4.0) * (np.float32(exaggeration) * attract_force - repulse_force / np.float32(z))
 
 
 def kl_divergence(p: NDArray[np.floating], y: NDArray[np.floating]) -> float:

@@ -1,0 +1,196 @@
+"""Run a graph of resumable tasks on worker processes: the shell of ``reproduce``, ``quickstart`` and sweeps.
+
+A :class:`Task` is done when its output exists, runs after the tasks it depends on, and
+declares how many cores it occupies. :func:`run_tasks` starts each task whose dependencies are
+done as soon as enough cores are free, in worker processes (``spawn``) that are replaced after
+a few tasks. Separate processes are what keeps a long run's memory flat: the Rerun SDK keeps
+two threads and about 1 MB per recording stream alive until its process exits (measured:
+600 episode recordings grew one process by 590 MB), and torch's allocator keeps what a
+training freed. They also let two single-threaded trainings or evaluations use both cores.
+
+Results do not depend on the number of workers or the order tasks run in: every task reads
+only its inputs from disk and writes its own output atomically, with a thread count fixed by
+its definition, not by what else runs.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import logging
+import multiprocessing
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Protocol
+
+from crowdlens.errors import CrowdlensError
+
+logger = logging.getLogger(__name__)
+
+TASKS_PER_WORKER = 8
+"""A worker process is replaced after this many tasks (bounds what a process accumulates)."""
+
+
+class Job(Protocol):
+    """The work of a task: a picklable callable (a frozen dataclass of a top-level class)."""
+
+    def __call__(self) -> Any: ...
+
+
+@dataclass(frozen=True, slots=True)
+class Task:
+    """One resumable step of a graph.
+
+    Attributes:
+        name: unique name (``train sarl policy``, ``evaluate <cell>``).
+        output: the file or directory whose existence marks the task done.
+        command: the equivalent ``crowdlens`` command (recorded in ``reproduce.json``).
+        job: what runs.
+        deps: names of the tasks that must be done first.
+        cpus: cores the task occupies while it runs (its torch thread count).
+    """
+
+    name: str
+    output: Path
+    command: str
+    job: Job
+    deps: tuple[str, ...] = ()
+    cpus: int = 1
+
+    def done(self) -> bool:
+        return self.output.exists()
+
+
+@dataclass(frozen=True, slots=True)
+class TaskEvent:
+    """Progress of a run: a task started, finished or was found done."""
+
+    task: Task
+    kind: str
+    """``skipped`` (its output existed), ``started`` or ``finished``."""
+    finished: int
+    """Tasks done so far (skipped ones included)."""
+    total: int
+    seconds: float = 0.0
+    """Wall time of a finished task."""
+
+
+@dataclass
+class _Run:
+    tasks: dict[str, Task]
+    order: list[str]
+    done: set[str] = field(default_factory=set)
+    running: dict[concurrent.futures.Future[Any], tuple[str, float]] = field(default_factory=dict)
+
+
+def _check(tasks: Sequence[Task]) -> dict[str, Task]:
+    by_name: dict[str, Task] = {}
+    for task in tasks:
+        if task.name in by_name:
+            raise ValueError(f"two tasks are named {task.name!r}")
+        by_name[task.name] = task
+    for task in tasks:
+        missing = [d for d in task.deps if d not in by_name]
+        if missing:
+            raise ValueError(f"task {task.name!r} depends on unknown tasks {missing}")
+    return by_name
+
+
+def _execute(job: Job) -> Any:
+    """Run a job in a worker process (the module-level entry point ``spawn`` can pickle)."""
+    return job()
+
+
+def run_tasks(
+    tasks: Sequence[Task],
+    *,
+    workers: int,
+    on_event: Callable[[TaskEvent], None] | None = None,
+    in_process: bool = False,
+) -> dict[str, float]:
+    """Run every task not done yet, respecting dependencies and a budget of ``workers`` cores.
+
+    Args:
+        tasks: the graph, in a preferred order (earlier tasks start first when ready).
+        workers: cores to fill; a task needing more than ``workers`` cores runs alone.
+        on_event: progress callback.
+        in_process: run the tasks one by one in this process (no workers; for debugging).
+
+    Returns:
+        Wall seconds of every task that ran, by name.
+
+    Raises:
+        CrowdlensError: a task failed with a user error (the others already running finish first).
+        ValueError: duplicate names or unknown dependencies.
+    """
+    by_name = _check(tasks)
+    run = _Run(tasks=by_name, order=[t.name for t in tasks])
+    total = len(tasks)
+    seconds: dict[str, float] = {}
+
+    def emit(task: Task, kind: str, wall: float = 0.0) -> None:
+        if on_event is not None:
+            on_event(TaskEvent(task=task, kind=kind, finished=len(run.done), total=total, seconds=wall))
+
+    for task in tasks:
+        if task.done():
+            run.done.add(task.name)
+            emit(task, "skipped")
+    pending = [name for name in run.order if name not in run.done]
+
+    def ready(name: str) -> bool:
+        return all(dep in run.done for dep in by_name[name].deps)
+
+    if in_process or workers <= 0:
+        while pending:
+            name = next((n for n in pending if ready(n)), None)
+            if name is None:
+                raise ValueError(f"tasks {pending} wait for each other")
+            task = by_name[name]
+            emit(task, "started")
+            start = time.perf_counter()
+            task.job()
+            seconds[name] = time.perf_counter() - start
+            run.done.add(name)
+            pending.remove(name)
+            emit(task, "finished", seconds[name])
+        return seconds
+
+    context = multiprocessing.get_context("spawn")
+    failure: BaseException | None = None
+    with concurrent.futures.ProcessPoolExecutor(max_workers=workers, mp_context=context, max_tasks_per_child=TASKS_PER_WORKER) as pool:
+        while pending or run.running:
+            busy = sum(by_name[name].cpus for name, _ in run.running.values())
+            for name in list(pending):
+                if failure is not None:
+                    break
+                task = by_name[name]
+                fits = busy + min(task.cpus, workers) <= workers
+                if ready(name) and fits:
+                    run.running[pool.submit(_execute, task.job)] = (name, time.perf_counter())
+                    busy += min(task.cpus, workers)
+                    pending.remove(name)
+                    emit(task, "started")
+            if not run.running:
+                if failure is not None:
+                    break
+                raise ValueError(f"tasks {pending} wait for each other")
+            finished, _ = concurrent.futures.wait(run.running, return_when=concurrent.futures.FIRST_COMPLETED)
+            for future in finished:
+                name, start = run.running.pop(future)
+                error = future.exception()
+                if error is not None:
+                    failure = failure or error
+                    logger.error("task %s failed: %s", name, error)
+                    continue
+                seconds[name] = time.perf_counter() - start
+                run.done.add(name)
+                emit(by_name[name], "finished", seconds[name])
+            if failure is not None:
+                pending.clear()  # let the running tasks end, start nothing new
+    if failure is not None:
+        if isinstance(failure, CrowdlensError):
+            raise failure
+        raise RuntimeError(f"a task failed: {failure!r}") from failure
+    return seconds
