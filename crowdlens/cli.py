@@ -122,12 +122,27 @@ VisibleOpt = Annotated[
     bool | None,
     typer.Option("--robot-visible/--robot-invisible", help="Do humans see the robot?" + _default(EvalConfig, "sim.robot_visible")),
 ]
+QuantizationOpt = Annotated[
+    bool | None,
+    typer.Option(
+        "--human-quantization/--no-human-quantization",
+        help="Humans execute the nearest of the 81 actions (§V.B)" + _default(EvalConfig, "sim.human_action_quantization"),
+    ),
+]
 JsonOpt = Annotated[bool, typer.Option("--json", help="Print one JSON object instead of a table.")]
 
 
-def _sim(preset: PresetName, scenario: ScenarioName | None, humans: int | None, robot_visible: bool | None, **more: Any) -> Any:
-    """The preset's simulator with the given scenario flags."""
-    return sim_config(preset.value, scenario=scenario.value if scenario else None, n_humans=humans, robot_visible=robot_visible, **more)
+def _sim(
+    preset: PresetName, scenario: ScenarioName | None, humans: int | None, robot_visible: bool | None, quantization: bool | None
+) -> Any:
+    """The preset's simulator with the scenario flags a command was given (None keeps the preset's)."""
+    return sim_config(
+        preset.value,
+        scenario=scenario.value if scenario else None,
+        n_humans=humans,
+        robot_visible=robot_visible,
+        human_action_quantization=quantization,
+    )
 
 
 # --------------------------------------------------------------------------- simulate
@@ -145,6 +160,7 @@ def simulate(
     seed: Annotated[int | None, typer.Option(min=0, help="Root seed: episode i uses seed + i" + _default(SimulateConfig, "seed"))] = None,
     preset: PresetOpt = PresetName.paper,
     robot_visible: VisibleOpt = None,
+    human_quantization: QuantizationOpt = None,
     json_output: JsonOpt = False,
     batch_size: Annotated[
         int | None, typer.Option(min=1, help="Episodes stepped together" + _default(SimulateConfig, "batch_size"))
@@ -154,7 +170,7 @@ def simulate(
     from crowdlens.experiments.simulate import simulate as run_simulation
 
     cfg = override(
-        SimulateConfig(sim=_sim(preset, scenario, humans, robot_visible)),
+        SimulateConfig(sim=_sim(preset, scenario, humans, robot_visible, human_quantization)),
         {"policy": policy.value if policy else None, "episodes": episodes, "seed": seed, "batch_size": batch_size},
     )
     with progress_bar(f"simulate {cfg.sim.scenario} × {cfg.sim.n_humans} humans ({cfg.policy})", cfg.episodes) as advance:
@@ -234,13 +250,7 @@ def generate(
     ] = None,
     preset: PresetOpt = PresetName.paper,
     robot_visible: VisibleOpt = None,
-    human_quantization: Annotated[
-        bool | None,
-        typer.Option(
-            "--human-quantization/--no-human-quantization",
-            help="Quantize human actions to 81 (§V.B)" + _default(GenerateConfig, "sim.human_action_quantization"),
-        ),
-    ] = None,
+    human_quantization: QuantizationOpt = None,
     viz_topics: Annotated[
         bool | None,
         typer.Option("--viz-topics/--no-viz-topics", help="Write the /viz/* viewer topics" + _default(GenerateConfig, "viz_topics")),
@@ -256,7 +266,7 @@ def generate(
     """Generate ORCA demonstrations (paper §V.B) into an MCAP dataset, atomically."""
     from crowdlens.data.generate import default_output_path, generate_dataset
 
-    sim = _sim(preset, scenario, humans, robot_visible, human_action_quantization=human_quantization)
+    sim = _sim(preset, scenario, humans, robot_visible, human_quantization)
     cfg = override(
         GenerateConfig(sim=sim),
         {
@@ -423,6 +433,7 @@ def evaluate(
     latents: LatentsOpt = False,
     preset: PresetOpt = PresetName.paper,
     robot_visible: VisibleOpt = None,
+    human_quantization: QuantizationOpt = None,
     json_output: Annotated[bool, typer.Option("--json", help="Print the summary as JSON.")] = False,
 ) -> None:
     """Evaluate one method: every episode to episodes.parquet and a Rerun recording; print SR/TR/CR/RT/CT."""
@@ -433,7 +444,7 @@ def evaluate(
     spec = method_spec(
         method.value, {"k": k, "novelty_threshold": novelty, "novelty_quantile": novelty_quantile}, option_names=OPTION_NAMES
     )
-    cfg = _eval_config(_sim(preset, scenario, humans, robot_visible), episodes, seed, record, steps, latents)
+    cfg = _eval_config(_sim(preset, scenario, humans, robot_visible, human_quantization), episodes, seed, record, steps, latents)
     with progress_bar(f"evaluate {spec.name} on {cfg.sim.scenario} × {cfg.sim.n_humans}", cfg.episodes) as advance:
         outcome = run_evaluation(spec, cfg, _paths(policy, ldm, ensemble), out, on_episode_end=advance)
     if json_output:
@@ -464,6 +475,7 @@ def sweep(
     steps: StepsOpt = False,
     preset: PresetOpt = PresetName.paper,
     robot_visible: VisibleOpt = None,
+    human_quantization: QuantizationOpt = None,
 ) -> None:
     """Evaluate a grid of cells (resumable: finished cells are skipped), then print the summary."""
     from crowdlens.config import SCENARIOS
@@ -483,7 +495,7 @@ def sweep(
         "novelty_quantile": _csv(novelty_quantile, float, "--novelty-quantile") if novelty_quantile else [],
     }
     specs = method_grid(_csv(methods, str, "--methods"), params, OPTION_NAMES)
-    base = _eval_config(_sim(preset, None, None, robot_visible), episodes, seed, record, steps, False)
+    base = _eval_config(_sim(preset, None, None, robot_visible, human_quantization), episodes, seed, record, steps, False)
     cells = grid(base, methods=specs, scenarios=scenario_list, humans=human_list)
     with progress_bar("sweep", len(cells)) as advance:
         run_sweep(cells, _paths(policy, ldm, ensemble), out, on_cell=lambda cell, skipped: advance(1))
