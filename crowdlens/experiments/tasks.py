@@ -3,10 +3,9 @@
 A :class:`Task` is done when its output exists, runs after the tasks it depends on, and
 declares how many cores it occupies. :func:`run_tasks` starts each task whose dependencies are
 done as soon as enough cores are free, in worker processes (``spawn``) that are replaced after
-a few tasks. Separate processes are what keeps a long run's memory flat: the Rerun SDK keeps
-two threads and about 1 MB per recording stream alive until its process exits (measured:
-600 episode recordings grew one process by 590 MB), and torch's allocator keeps what a
-training freed. They also let two single-threaded trainings or evaluations use both cores.
+a few tasks. Separate processes let two single-threaded trainings or evaluations use both
+cores, and bound what a long run accumulates (allocators keep what a task freed; a worker is
+replaced after ``TASKS_PER_WORKER`` tasks).
 
 Results do not depend on the number of workers or the order tasks run in: every task reads
 only its inputs from disk and writes its own output atomically, with a thread count fixed by

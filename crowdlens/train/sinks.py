@@ -84,6 +84,7 @@ class RerunSink:
 
     def close(self) -> None:
         import rerun as rr  # heavy import, only when a recording is written
+        import rerun_bindings
 
         with atomic_path(self.path) as tmp:
             rec = rr.RecordingStream("crowdlens", recording_id=self.recording_id)
@@ -97,6 +98,9 @@ class RerunSink:
                 )
             rec.flush()
             rec.disconnect()  # writes the footer; the file is complete before the rename
+        del rec
+        # The SDK keeps a closed stream's threads alive until this sweep (crowdlens.viz.rerun_log.release_recordings).
+        rerun_bindings.flush_and_cleanup_orphaned_recordings()
 
 
 def metrics_frame(rows: Sequence[MetricRow]) -> pl.DataFrame:

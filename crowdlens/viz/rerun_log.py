@@ -46,6 +46,7 @@ import polars as pl
 import pyarrow as pa
 import rerun as rr
 import rerun.blueprint as rrb
+import rerun_bindings
 from numpy.typing import NDArray
 
 from crowdlens.eval.metrics import CONTROLLER, EVENT
@@ -151,7 +152,18 @@ def write_episode_recording(
             _log_events(rec, ep)
             _log_step_info(rec, ep)
         # Leaving the stream's context flushed and closed the file sink; only now is it complete.
+    release_recordings()
     return final
+
+
+def release_recordings() -> None:
+    """End the native threads and buffers of recording streams that are no longer used.
+
+    The Rerun SDK (0.41) keeps two threads and about 1 MB alive per closed ``RecordingStream``
+    until this sweep runs (measured: 1200 episode recordings grew one process by 1.2 GB and 2400
+    threads; with the sweep after each, by 150 MB and no threads).
+    """
+    rerun_bindings.flush_and_cleanup_orphaned_recordings()
 
 
 def _times(steps: NDArray[np.int64], dt: float) -> list[rr.TimeColumn]:
