@@ -175,7 +175,7 @@ def simulate(
     )
     with progress_bar(f"simulate {cfg.sim.scenario} × {cfg.sim.n_humans} humans ({cfg.policy})", cfg.episodes) as advance:
         row = run_simulation(cfg, on_episode_end=advance).row(0, named=True)
-    keys = ("episodes", "success_rate", "collision_rate", "timeout_rate", "nav_time", "min_separation")
+    keys = ("episodes", "success_rate", "collision_rate", "timeout_rate", "nav_time_s", "min_separation_m")
     stats = {key: row[key] for key in keys}
     if json_output:
         typer.echo(json.dumps(stats))
@@ -184,7 +184,7 @@ def simulate(
         f"{stats['episodes']} episodes of {cfg.sim.scenario} with {cfg.sim.n_humans} humans, {cfg.policy} robot "
         f"(robot {'visible' if cfg.sim.robot_visible else 'invisible'}):\n"
         f"  success {stats['success_rate']:.3f}  collision {stats['collision_rate']:.3f}  timeout {stats['timeout_rate']:.3f}\n"
-        f"  nav time {_fmt(stats['nav_time'], 's')} (successes)  min separation {_fmt(stats['min_separation'], 'm')}"
+        f"  nav time {_fmt(stats['nav_time_s'], 's')} (successes)  min separation {_fmt(stats['min_separation_m'], 'm')}"
     )
 
 

@@ -20,7 +20,7 @@ def test_simulate_json_has_the_documented_keys():
     result = runner.invoke(app, ["simulate", "--episodes", "20", "--humans", "3", "--json"])
     assert result.exit_code == 0, result.output
     stats = json.loads(result.stdout)
-    assert set(stats) == {"episodes", "success_rate", "collision_rate", "timeout_rate", "nav_time", "min_separation"}
+    assert set(stats) == {"episodes", "success_rate", "collision_rate", "timeout_rate", "nav_time_s", "min_separation_m"}
     assert stats["episodes"] == 20
     assert stats["success_rate"] + stats["collision_rate"] + stats["timeout_rate"] == pytest.approx(1.0)
 

@@ -55,8 +55,9 @@ def hand_table() -> pl.DataFrame:
         "scenario": "circle",
         "humans": 4,
         "k": -0.5,
+        "delta_nats": 9.5,
         "novelty_threshold": None,
-        "path_length": 8.0,
+        "path_length_m": 8.0,
         "switches": 2,
         "recording": None,
         "recording_id": "x",
@@ -73,8 +74,8 @@ def hand_table() -> pl.DataFrame:
         "run_id",
         "episode_seed",
         "outcome",
-        "nav_time",
-        "min_separation",
+        "nav_time_s",
+        "min_separation_m",
         "discomfort_steps",
         "fallback_steps",
         "decision_ms_mean",
@@ -91,19 +92,21 @@ def test_summary_arithmetic_on_a_hand_made_table():
     a, b = summary.to_dicts()
     assert a["episodes"] == 4
     assert (a["success_rate"], a["timeout_rate"], a["collision_rate"]) == (0.5, 0.25, 0.25)
-    assert a["nav_time"] == pytest.approx(11.0)  # RT: successes only
+    assert a["nav_time_s"] == pytest.approx(11.0)  # RT: successes only
     assert a["decision_ms"] == pytest.approx(2.5)
     assert a["decision_ms_p95"] == pytest.approx(3.5)
     assert a["fallback_share"] == pytest.approx(20 / 228)
     assert a["discomfort_freq"] == pytest.approx(6 / 228)
-    assert a["min_separation"] == pytest.approx(0.35)
+    assert a["min_separation_m"] == pytest.approx(0.35)
     assert a["switches"] == pytest.approx(2.0)
-    assert (b["episodes"], b["collision_rate"], b["nav_time"]) == (1, 1.0, None)
+    assert (b["episodes"], b["collision_rate"], b["nav_time_s"]) == (1, 1.0, None)
 
 
 def test_summary_sorts_and_groups_configurations():
     table = hand_table()
-    other = table.with_columns(method=pl.lit("cql"), k=pl.lit(None, pl.Float32), run_id=pl.lit("C"))
+    other = table.with_columns(
+        method=pl.lit("cql", metrics.METHOD), k=pl.lit(None, pl.Float32), delta_nats=pl.lit(None, pl.Float32), run_id=pl.lit("C")
+    )
     shuffled = pl.concat([table, other]).sample(fraction=1.0, shuffle=True, seed=0)
     summary = metrics.summarize(shuffled)
     assert summary.select("method", "run_id").rows() == [("cql", "C"), ("cql-ldm", "A"), ("cql-ldm", "B")]
@@ -114,16 +117,8 @@ def test_summary_sorts_and_groups_configurations():
 
 def test_episodes_frame_matches_the_records(episodes: list[EvalEpisode], records: list[EpisodeRecord]):
     paths = [f"episodes/{r.episode_seed}.rrd" for r in records]
-    df = metrics.episodes_frame(
-        episodes,
-        run_id="eval-abc-s0",
-        encoder="att",
-        scenario="circle",
-        humans=3,
-        k=0.5,
-        novelty_threshold=None,
-        recording_paths=paths,
-    )
+    keys = metrics.RunKeys(run_id="eval-abc-s0", method="cql-ldm", encoder="sarl", scenario="circle", humans=3, k=0.5, delta_nats=10.0)
+    df = metrics.episodes_frame(episodes, keys, recording_paths=paths)
     assert df.schema == metrics.EPISODES_SCHEMA
     assert df["episode_seed"].to_list() == [0, 1, 2]
     by_seed = {ep.record.episode_seed: ep for ep in episodes}
@@ -131,8 +126,8 @@ def test_episodes_frame_matches_the_records(episodes: list[EvalEpisode], records
         ep = by_seed[row["episode_seed"]]
         assert row["outcome"] == ep.record.outcome
         assert row["steps"] == ep.record.length
-        assert row["nav_time"] == pytest.approx(ep.record.nav_time)
-        assert row["path_length"] == pytest.approx(ep.record.path_length, rel=1e-6)
+        assert row["nav_time_s"] == pytest.approx(ep.record.nav_time)
+        assert row["path_length_m"] == pytest.approx(ep.record.path_length, rel=1e-6)
         assert row["fallback_steps"] == ep.fallback_steps
         assert row["switches"] == ep.switches.size
         assert row["decision_ms_mean"] == pytest.approx(2.5)
@@ -140,52 +135,38 @@ def test_episodes_frame_matches_the_records(episodes: list[EvalEpisode], records
         assert row["recording"] == f"episodes/{ep.record.episode_seed}.rrd"
         assert row["recording_id"] == f"eval-abc-s0-circle-cql-ldm-s{ep.record.episode_seed}"
         assert row["novelty_threshold"] is None
+        assert (row["method"], row["scenario"], row["humans"], row["k"], row["delta_nats"]) == ("cql-ldm", "circle", 3, 0.5, 10.0)
     summary = metrics.summarize(df).row(0, named=True)
     expected = outcome_rates(records)
     assert summary["success_rate"] == pytest.approx(expected["success_rate"])
     assert summary["collision_rate"] == pytest.approx(expected["collision_rate"])
     with pytest.raises(ValueError, match="recording paths"):
-        metrics.episodes_frame(
-            episodes,
-            run_id="r",
-            encoder=None,
-            scenario="circle",
-            humans=3,
-            k=None,
-            novelty_threshold=None,
-            recording_paths=paths[:1],
-        )
+        metrics.episodes_frame(episodes, keys, recording_paths=paths[:1])
 
 
 def test_steps_frame_has_every_step_and_the_switches(episodes: list[EvalEpisode]):
-    df = metrics.steps_frame(episodes, run_id="r")
+    keys = metrics.RunKeys(run_id="r", method="cql-ldm", encoder="sarl", scenario="circle", humans=3, k=-0.5, delta_nats=10.0)
+    df = metrics.steps_frame(episodes, keys)
     assert df.schema == metrics.STEPS_SCHEMA
+    assert df.select("method", "scenario", "humans", "k", "delta_nats").unique().rows() == [("cql-ldm", "circle", 3, -0.5, 10.0)]
     assert df.height == sum(ep.record.length for ep in episodes)
     for ep in episodes:
         rows = df.filter(pl.col("episode_seed") == ep.record.episode_seed)
         assert rows["step"].to_list() == list(range(ep.record.length))
         assert np.flatnonzero(rows["switch"].to_numpy()).tolist() == ep.switches.tolist()
         assert ep.switches.size >= 1
-        np.testing.assert_allclose(rows["ldm_value"].to_numpy(), ep.ldm_value, rtol=1e-6)
+        np.testing.assert_allclose(rows["ldm_value_nats"].to_numpy(), ep.ldm_value, rtol=1e-6)
         assert rows["novelty"].null_count() == rows.height  # NaN → null
         assert (rows["controller"] == "fallback").sum() == ep.fallback_steps
         assert rows["action"].to_list() == ep.record.actions.tolist()
         assert rows["event"][-1] == {"success": "goal"}.get(ep.record.outcome, ep.record.outcome)
-        assert rows["time"][-1] == pytest.approx((ep.record.length - 1) * ep.record.dt)
-    assert metrics.steps_frame([], run_id="r").schema == metrics.STEPS_SCHEMA
+        assert rows["time_s"][-1] == pytest.approx((ep.record.length - 1) * ep.record.dt)
+    assert metrics.steps_frame([], keys).schema == metrics.STEPS_SCHEMA
 
 
 def test_parquet_round_trip_keeps_schema_and_provenance(tmp_path, episodes: list[EvalEpisode]):
-    df = metrics.episodes_frame(
-        episodes,
-        run_id="r",
-        encoder=None,
-        scenario="circle",
-        humans=3,
-        k=None,
-        novelty_threshold=0.2,
-        recording_paths=None,
-    )
+    keys = metrics.RunKeys(run_id="r", method="cql-esm-ne", encoder="sarl", scenario="circle", humans=3, novelty_threshold=0.2)
+    df = metrics.episodes_frame(episodes, keys)
     manifest = {"kind": "eval", "config_hash": "abc123", "seed": 0}
     path = metrics.write_parquet_atomic(df, tmp_path / "run" / "episodes.parquet", {metrics.MANIFEST_KEY: json.dumps(manifest)})
     back = pl.read_parquet(path)
@@ -196,7 +177,7 @@ def test_parquet_round_trip_keeps_schema_and_provenance(tmp_path, episodes: list
     assert metrics.read_manifest(path) == manifest
     assert [p.name for p in path.parent.iterdir()] == ["episodes.parquet"]  # no temporary left
 
-    steps = metrics.steps_frame(episodes, run_id="r")
+    steps = metrics.steps_frame(episodes, keys)
     steps_path = metrics.write_parquet_atomic(steps, tmp_path / "run" / "steps.parquet", {})
     assert pl.read_parquet(steps_path).schema == metrics.STEPS_SCHEMA
     assert metrics.read_manifest(steps_path) is None
@@ -205,19 +186,23 @@ def test_parquet_round_trip_keeps_schema_and_provenance(tmp_path, episodes: list
 def test_scan_runs_and_summary_table(tmp_path):
     table = hand_table()
     metrics.write_parquet_atomic(table.filter(pl.col("run_id") == "A"), tmp_path / "A" / "episodes.parquet", {})
-    # An older file without path_length and with an unknown column still scans.
-    old = table.filter(pl.col("run_id") == "B").drop("path_length").with_columns(extra=pl.lit(1))
+    # A file without path_length_m and with an unknown column still scans.
+    old = table.filter(pl.col("run_id") == "B").drop("path_length_m").with_columns(extra=pl.lit(1))
     metrics.write_parquet_atomic(old, tmp_path / "nested" / "B" / "episodes.parquet", {})
     scanned = metrics.scan_runs(tmp_path).collect()
     assert scanned.height == 5
     assert "extra" not in scanned.columns
-    assert scanned.filter(pl.col("run_id") == "B")["path_length"].null_count() == 1
+    assert scanned.filter(pl.col("run_id") == "B")["path_length_m"].null_count() == 1
     assert set(scanned["source_file"].str.split("/").list.get(-2)) == {"A", "B"}
     summary = metrics.summary_table(tmp_path)
     assert summary.drop("run_id").equals(metrics.summarize(table).drop("run_id"))
     assert metrics.summary_table(tmp_path / "A" / "episodes.parquet").height == 1
     with pytest.raises(CrowdlensError, match="no episodes.parquet"):
         metrics.scan_runs(tmp_path / "empty")
+    # A table of an older schema (other column names) is refused, not read as nulls.
+    table.write_parquet(tmp_path / "old" / "episodes.parquet", metadata={metrics.SCHEMA_VERSION_KEY: "1"}, mkdir=True)
+    with pytest.raises(CrowdlensError, match="table schema 1, this crowdlens reads schema 2"):
+        metrics.scan_runs(tmp_path / "old")
 
 
 def test_printed_summary_is_parseable_and_json_ready():
@@ -233,5 +218,5 @@ def test_printed_summary_is_parseable_and_json_ready():
     one_run = metrics.format_summary(summary.filter(pl.col("run_id") == "A"))
     assert one_run.splitlines()[0].split()[0] == "scenario"
     records = metrics.summary_records(summary)
-    assert json.loads(json.dumps(records, allow_nan=False))[1]["nav_time"] is None
+    assert json.loads(json.dumps(records, allow_nan=False))[1]["nav_time_s"] is None
     assert records[0]["success_rate"] == 0.5

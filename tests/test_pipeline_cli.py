@@ -58,8 +58,8 @@ def test_recordings_hold_every_step_of_steps_parquet(quick):
         recorded = read_episode_steps(cell / row["recording"])
         table = steps.filter(pl.col("episode_seed") == row["episode_seed"]).sort("step")
         assert recorded.height == table.height == row["steps"]
-        np.testing.assert_allclose(recorded["ldm_value"].to_numpy(), table["ldm_value"].to_numpy(), rtol=1e-6)
-        np.testing.assert_allclose(recorded["delta"].to_numpy(), table["delta"].to_numpy(), rtol=1e-6)
+        np.testing.assert_allclose(recorded["ldm_value_nats"].to_numpy(), table["ldm_value_nats"].to_numpy(), rtol=1e-6)
+        np.testing.assert_allclose(recorded["delta_nats"].to_numpy(), table["delta_nats"].to_numpy(), rtol=1e-6)
         assert recorded["switch"].to_list() == table["switch"].to_list()
         assert recorded["controller"].cast(pl.String).to_list() == table["controller"].cast(pl.String).to_list()
 

@@ -10,7 +10,7 @@ import polars as pl
 import pytest
 
 from crowdlens.errors import CrowdlensError
-from crowdlens.eval.metrics import EPISODES_SCHEMA
+from crowdlens.eval.metrics import EPISODES_SCHEMA, write_parquet_atomic
 from crowdlens.protocol import paper
 from crowdlens.protocol.cells import Cell, paper_cells, table3_cells
 from crowdlens.report import fig3, table3, tables, tradeoff
@@ -35,12 +35,13 @@ def episodes_frame(cell: Cell, outcomes: list[str], nav_time: float, *, threshol
                 "scenario": cell.scenario,
                 "humans": cell.humans,
                 "k": cell.k,
+                "delta_nats": None if cell.k is None else 10.0 + cell.k,
                 "novelty_threshold": threshold,
                 "episode_seed": FIRST_SEED + i,
                 "outcome": outcome,
-                "nav_time": nav_time if outcome == "success" else 6.0,
-                "path_length": 8.0,
-                "min_separation": 0.3,
+                "nav_time_s": nav_time if outcome == "success" else 6.0,
+                "path_length_m": 8.0,
+                "min_separation_m": 0.3,
                 "discomfort_steps": 0,
                 "fallback_steps": 5 if cell.method.name == "cql-ldm" else 0,
                 "switches": 2,
@@ -69,7 +70,7 @@ def outcomes(successes: int, timeouts: int = 0, collisions: tuple[int, ...] = ()
 def write_cell(run: Path, name: str, frame: pl.DataFrame) -> Path:
     directory = run / "eval" / name
     directory.mkdir(parents=True)
-    frame.write_parquet(directory / "episodes.parquet")
+    write_parquet_atomic(frame, directory / "episodes.parquet", {})
     manifest = {"config_hash": f"hash-{name[:6]}", "config": {"method": name}, "inputs": {}, "timings": {"rollout_s": 1.0}}
     (directory / "manifest.json").write_text(json.dumps(manifest))
     return directory
@@ -89,9 +90,9 @@ def trajectories(seeds: list[int], *, fallback_steps: range = range(0)) -> pl.Da
                     "episode_seed": np.full(t.size, seed, dtype=np.int64),
                     "step": t.astype(np.int32),
                     "agent": agent.astype(np.int16),
-                    "x": (4 * np.cos(angle) * (1 - 2 * frac)).astype(np.float32),
-                    "y": (4 * np.sin(angle) * (1 - 2 * frac) + 0.1 * agent).astype(np.float32),
-                    "radius": np.full(t.size, 0.3, dtype=np.float32),
+                    "x_m": (4 * np.cos(angle) * (1 - 2 * frac)).astype(np.float32),
+                    "y_m": (4 * np.sin(angle) * (1 - 2 * frac) + 0.1 * agent).astype(np.float32),
+                    "radius_m": np.full(t.size, 0.3, dtype=np.float32),
                     "fallback": (agent >= 0) & np.isin(t, list(fallback_steps)),
                 }
             )

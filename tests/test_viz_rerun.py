@@ -86,21 +86,21 @@ def test_recording_holds_every_step_and_the_switches(tmp_path, episodes):
         "seed": ep.record.episode_seed,
         "humans": 3,
         "outcome": ep.record.outcome,
-        "nav_time": ep.record.nav_time,
+        "nav_time_s": ep.record.nav_time,
         "switches": int(ep.switches.size),
         "run_id": "run0",
         "k": 0.5,
     }
 
-    expected = metrics.steps_frame([ep], run_id="run0")
+    expected = metrics.steps_frame([ep], metrics.RunKeys(run_id="run0", method="cql-ldm", encoder="sarl", scenario="circle", humans=3))
     steps = back.steps
     assert steps["step"].to_list() == expected["step"].to_list()
-    np.testing.assert_allclose(steps["ldm_value"].to_numpy(), ep.ldm_value)
-    np.testing.assert_allclose(steps["delta"].to_numpy(), ep.delta)
+    np.testing.assert_allclose(steps["ldm_value_nats"].to_numpy(), ep.ldm_value)
+    np.testing.assert_allclose(steps["delta_nats"].to_numpy(), ep.delta)
     assert steps["novelty"].null_count() == steps.height
     for column in ("controller", "action", "policy_action", "switch", "event"):
         assert steps[column].cast(pl.String).to_list() == expected[column].cast(pl.String).to_list(), column
-    np.testing.assert_allclose(steps["d_min"].to_numpy(), expected["d_min"].to_numpy(), rtol=1e-6)
+    np.testing.assert_allclose(steps["d_min_m"].to_numpy(), expected["d_min_m"].to_numpy(), rtol=1e-6)
 
     events = back.events
     switch_steps = expected.filter("switch")["step"].to_list()
@@ -141,7 +141,7 @@ def test_recording_scene_and_markers(tmp_path, episodes):
 def test_recording_of_novelty_and_rule_based_episodes(tmp_path, episodes):
     novelty = rerun_log.read_episode_recording(write(episodes["novelty"], tmp_path))
     np.testing.assert_allclose(novelty.steps["novelty"].to_numpy(), episodes["novelty"].novelty)
-    assert novelty.steps["ldm_value"].null_count() == novelty.steps.height
+    assert novelty.steps["ldm_value_nats"].null_count() == novelty.steps.height
     assert novelty.events.height == episodes["novelty"].switches.size + 1
     assert "novelty" in novelty.events["text"][0]
 

@@ -4,7 +4,10 @@
 row per decision (:data:`STEPS_SCHEMA`) and ``summary.parquet`` one row per evaluated
 configuration (:data:`SUMMARY_SCHEMA`): the paper's Table I metrics SR, TR, CR, RT and CT
 (§V-B) plus the fallback share, the mean minimum separation and the discomfort frequency.
-Units: seconds, metres, milliseconds; G, δ in nats.
+Units are in the column names: ``_s`` seconds, ``_m`` metres, ``_ms`` milliseconds, ``_nats``
+for the LDM's G and δ. Every row of the episodes and steps tables carries the keys of its run
+(method, encoder, scenario, humans and the detector's k, δ and novelty threshold), so no
+question needs a join; method and scenario are Enums, like outcome.
 """
 
 from __future__ import annotations
@@ -12,6 +15,7 @@ from __future__ import annotations
 import json
 import math
 from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -19,19 +23,23 @@ import numpy as np
 import polars as pl
 from numpy.typing import NDArray
 
+from crowdlens.config import SCENARIOS
 from crowdlens.errors import CrowdlensError
+from crowdlens.eval.methods import METHODS
 from crowdlens.eval.records import Controller, EvalEpisode
 from crowdlens.provenance import atomic_path
 from crowdlens.sim.dynamics import Event
 from crowdlens.sim.rollout import OUTCOMES
 
-METRICS_SCHEMA_VERSION = "1"
+METRICS_SCHEMA_VERSION = "2"
 """Version of the episodes / steps / summary table schemas; bump on any column change."""
 SCHEMA_VERSION_KEY = "crowdlens.schema_version"
 MANIFEST_KEY = "crowdlens.manifest"
 """Parquet key-value metadata keys: the schema version and the run manifest (JSON)."""
 
 OUTCOME = pl.Enum(list(OUTCOMES))
+METHOD = pl.Enum(list(METHODS))
+SCENARIO = pl.Enum(list(SCENARIOS))
 # Enum categories in code order, so a Controller / Event code indexes its category.
 CONTROLLER = pl.Enum([c.name.lower() for c in sorted(Controller)])  # policy, fallback
 EVENT = pl.Enum([e.name.lower() for e in sorted(Event)])  # none, discomfort, collision, goal, timeout
@@ -42,25 +50,33 @@ def _schema(columns: Mapping[str, pl.DataType | type[pl.DataType]]) -> pl.Schema
     return pl.Schema(columns)
 
 
-EPISODES_SCHEMA = _schema(
+RUN_KEYS_SCHEMA = _schema(
     {
         "run_id": pl.String,
-        "method": pl.String,
+        "method": METHOD,
         "encoder": pl.String,  # null for rule-based methods
-        "scenario": pl.String,
+        "scenario": SCENARIO,
         "humans": pl.Int16,
         "k": pl.Float32,  # δ = m + kσ; null unless the method has an LDM
+        "delta_nats": pl.Float32,  # δ itself, nats; null unless the method has an LDM
         "novelty_threshold": pl.Float32,  # null unless ESM-NE
+    }
+)
+"""The columns that identify a run, first on every row of the episodes and steps tables."""
+
+EPISODES_SCHEMA = _schema(
+    {
+        **RUN_KEYS_SCHEMA,
         "episode_seed": pl.Int64,
         "outcome": OUTCOME,
-        "nav_time": pl.Float32,  # s, until the episode ended (whatever the outcome)
-        "path_length": pl.Float32,  # m travelled by the robot
-        "min_separation": pl.Float32,  # m, closest robot–human surface distance
+        "nav_time_s": pl.Float32,  # until the episode ended (whatever the outcome)
+        "path_length_m": pl.Float32,  # travelled by the robot
+        "min_separation_m": pl.Float32,  # closest robot–human surface distance
         "discomfort_steps": pl.Int32,  # steps with 0 ≤ d_min < 0.2 m
         "fallback_steps": pl.Int32,  # decisions taken by the social-force fallback
         "switches": pl.Int32,  # controller changes
-        "decision_ms_mean": pl.Float32,  # ms per single-state decision (batch 1)
-        "decision_ms_p95": pl.Float32,  # ms, 95th percentile over the episode's timed decisions
+        "decision_ms_mean": pl.Float32,  # per single-state decision (batch 1)
+        "decision_ms_p95": pl.Float32,  # 95th percentile over the episode's timed decisions
         "steps": pl.Int32,
         "recording": pl.String,  # .rrd path relative to the run directory, or null
         "recording_id": pl.String,
@@ -70,46 +86,51 @@ EPISODES_SCHEMA = _schema(
 
 STEPS_SCHEMA = _schema(
     {
-        "run_id": pl.String,
+        **RUN_KEYS_SCHEMA,
         "episode_seed": pl.Int64,
         "step": pl.Int32,
-        "time": pl.Float32,  # s, step · dt: when the decision is taken
-        "ldm_value": pl.Float32,  # G(h_t, π(s_t)), nats; null without LDM
-        "delta": pl.Float32,  # δ, nats; null without LDM
+        "time_s": pl.Float32,  # step · dt: when the decision is taken
+        "ldm_value_nats": pl.Float32,  # G(h_t, π(s_t)); null without LDM
         "novelty": pl.Float32,  # ensemble std of Q; null without ensemble
-        "novelty_threshold": pl.Float32,
         "controller": CONTROLLER,
         "action": pl.Int16,  # executed action index, −1 for a continuous command
         "policy_action": pl.Int16,  # the learned policy's proposal, −1 for rule-based methods
         "switch": pl.Boolean,  # controller differs from the previous step's (False at step 0)
         "event": EVENT,
-        "d_min": pl.Float32,  # m, closest robot–human surface distance during the step
+        "d_min_m": pl.Float32,  # closest robot–human surface distance during the step
     }
 )
 """Schema of ``steps.parquet``: one row per decision of every episode."""
 
-GROUP_KEYS: tuple[str, ...] = ("run_id", "method", "encoder", "scenario", "humans", "k", "novelty_threshold")
+TRAJECTORIES_SCHEMA = _schema(
+    {
+        "episode_seed": pl.Int64,
+        "step": pl.Int32,  # state k = 0…T
+        "agent": pl.Int16,  # 0 = the robot, then the humans
+        "x_m": pl.Float32,  # world frame
+        "y_m": pl.Float32,
+        "radius_m": pl.Float32,
+        "fallback": pl.Boolean,  # the fallback chose the decision taken in state k (the last state repeats the last)
+    }
+)
+"""Schema of ``trajectories.parquet`` (``--latents``): every agent's position at every state of the recorded episodes."""
+
+GROUP_KEYS: tuple[str, ...] = tuple(RUN_KEYS_SCHEMA)
 """What identifies one evaluated configuration in a summary."""
 
 SUMMARY_SCHEMA = _schema(
     {
-        "run_id": pl.String,
-        "method": pl.String,
-        "encoder": pl.String,
-        "scenario": pl.String,
-        "humans": pl.Int16,
-        "k": pl.Float32,
-        "novelty_threshold": pl.Float32,
+        **RUN_KEYS_SCHEMA,
         "episodes": pl.Int64,
         "success_rate": pl.Float64,  # SR
         "timeout_rate": pl.Float64,  # TR
         "collision_rate": pl.Float64,  # CR
-        "nav_time": pl.Float64,  # RT, s: mean over successful episodes; null without success
+        "nav_time_s": pl.Float64,  # RT: mean over successful episodes; null without success
         "decision_ms": pl.Float64,  # CT, ms: mean of the episodes' mean decision time
         "decision_ms_p95": pl.Float64,  # ms: mean of the episodes' 95th percentiles
         "fallback_share": pl.Float64,  # share of all decisions taken by the fallback
         "switches": pl.Float64,  # mean controller switches per episode
-        "min_separation": pl.Float64,  # m, mean of the episodes' minimum separation
+        "min_separation_m": pl.Float64,  # mean of the episodes' minimum separation
         "discomfort_freq": pl.Float64,  # share of all steps in discomfort (0 ≤ d_min < 0.2 m)
     }
 )
@@ -139,27 +160,55 @@ def _null_nan(value: float | None) -> float | None:
     return None if value is None or not math.isfinite(value) else float(value)
 
 
+@dataclass(frozen=True, kw_only=True, slots=True)
+class RunKeys:
+    """What identifies an evaluation run: the values of :data:`RUN_KEYS_SCHEMA` on each of its rows.
+
+    Attributes:
+        run_id: the run directory name, e.g. ``eval-<config_hash>-s<seed>``.
+        method: the method's name (``crowdlens.eval.methods.METHODS``).
+        encoder: the policy's encoder (``sarl``, ``gcn``), None for rule-based methods.
+        scenario: scenario name.
+        humans: configured number of humans.
+        k: the LDM threshold factor of δ = m + kσ, None without LDM.
+        delta_nats: δ itself (nats), None without LDM.
+        novelty_threshold: the ESM-NE novelty threshold, None when unused.
+    """
+
+    run_id: str
+    method: str
+    encoder: str | None
+    scenario: str
+    humans: int
+    k: float | None = None
+    delta_nats: float | None = None
+    novelty_threshold: float | None = None
+
+    def row(self) -> dict[str, Any]:
+        """The key columns as one row (NaN thresholds become null)."""
+        return {
+            "run_id": self.run_id,
+            "method": self.method,
+            "encoder": self.encoder,
+            "scenario": self.scenario,
+            "humans": self.humans,
+            "k": _null_nan(self.k),
+            "delta_nats": _null_nan(self.delta_nats),
+            "novelty_threshold": _null_nan(self.novelty_threshold),
+        }
+
+
 def episodes_frame(
     episodes: Sequence[EvalEpisode],
+    keys: RunKeys,
     *,
-    run_id: str,
-    encoder: str | None,
-    scenario: str,
-    humans: int,
-    k: float | None,
-    novelty_threshold: float | None,
     recording_paths: Sequence[str | None] | None = None,
 ) -> pl.DataFrame:
     """One row per episode with :data:`EPISODES_SCHEMA`, sorted by episode_seed.
 
     Args:
         episodes: the run's episodes (one method, one configuration).
-        run_id: the run directory name, e.g. ``eval-<config_hash>-s<seed>``.
-        encoder: the policy's encoder (``att``, ``gcn``), None for rule-based methods.
-        scenario: scenario name.
-        humans: configured number of humans.
-        k: the LDM threshold factor of δ = m + kσ, None without LDM.
-        novelty_threshold: the ESM-NE novelty threshold, None when unused.
+        keys: the run's key columns.
         recording_paths: per episode (same order), its .rrd path relative to the run
             directory or None; None for no recordings at all.
 
@@ -172,24 +221,19 @@ def episodes_frame(
     if recording_paths is not None and len(recording_paths) != len(episodes):
         raise ValueError(f"{len(recording_paths)} recording paths for {len(episodes)} episodes")
     paths = recording_paths if recording_paths is not None else [None] * len(episodes)
+    key_row = keys.row()
     rows: list[dict[str, Any]] = []
     for ep, recording in zip(episodes, paths, strict=True):
         rec = ep.record
         ms_mean, ms_p95 = _latency_stats(ep.decision_ms)
         rows.append(
             {
-                "run_id": run_id,
-                "method": ep.method,
-                "encoder": encoder,
-                "scenario": scenario,
-                "humans": humans,
-                "k": _null_nan(k),
-                "novelty_threshold": _null_nan(novelty_threshold),
+                **key_row,
                 "episode_seed": rec.episode_seed,
                 "outcome": rec.outcome,
-                "nav_time": rec.nav_time,
-                "path_length": rec.path_length,
-                "min_separation": rec.min_separation,
+                "nav_time_s": rec.nav_time,
+                "path_length_m": rec.path_length,
+                "min_separation_m": rec.min_separation,
                 "discomfort_steps": rec.discomfort_steps,
                 "fallback_steps": ep.fallback_steps,
                 "switches": int(ep.switches.size),
@@ -197,7 +241,7 @@ def episodes_frame(
                 "decision_ms_p95": ms_p95,
                 "steps": rec.length,
                 "recording": None if recording is None else str(recording),
-                "recording_id": episode_recording_id(run_id, scenario, ep.method, rec.episode_seed),
+                "recording_id": episode_recording_id(keys.run_id, keys.scenario, keys.method, rec.episode_seed),
             }
         )
     return pl.DataFrame(rows, schema=EPISODES_SCHEMA, orient="row").sort("episode_seed")
@@ -207,12 +251,12 @@ def _nan_to_null(values: NDArray[np.floating]) -> pl.Series:
     return pl.Series(values=np.asarray(values, dtype=np.float64), dtype=pl.Float64, nan_to_null=True)
 
 
-def steps_frame(episodes: Sequence[EvalEpisode], *, run_id: str) -> pl.DataFrame:
+def steps_frame(episodes: Sequence[EvalEpisode], keys: RunKeys) -> pl.DataFrame:
     """One row per decision of every episode with :data:`STEPS_SCHEMA`, sorted by (episode_seed, step).
 
     Args:
         episodes: the run's episodes.
-        run_id: the run directory name (as in :func:`episodes_frame`).
+        keys: the run's key columns (as in :func:`episodes_frame`).
 
     Returns:
         The steps table; NaN detector values (no LDM, no ensemble) become null.
@@ -236,21 +280,20 @@ def steps_frame(episodes: Sequence[EvalEpisode], *, run_id: str) -> pl.DataFrame
             {
                 "episode_seed": np.repeat([ep.record.episode_seed for ep in episodes], lengths),
                 "step": steps,
-                "time": steps * np.repeat([ep.record.dt for ep in episodes], lengths),
-                "ldm_value": _nan_to_null(cat(lambda ep: ep.ldm_value)),
-                "delta": _nan_to_null(cat(lambda ep: ep.delta)),
+                "time_s": steps * np.repeat([ep.record.dt for ep in episodes], lengths),
+                "ldm_value_nats": _nan_to_null(cat(lambda ep: ep.ldm_value)),
                 "novelty": _nan_to_null(cat(lambda ep: ep.novelty)),
-                "novelty_threshold": _nan_to_null(np.repeat([ep.novelty_threshold for ep in episodes], lengths)),
                 "controller": controllers[cat(lambda ep: ep.controller).astype(np.int64)],
                 "action": cat(lambda ep: ep.record.actions),
                 "policy_action": cat(lambda ep: ep.policy_action),
                 "switch": switch,
                 "event": events[cat(lambda ep: ep.record.events).astype(np.int64)],
-                "d_min": cat(lambda ep: ep.record.d_min),
+                "d_min_m": cat(lambda ep: ep.record.d_min),
             }
         )
-        .select(pl.lit(run_id).alias("run_id"), pl.all())
+        .select(*(pl.lit(value).alias(name) for name, value in keys.row().items()), pl.all())
         .cast(STEPS_SCHEMA)
+        .select(STEPS_SCHEMA.names())
         .sort("episode_seed", "step")
     )
 
@@ -277,12 +320,12 @@ def summarize(episodes: pl.DataFrame | pl.LazyFrame) -> pl.DataFrame:
             (outcome == "success").mean().alias("success_rate"),
             (outcome == "timeout").mean().alias("timeout_rate"),
             (outcome == "collision").mean().alias("collision_rate"),
-            pl.col("nav_time").filter(outcome == "success").mean().alias("nav_time"),
+            pl.col("nav_time_s").filter(outcome == "success").mean().alias("nav_time_s"),
             pl.col("decision_ms_mean").mean().alias("decision_ms"),
             pl.col("decision_ms_p95").mean().alias("decision_ms_p95"),
             (pl.col("fallback_steps").sum() / pl.col("steps").sum()).alias("fallback_share"),
             pl.col("switches").mean().alias("switches"),
-            pl.col("min_separation").mean().alias("min_separation"),
+            pl.col("min_separation_m").mean().alias("min_separation_m"),
             (pl.col("discomfort_steps").sum() / pl.col("steps").sum()).alias("discomfort_freq"),
         )
         .select(pl.col(name).cast(dtype) for name, dtype in SUMMARY_SCHEMA.items())
@@ -326,14 +369,15 @@ def read_manifest(path: str | Path) -> dict[str, Any] | None:
 def scan_runs(directory: str | Path) -> pl.LazyFrame:
     """Lazily scan every ``episodes.parquet`` under ``directory`` (recursively) as one table.
 
-    Columns follow :data:`EPISODES_SCHEMA` (columns missing from older files are null, unknown
-    ones are ignored) plus ``source_file``, the path each row was read from.
+    Columns follow :data:`EPISODES_SCHEMA` (missing columns are null, unknown ones are ignored)
+    plus ``source_file``, the path each row was read from.
 
     Args:
         directory: a reports directory, one run directory, or a single episodes.parquet.
 
     Raises:
-        CrowdlensError: no episodes.parquet was found.
+        CrowdlensError: no episodes.parquet was found, or one is unreadable or of another
+            :data:`METRICS_SCHEMA_VERSION`.
     """
     root = Path(directory)
     if root.is_file():
@@ -342,6 +386,17 @@ def scan_runs(directory: str | Path) -> pl.LazyFrame:
         sources = sorted(root.rglob("episodes.parquet"))
     if not sources:
         raise CrowdlensError(f"no episodes.parquet under {root}; run `crowdlens evaluate` first or pass a run directory")
+    for source in sources:
+        try:
+            version = read_parquet_metadata(source).get(SCHEMA_VERSION_KEY)
+        except (OSError, pl.exceptions.PolarsError) as exc:
+            raise CrowdlensError(f"{source}: not a readable Parquet file ({exc})") from None
+        if version != METRICS_SCHEMA_VERSION:
+            # Older tables name their columns differently (issue 13 put units in the names).
+            raise CrowdlensError(
+                f"{source}: table schema {version or 'unknown'}, this crowdlens reads schema {METRICS_SCHEMA_VERSION}; "
+                "re-run `crowdlens evaluate` for it"
+            )
     return pl.scan_parquet(
         sources,
         schema=EPISODES_SCHEMA,
@@ -370,7 +425,7 @@ _COLUMNS: tuple[tuple[str, str, str], ...] = (
     ("success_rate", "SR", ".3f"),
     ("timeout_rate", "TR", ".3f"),
     ("collision_rate", "CR", ".3f"),
-    ("nav_time", "RT[s]", ".2f"),
+    ("nav_time_s", "RT[s]", ".2f"),
     ("decision_ms", "CT[ms]", ".2f"),
     ("decision_ms_p95", "CT95[ms]", ".2f"),
     ("fallback_share", "fallback", ".3f"),

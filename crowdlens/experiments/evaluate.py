@@ -27,6 +27,8 @@ from crowdlens.errors import CrowdlensError
 from crowdlens.eval.methods import CheckpointPaths, MethodSpec, Models, load_models
 from crowdlens.eval.metrics import (
     MANIFEST_KEY,
+    TRAJECTORIES_SCHEMA,
+    RunKeys,
     episode_recording_id,
     episodes_frame,
     steps_frame,
@@ -115,23 +117,14 @@ def _trajectories_frame(episodes: Sequence[EvalEpisode], recorded: Sequence[bool
                     "episode_seed": np.full(steps * agents, rec.episode_seed, dtype=np.int64),
                     "step": np.repeat(np.arange(steps, dtype=np.int32), agents),
                     "agent": np.tile(np.arange(agents, dtype=np.int16), steps),
-                    "x": positions[..., 0].ravel().astype(np.float32),
-                    "y": positions[..., 1].ravel().astype(np.float32),
-                    "radius": radii.ravel().astype(np.float32),
+                    "x_m": positions[..., 0].ravel().astype(np.float32),
+                    "y_m": positions[..., 1].ravel().astype(np.float32),
+                    "radius_m": radii.ravel().astype(np.float32),
                     "fallback": np.repeat(controller == 1, agents),
                 }
             )
         )
-    schema = {
-        "episode_seed": pl.Int64,
-        "step": pl.Int32,
-        "agent": pl.Int16,
-        "x": pl.Float32,
-        "y": pl.Float32,
-        "radius": pl.Float32,
-        "fallback": pl.Boolean,
-    }
-    return pl.concat(frames) if frames else pl.DataFrame(schema=schema)
+    return pl.concat(frames) if frames else TRAJECTORIES_SCHEMA.to_frame()
 
 
 def evaluate(
@@ -232,21 +225,22 @@ def evaluate(
         timings["recordings_s"] = time.perf_counter() - start
 
         start = time.perf_counter()
-        episodes_df = episodes_frame(
-            result.episodes,
+        keys = RunKeys(
             run_id=run_id,
+            method=method.name,
             encoder=models.encoder,
             scenario=cfg.sim.scenario,
             humans=cfg.sim.n_humans,
             k=thresholds.k,
+            delta_nats=thresholds.delta,
             novelty_threshold=thresholds.novelty_threshold,
-            recording_paths=recording_paths,
         )
+        episodes_df = episodes_frame(result.episodes, keys, recording_paths=recording_paths)
         write_parquet_atomic(episodes_df, staging / "episodes.parquet", metadata)
         summary = summarize(episodes_df)
         write_parquet_atomic(summary, staging / "summary.parquet", metadata)
         if cfg.save_steps:
-            write_parquet_atomic(steps_frame(result.episodes, run_id=run_id), staging / "steps.parquet", metadata)
+            write_parquet_atomic(steps_frame(result.episodes, keys), staging / "steps.parquet", metadata)
         if cfg.save_latents:
             write_parquet_atomic(_latents_frame(result.episodes, recorded), staging / "latents.parquet", metadata)
             write_parquet_atomic(_trajectories_frame(result.episodes, recorded), staging / "trajectories.parquet", metadata)

@@ -13,7 +13,7 @@ import polars as pl
 
 from crowdlens.config import SimulateConfig
 from crowdlens.eval.methods import Models, method_spec
-from crowdlens.eval.metrics import episodes_frame, summarize
+from crowdlens.eval.metrics import RunKeys, episodes_frame, summarize
 from crowdlens.eval.runner import run_method
 from crowdlens.seeding import episode_seeds
 
@@ -31,13 +31,6 @@ def simulate(cfg: SimulateConfig, *, on_episode_end: Callable[[int], None] | Non
         ct_samples=0,
         on_episode_end=on_episode_end,
     )
-    frame = episodes_frame(
-        result.episodes,
-        run_id="simulate",
-        encoder=None,
-        scenario=cfg.sim.scenario,
-        humans=cfg.sim.n_humans,
-        k=None,
-        novelty_threshold=None,
-    )
+    keys = RunKeys(run_id="simulate", method=method.name, encoder=None, scenario=cfg.sim.scenario, humans=cfg.sim.n_humans)
+    frame = episodes_frame(result.episodes, keys)
     return summarize(frame)

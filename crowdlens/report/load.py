@@ -58,7 +58,7 @@ def results_by_cell(summary: pl.DataFrame) -> dict[str, Metrics]:
             sr=float(row["success_rate"]),
             tr=float(row["timeout_rate"]),
             cr=float(row["collision_rate"]),
-            rt=finite(row["nav_time"]),
+            rt=finite(row["nav_time_s"]),
             ct=finite(row["decision_ms"]),
             fallback=finite(row["fallback_share"]),
             novelty_threshold=finite(row["novelty_threshold"]),

@@ -76,9 +76,9 @@ def episode_paths(trajectories: pl.DataFrame | None, seed: int) -> tuple[plots.A
     fallback = np.zeros(0, dtype=bool)
     humans = []
     for (agent,), group in rows.group_by("agent", maintain_order=True):
-        xy = group.select("x", "y").to_numpy().astype(np.float64)
+        xy = group.select("x_m", "y_m").to_numpy().astype(np.float64)
         goal = group.select("goal_x", "goal_y").row(0) if has_goal else None
-        path = plots.AgentPath(xy=xy, radius=float(group["radius"][0]), goal=None if goal is None else np.asarray(goal, dtype=np.float64))
+        path = plots.AgentPath(xy=xy, radius=float(group["radius_m"][0]), goal=None if goal is None else np.asarray(goal, dtype=np.float64))
         if agent == 0:
             robot = path
             fallback = group["fallback"].to_numpy().astype(bool)
@@ -98,7 +98,7 @@ def _outcomes(episodes: pl.DataFrame | None) -> dict[int, str]:
 def _dt_of(episodes: pl.DataFrame | None, seed: int) -> float | None:
     if episodes is None:
         return None
-    row = episodes.filter(pl.col("episode_seed") == seed).select("nav_time", "steps")
+    row = episodes.filter(pl.col("episode_seed") == seed).select("nav_time_s", "steps")
     if row.height == 0:
         return None
     nav_time, steps = row.row(0)

@@ -23,7 +23,7 @@ entity                      content
 ``/events``                 ``TextLog``: one line per switch (and at k = 0 if the episode starts in
                             fallback), one line at k = T with the outcome
 ``/step_info``              ``AnyValues`` per decision: controller (``policy`` / ``fallback``),
-                            action (−1: continuous command), policy_action, switch, event, d_min (m)
+                            action (−1: continuous command), policy_action, switch, event, d_min_m
 ``/__properties``           the recording name and the ``episode`` properties (method, scenario, …)
 ==========================  =========================================================================
 
@@ -100,7 +100,7 @@ def episode_properties(ep: EvalEpisode) -> dict[str, Any]:
         "seed": rec.episode_seed,
         "humans": rec.n_humans,
         "outcome": rec.outcome,
-        "nav_time": rec.nav_time,
+        "nav_time_s": rec.nav_time,
         "switches": int(ep.switches.size),
     }
 
@@ -375,7 +375,7 @@ def _log_step_info(rec: rr.RecordingStream, ep: EvalEpisode) -> None:
             policy_action=ep.policy_action.astype(np.int64),
             switch=switch,
             event=[_EVENT_NAMES[int(e)] for e in record.events],
-            d_min=record.d_min.astype(np.float64),
+            d_min_m=record.d_min.astype(np.float64),
         ),
     )
 
@@ -426,15 +426,15 @@ def read_episode_recording(path: str | Path) -> EpisodeRecording:
     decisions = timed.filter(pl.col("/step_info:controller").is_not_null()) if "/step_info:controller" in timed.columns else timed.clear()
     steps = decisions.select(
         pl.col("step").cast(pl.Int64),
-        _list_item(decisions, "/metrics/ldm:Scalars:scalars", 0, "ldm_value", pl.Float64),
-        _list_item(decisions, "/metrics/ldm:Scalars:scalars", 1, "delta", pl.Float64),
+        _list_item(decisions, "/metrics/ldm:Scalars:scalars", 0, "ldm_value_nats", pl.Float64),
+        _list_item(decisions, "/metrics/ldm:Scalars:scalars", 1, "delta_nats", pl.Float64),
         _list_item(decisions, "/metrics/novelty:Scalars:scalars", 0, "novelty", pl.Float64),
         _list_item(decisions, "/step_info:controller", 0, "controller", pl.String),
         _list_item(decisions, "/step_info:action", 0, "action", pl.Int64),
         _list_item(decisions, "/step_info:policy_action", 0, "policy_action", pl.Int64),
         _list_item(decisions, "/step_info:switch", 0, "switch", pl.Boolean),
         _list_item(decisions, "/step_info:event", 0, "event", pl.String),
-        _list_item(decisions, "/step_info:d_min", 0, "d_min", pl.Float64),
+        _list_item(decisions, "/step_info:d_min_m", 0, "d_min_m", pl.Float64),
     ).sort("step")
     logged = timed.filter(pl.col("/events:TextLog:text").is_not_null()) if "/events:TextLog:text" in timed.columns else timed.clear()
     events = logged.select(
@@ -460,10 +460,10 @@ def read_episode_steps(path: str | Path) -> pl.DataFrame:
         path: a file written by :func:`write_episode_recording`.
 
     Returns:
-        One row per decision k = 0…T−1, sorted by step: step (Int64), ldm_value and delta
-        (nats), novelty, controller (``policy`` / ``fallback``), action, policy_action, switch
+        One row per decision k = 0…T−1, sorted by step: step (Int64), ldm_value_nats and
+        delta_nats, novelty, controller (``policy`` / ``fallback``), action, policy_action, switch
         (the controller differs from step k − 1), event (``none`` / ``discomfort`` / ``collision``
-        / ``goal`` / ``timeout``) and d_min (m). Values that were not logged (no LDM, no
-        ensemble) are null.
+        / ``goal`` / ``timeout``) and d_min_m, named as in ``steps.parquet``. Values that were not
+        logged (no LDM, no ensemble) are null.
     """
     return read_episode_recording(path).steps

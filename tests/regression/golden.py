@@ -36,17 +36,19 @@ GOLDEN = Path(__file__).parent / "golden" / "tiny_pipeline.json"
 CQL_CFG = dataclasses.replace(CQLConfig(), n_steps=40, log_every=10, checkpoint_every=20, target_update_interval=10, batch_size=32)
 FLOW_CFG = dataclasses.replace(FlowConfig(), max_steps=20, eval_every=10, batch_size=64)
 LDM_CFG = dataclasses.replace(LDMConfig(), n_steps=40, warm_start_steps=10, log_every=10, checkpoint_every=20, batch_size=32)
-EPISODE_COLUMNS = [
-    "episode_seed",
-    "outcome",
-    "nav_time",
-    "path_length",
-    "min_separation",
-    "discomfort_steps",
-    "fallback_steps",
-    "switches",
-    "steps",
-]
+EPISODE_COLUMNS = {
+    # episodes.parquet column → its key in golden/tiny_pipeline.json. The values were recorded
+    # before issue 13 put units in the column names; the JSON keeps the old names.
+    "episode_seed": "episode_seed",
+    "outcome": "outcome",
+    "nav_time_s": "nav_time",
+    "path_length_m": "path_length",
+    "min_separation_m": "min_separation",
+    "discomfort_steps": "discomfort_steps",
+    "fallback_steps": "fallback_steps",
+    "switches": "switches",
+    "steps": "steps",
+}
 
 
 def tensor_stats(path: Path) -> dict[str, list[float]]:
@@ -91,11 +93,16 @@ def compute(root: Path) -> dict[str, Any]:
     for name, method, paths in cells:
         out = root / "eval" / name
         evaluate(method, cfg, paths, out)
-        episodes = pl.read_parquet(out / "episodes.parquet").select(EPISODE_COLUMNS).with_columns(pl.col("outcome").cast(pl.String))
+        episodes = (
+            pl.read_parquet(out / "episodes.parquet")
+            .select(list(EPISODE_COLUMNS))
+            .rename(EPISODE_COLUMNS)
+            .with_columns(pl.col("outcome").cast(pl.String))
+        )
         steps = pl.read_parquet(out / "steps.parquet")
         golden["evaluations"][name] = {
             "episodes": episodes.to_dict(as_series=False),
-            "ldm_value_sum": steps["ldm_value"].sum(),
+            "ldm_value_sum": steps["ldm_value_nats"].sum(),
             "novelty_sum": steps["novelty"].sum(),
             "policy_action_sum": int(steps["policy_action"].sum()),
         }
