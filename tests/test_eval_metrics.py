@@ -12,6 +12,7 @@ from fakes import outcome_rates, rule_episodes
 from crowdlens.config import SimConfig
 from crowdlens.errors import CrowdlensError
 from crowdlens.eval import metrics
+from crowdlens.eval.intervals import bootstrap_mean_interval, wilson_interval
 from crowdlens.eval.records import Controller, EvalEpisode
 from crowdlens.sim.rollout import EpisodeRecord
 
@@ -93,6 +94,10 @@ def test_summary_arithmetic_on_a_hand_made_table():
     assert a["episodes"] == 4
     assert (a["success_rate"], a["timeout_rate"], a["collision_rate"]) == (0.5, 0.25, 0.25)
     assert a["nav_time_s"] == pytest.approx(11.0)  # RT: successes only
+    assert (a["success_rate_lo"], a["success_rate_hi"]) == pytest.approx(wilson_interval(2, 4))
+    assert (a["collision_rate_lo"], a["collision_rate_hi"]) == pytest.approx(wilson_interval(1, 4))
+    assert (a["nav_time_s_lo"], a["nav_time_s_hi"]) == pytest.approx(bootstrap_mean_interval([10.0, 12.0]))
+    assert (b["nav_time_s_lo"], b["nav_time_s_hi"]) == (None, None)
     assert a["decision_ms"] == pytest.approx(2.5)
     assert a["decision_ms_p95"] == pytest.approx(3.5)
     assert a["fallback_share"] == pytest.approx(20 / 228)
@@ -211,10 +216,11 @@ def test_printed_summary_is_parseable_and_json_ready():
     lines = text.splitlines()
     header = lines[0].split()
     assert header[:2] == ["run_id", "scenario"]  # several runs → run_id column
-    assert {"SR", "TR", "CR", "RT[s]", "CT[ms]", "fallback"} <= set(header)
+    assert {"SR", "SR95%", "TR", "TR95%", "CR", "CR95%", "RT[s]", "RT95%[s]", "CT[ms]", "fallback"} <= set(header)
     assert all(len(line.split()) == len(header) for line in lines)
     row_b = dict(zip(header, lines[2].split(), strict=True))
     assert (row_b["run_id"], row_b["CR"], row_b["RT[s]"], row_b["novelty_thr"]) == ("B", "1.000", "-", "-")
+    assert (row_b["CR95%"], row_b["RT95%[s]"]) == ("[0.207,1.000]", "-")
     one_run = metrics.format_summary(summary.filter(pl.col("run_id") == "A"))
     assert one_run.splitlines()[0].split()[0] == "scenario"
     records = metrics.summary_records(summary)

@@ -205,10 +205,13 @@ def test_every_table_and_figure_is_written(built: Path):
 def test_table_i_numbers_and_prose(built: Path):
     text = section((built / "README.md").read_text(), "table-i")
     att = row_of(text, "Att-CQL")
-    assert "0.700 / 0.78 (-0.080)" in att  # SR
-    assert "0.100 / 0.02 (+0.080)" in att  # TR
-    assert "0.200 / 0.18 (+0.020)" in att  # CR
-    assert "13.00 / 13.40 (-0.40)" in att  # RT
+    # Wilson 95 % intervals over 10 episodes; the paper's value marked within or outside them.
+    assert "0.700 [0.397, 0.892] / 0.78 (-0.080, within)" in att  # SR
+    assert "0.100 [0.018, 0.404] / 0.02 (+0.080, within)" in att  # TR
+    assert "0.200 [0.057, 0.510] / 0.18 (+0.020, within)" in att  # CR
+    assert "13.00 [13.00, 13.00] / 13.40 (-0.40, outside)" in att  # RT: every success took 13 s, a zero-width bootstrap
+    assert "1.50 / 1.3 (+0.20) |" in att  # CT has no interval
+    assert "The paper's value lies within our 95 % interval in" in text
     assert "| 10 |" in att
     assert "| 25.0 % |" in row_of(text, "Att-CQL-LDM")  # fallback share: 5 of 20 decisions per episode
     assert row_of(text, "Att-CQL-ESM").endswith(f"| {NOT_RUN} |")
@@ -287,7 +290,7 @@ def test_report_is_reproducible_and_replaces_a_previous_report(run_dir: Path, bu
 
 def test_without_a_layout_the_found_cells_are_used(run_dir: Path, tmp_path: Path):
     text = build_report(run_dir, tmp_path / "found").read_text()
-    assert "0.700 / 0.78 (-0.080)" in row_of(section(text, "table-i"), "Att-CQL")
+    assert "0.700 [0.397, 0.892] / 0.78 (-0.080, within)" in row_of(section(text, "table-i"), "Att-CQL")
     assert row_of(section(text, "table-i"), "Att-CQL-ESM").endswith(f"| {NOT_RUN} |")
     assert "q0.90 / 0.031" in section(text, "fig-4")  # quantile recovered from reproduce.json
     assert "Episode seed **104**" in text

@@ -64,5 +64,6 @@ def test_columns_with_a_unit_say_it():
     suffixes = ("_s", "_m", "_ms", "_nats", "_ms_mean", "_ms_p95")
     for schema in (metrics.EPISODES_SCHEMA, metrics.STEPS_SCHEMA, metrics.SUMMARY_SCHEMA, metrics.TRAJECTORIES_SCHEMA):
         for name, dtype in schema.items():
-            if dtype.is_float() and name not in dimensionless:
-                assert name.endswith(suffixes), name
+            base = name.removesuffix("_lo").removesuffix("_hi")  # interval bounds share their metric's unit
+            if dtype.is_float() and base not in dimensionless:
+                assert base.endswith(suffixes), name

@@ -25,6 +25,7 @@ from numpy.typing import NDArray
 
 from crowdlens.config import SCENARIOS
 from crowdlens.errors import CrowdlensError
+from crowdlens.eval.intervals import bootstrap_mean_interval, wilson_interval
 from crowdlens.eval.methods import METHODS
 from crowdlens.eval.records import Controller, EvalEpisode
 from crowdlens.provenance import atomic_path
@@ -123,9 +124,17 @@ SUMMARY_SCHEMA = _schema(
         **RUN_KEYS_SCHEMA,
         "episodes": pl.Int64,
         "success_rate": pl.Float64,  # SR
+        "success_rate_lo": pl.Float64,  # Wilson 95 % interval of SR
+        "success_rate_hi": pl.Float64,
         "timeout_rate": pl.Float64,  # TR
+        "timeout_rate_lo": pl.Float64,
+        "timeout_rate_hi": pl.Float64,
         "collision_rate": pl.Float64,  # CR
+        "collision_rate_lo": pl.Float64,
+        "collision_rate_hi": pl.Float64,
         "nav_time_s": pl.Float64,  # RT: mean over successful episodes; null without success
+        "nav_time_s_lo": pl.Float64,  # bootstrap 95 % interval of RT (null without success)
+        "nav_time_s_hi": pl.Float64,
         "decision_ms": pl.Float64,  # CT, ms: mean of the episodes' mean decision time
         "decision_ms_p95": pl.Float64,  # ms: mean of the episodes' 95th percentiles
         "fallback_share": pl.Float64,  # share of all decisions taken by the fallback
@@ -135,6 +144,9 @@ SUMMARY_SCHEMA = _schema(
     }
 )
 """Schema of ``summary.parquet``: one row per evaluated configuration (:data:`GROUP_KEYS`).
+
+The ``*_lo`` / ``*_hi`` columns bound 95 % confidence intervals: Wilson score intervals for
+SR, TR and CR, and a seeded percentile bootstrap of the mean for RT (``crowdlens.eval.intervals``).
 
 CT is the mean over episodes of each episode's mean decision latency (every episode times the
 same number of decisions, so this equals the mean over all timed decisions). The pooled 95th
@@ -312,14 +324,13 @@ def summarize(episodes: pl.DataFrame | pl.LazyFrame) -> pl.DataFrame:
         The summary table.
     """
     outcome = pl.col("outcome").cast(pl.String)
-    summary = (
+    grouped = (
         episodes.lazy()
         .group_by(*GROUP_KEYS)
         .agg(
             pl.len().alias("episodes"),
-            (outcome == "success").mean().alias("success_rate"),
-            (outcome == "timeout").mean().alias("timeout_rate"),
-            (outcome == "collision").mean().alias("collision_rate"),
+            *((outcome == name).sum().alias(f"_{name}") for name in OUTCOMES),
+            pl.col("nav_time_s").filter(outcome == "success").alias("_success_times"),
             pl.col("nav_time_s").filter(outcome == "success").mean().alias("nav_time_s"),
             pl.col("decision_ms_mean").mean().alias("decision_ms"),
             pl.col("decision_ms_p95").mean().alias("decision_ms_p95"),
@@ -328,10 +339,22 @@ def summarize(episodes: pl.DataFrame | pl.LazyFrame) -> pl.DataFrame:
             pl.col("min_separation_m").mean().alias("min_separation_m"),
             (pl.col("discomfort_steps").sum() / pl.col("steps").sum()).alias("discomfort_freq"),
         )
+        .collect()
+    )
+    # The intervals need per-group arithmetic (Wilson) and resampling (bootstrap): one row at a time.
+    columns: dict[str, list[float | None]] = {}
+    for name, column in (("success", "success_rate"), ("timeout", "timeout_rate"), ("collision", "collision_rate")):
+        counts, totals = grouped[f"_{name}"].to_list(), grouped["episodes"].to_list()
+        columns[column] = [c / n if n else None for c, n in zip(counts, totals, strict=True)]
+        bounds = [wilson_interval(c, n) for c, n in zip(counts, totals, strict=True)]
+        columns[f"{column}_lo"], columns[f"{column}_hi"] = [b[0] for b in bounds], [b[1] for b in bounds]
+    bounds = [bootstrap_mean_interval(times) for times in grouped["_success_times"].to_list()]
+    columns["nav_time_s_lo"], columns["nav_time_s_hi"] = [b[0] for b in bounds], [b[1] for b in bounds]
+    return (
+        grouped.with_columns(pl.Series(name, values, dtype=pl.Float64) for name, values in columns.items())
         .select(pl.col(name).cast(dtype) for name, dtype in SUMMARY_SCHEMA.items())
         .sort("scenario", "humans", "method", "encoder", "k", "novelty_threshold", "run_id", nulls_last=True)
     )
-    return summary.collect()
 
 
 # --- files ---------------------------------------------------------------------------------------
@@ -423,9 +446,13 @@ _COLUMNS: tuple[tuple[str, str, str], ...] = (
     ("novelty_threshold", "novelty_thr", ".3f"),
     ("episodes", "episodes", "d"),
     ("success_rate", "SR", ".3f"),
+    ("success_rate_ci", "SR95%", ".3f"),
     ("timeout_rate", "TR", ".3f"),
+    ("timeout_rate_ci", "TR95%", ".3f"),
     ("collision_rate", "CR", ".3f"),
+    ("collision_rate_ci", "CR95%", ".3f"),
     ("nav_time_s", "RT[s]", ".2f"),
+    ("nav_time_s_ci", "RT95%[s]", ".2f"),
     ("decision_ms", "CT[ms]", ".2f"),
     ("decision_ms_p95", "CT95[ms]", ".2f"),
     ("fallback_share", "fallback", ".3f"),
@@ -438,11 +465,19 @@ def _cell(value: Any, fmt: str) -> str:
     return format(value, fmt).replace(" ", "_")
 
 
+def _row_cell(row: Mapping[str, Any], name: str, fmt: str) -> str:
+    """A summary cell; ``<metric>_ci`` is the interval ``[lo,hi]`` of the metric's 95 % bounds."""
+    if name.endswith("_ci"):
+        low, high = row[name.removesuffix("_ci") + "_lo"], row[name.removesuffix("_ci") + "_hi"]
+        return "-" if low is None or high is None else f"[{_cell(low, fmt)},{_cell(high, fmt)}]"
+    return _cell(row[name], fmt)
+
+
 def format_summary(summary: pl.DataFrame) -> str:
     """A fixed-width plain-text table of a summary, one line per configuration.
 
-    Cells never contain spaces (missing values are ``-``), so the output splits on
-    whitespace. A run_id column is included when the summary spans several runs.
+    Cells never contain spaces (missing values are ``-``; intervals read ``[lo,hi]``), so
+    the output splits on whitespace. A run_id column is included when the summary spans several runs.
 
     Args:
         summary: a :func:`summarize` result.
@@ -455,7 +490,7 @@ def format_summary(summary: pl.DataFrame) -> str:
         columns.insert(0, ("run_id", "run_id", "s"))
     table = [[header for _, header, _ in columns]]
     for row in summary.iter_rows(named=True):
-        table.append([_cell(row[name], fmt) for name, _, fmt in columns])
+        table.append([_row_cell(row, name, fmt) for name, _, fmt in columns])
     widths = [max(len(line[i]) for line in table) for i in range(len(columns))]
     # Text columns align left, numbers right.
     left = [fmt == "s" for _, _, fmt in columns]

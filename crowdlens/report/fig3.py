@@ -8,7 +8,7 @@ from dataclasses import dataclass
 from crowdlens.protocol import paper
 from crowdlens.protocol.cells import Cell
 from crowdlens.report.load import Metrics, find_cell
-from crowdlens.report.markdown import DASH, NOT_RUN, md_table, num, pct
+from crowdlens.report.markdown import DASH, NOT_RUN, md_table, pct, with_interval
 from crowdlens.viz import plots
 
 FIG3_PNG = "fig3_settings.png"
@@ -43,10 +43,17 @@ def fig3_table(settings: Sequence[SettingResult]) -> str:
             + (
                 [DASH] * 5 + [NOT_RUN]
                 if m is None
-                else [f"{m.sr:.3f}", f"{m.tr:.3f}", f"{m.cr:.3f}", num(m.rt, 2), pct(m.fallback), str(m.episodes)]
+                else [
+                    with_interval(m.sr, m.sr_ci, 3),
+                    with_interval(m.tr, m.tr_ci, 3),
+                    with_interval(m.cr, m.cr_ci, 3),
+                    with_interval(m.rt, m.rt_ci, 2),
+                    pct(m.fallback),
+                    str(m.episodes),
+                ]
             )
         )
-    headers = ["scenario", "humans", "method", "SR", "TR", "CR", "RT [s]", "fallback share", "episodes"]
+    headers = ["scenario", "humans", "method", "SR [95 %]", "TR [95 %]", "CR [95 %]", "RT [s] [95 %]", "fallback share", "episodes"]
     return md_table(headers, rows, numeric=[False, True, False] + [True] * 6)
 
 

@@ -28,9 +28,13 @@ K_TOLERANCE = 1e-4
 """k and thresholds are stored as float32; keys match within this."""
 
 
+Interval = tuple[float, float] | None
+"""A 95 % confidence interval (low, high), or None where there is none (e.g. RT without success)."""
+
+
 @dataclass(frozen=True, kw_only=True, slots=True)
 class Metrics:
-    """Our numbers for one cell (one :data:`SUMMARY_SCHEMA` row)."""
+    """Our numbers for one cell (one :data:`SUMMARY_SCHEMA` row), with the 95 % intervals of SR, TR, CR and RT."""
 
     episodes: int
     sr: float
@@ -43,10 +47,24 @@ class Metrics:
     fallback: float | None
     """Share of the decisions taken by the fallback."""
     novelty_threshold: float | None = None
+    sr_ci: Interval = None
+    tr_ci: Interval = None
+    cr_ci: Interval = None
+    rt_ci: Interval = None
+
+    def interval(self, attr: str) -> Interval:
+        """The interval of metric ``attr`` (``sr``, ``tr``, ``cr``, ``rt``); None for the others."""
+        value: Interval = getattr(self, f"{attr}_ci", None)
+        return value
 
 
 def finite(value: Any) -> float | None:
     return None if value is None or not math.isfinite(float(value)) else float(value)
+
+
+def _interval(row: Mapping[str, Any], column: str) -> Interval:
+    low, high = finite(row.get(f"{column}_lo")), finite(row.get(f"{column}_hi"))
+    return None if low is None or high is None else (low, high)
 
 
 def results_by_cell(summary: pl.DataFrame) -> dict[str, Metrics]:
@@ -62,6 +80,10 @@ def results_by_cell(summary: pl.DataFrame) -> dict[str, Metrics]:
             ct=finite(row["decision_ms"]),
             fallback=finite(row["fallback_share"]),
             novelty_threshold=finite(row["novelty_threshold"]),
+            sr_ci=_interval(row, "success_rate"),
+            tr_ci=_interval(row, "timeout_rate"),
+            cr_ci=_interval(row, "collision_rate"),
+            rt_ci=_interval(row, "nav_time_s"),
         )
     return out
 

@@ -19,6 +19,21 @@ def signed(value: float | None, digits: int) -> str:
     return DASH if value is None else f"{value:+.{digits}f}"
 
 
+def with_interval(value: float | None, interval: tuple[float, float] | None, digits: int) -> str:
+    """``0.700 [0.658, 0.739]``: a value with its 95 % interval (just the value when it has none)."""
+    text = num(value, digits)
+    if value is not None and interval is not None:
+        text += f" [{interval[0]:.{digits}f}, {interval[1]:.{digits}f}]"
+    return text
+
+
+def versus_interval(published: float, interval: tuple[float, float] | None) -> str | None:
+    """Whether a published value lies ``within`` or ``outside`` our 95 % interval; None without one."""
+    if interval is None:
+        return None
+    return "within" if interval[0] <= published <= interval[1] else "outside"
+
+
 def pct(value: float | None, digits: int = 1) -> str:
     return DASH if value is None else f"{100 * value:.{digits}f} %"
 

@@ -8,7 +8,7 @@ from dataclasses import dataclass
 from crowdlens.protocol import paper
 from crowdlens.protocol.cells import Cell
 from crowdlens.report.load import Metrics, find_cell
-from crowdlens.report.markdown import DASH, NOT_RUN, md_table, num, pct, signed
+from crowdlens.report.markdown import DASH, NOT_RUN, md_table, pct, signed, versus_interval, with_interval
 
 REAL_TIME_MS = 10.0
 """§V-C1: every variant computed a decision in under 10 ms, "capable of running in real-time"."""
@@ -47,17 +47,28 @@ def ours_value(compared: Compared, attr: str) -> float | None:
     return None if compared.ours is None else getattr(compared.ours, attr)
 
 
+def ours_interval(compared: Compared, attr: str) -> tuple[float, float] | None:
+    return None if compared.ours is None else compared.ours.interval(attr)
+
+
 def comparison_table(rows: Sequence[Compared]) -> str:
-    """Cells read "ours / paper (ours − paper)"; rows not run read "— / paper"."""
+    """Cells read "ours [95 % interval] / paper (ours − paper, within|outside)"; rows not run read "— / paper".
+
+    "within" says the paper's value lies inside our interval (the difference is not
+    distinguishable from sampling noise over our episodes), "outside" that it does not. CT
+    has no interval.
+    """
     headers = ["method"] + [f"{h} ours / paper (Δ)" for h, *_ in TABLE_METRICS] + ["fallback share (ours)", "episodes"]
     body = []
     for row in rows:
         cells = [row.paper.label]
         for _, attr, ours_digits, paper_digits in TABLE_METRICS:
             ours, published = ours_value(row, attr), getattr(row.paper, attr)
-            text = f"{num(ours, ours_digits)} / {published:.{paper_digits}f}"
+            interval = ours_interval(row, attr)
+            text = f"{with_interval(ours, interval, ours_digits)} / {published:.{paper_digits}f}"
             if ours is not None:
-                text += f" ({signed(ours - published, ours_digits)})"
+                verdict = versus_interval(published, interval)
+                text += f" ({signed(ours - published, ours_digits)}{', ' + verdict if verdict else ''})"
             cells.append(text)
         cells.append(DASH if row.ours is None else pct(row.ours.fallback))
         cells.append(NOT_RUN if row.ours is None else str(row.ours.episodes))
@@ -84,10 +95,15 @@ def metric_gaps(rows: Sequence[Compared]) -> list[str]:
         largest = max(gaps, key=lambda g: abs(g[1]))
         relative = f" ({signed(100 * largest[1] / largest[2], 0)} %)" if largest[2] and attr in ("rt", "ct") else ""
         mean_abs = sum(abs(g[1]) for g in gaps) / len(gaps)
+        verdicts = [
+            versus_interval(getattr(row.paper, attr), ours_interval(row, attr)) for row in rows if ours_value(row, attr) is not None
+        ]
+        judged = [v for v in verdicts if v is not None]
+        within = f" The paper's value lies within our 95 % interval in {judged.count('within')} of {len(judged)}." if judged else ""
         lines.append(
             f"{name}: ours − paper ranges over [{signed(min(g[1] for g in gaps), digits)}, "
             f"{signed(max(g[1] for g in gaps), digits)}] across {len(gaps)} row(s), mean |Δ| {mean_abs:.{digits}f}; "
-            f"largest for {largest[0]}: {signed(largest[1], digits)}{relative}."
+            f"largest for {largest[0]}: {signed(largest[1], digits)}{relative}.{within}"
         )
     return lines
 

@@ -10,7 +10,7 @@ from typing import NamedTuple
 from crowdlens.protocol import paper
 from crowdlens.protocol.cells import Cell
 from crowdlens.report.load import Metrics, find_cell, same_threshold
-from crowdlens.report.markdown import DASH, NOT_RUN, md_table, num, pct
+from crowdlens.report.markdown import DASH, NOT_RUN, md_table, num, pct, versus_interval, with_interval
 from crowdlens.viz import plots
 
 FIG4_PNG = "fig4_tradeoff.png"
@@ -166,23 +166,35 @@ def tradeoff_findings(t: Tradeoff, cr_level: float = paper.TRADEOFF_CR_LEVEL) ->
     return lines
 
 
+def _metric_cells(m: Metrics | None) -> list[str]:
+    if m is None:
+        return [DASH] * 4 + [NOT_RUN]
+    return [
+        with_interval(m.sr, m.sr_ci, 3),
+        with_interval(m.cr, m.cr_ci, 3),
+        with_interval(m.rt, m.rt_ci, 2),
+        pct(m.fallback),
+        str(m.episodes),
+    ]
+
+
+def _published_cell(value: float, digits: int, ours: Metrics | None, attr: str) -> str:
+    """A published value, marked within / outside our interval for the same configuration when we ran it."""
+    verdict = versus_interval(value, ours.interval(attr)) if ours is not None else None
+    return f"{value:.{digits}f}" + (f" ({verdict} ours)" if verdict else "")
+
+
 def tradeoff_table(t: Tradeoff) -> str:
     rows = []
     for name, points in (("LDM (δ = m + kσ)", t.ldm), ("ESM-NE (quantile / threshold)", t.esm)):
         for p in points:
-            m = p.ours
-            rows.append(
-                [name, p.label]
-                + ([DASH] * 4 + [NOT_RUN] if m is None else [f"{m.sr:.3f}", f"{m.cr:.3f}", num(m.rt, 2), pct(m.fallback), str(m.episodes)])
-            )
+            rows.append([name, p.label, *_metric_cells(p.ours)])
     for name, m in (("Force-based", t.force), ("Att-CQL (no detector)", t.cql)):
-        rows.append(
-            [name, DASH]
-            + ([DASH] * 4 + [NOT_RUN] if m is None else [f"{m.sr:.3f}", f"{m.cr:.3f}", num(m.rt, 2), pct(m.fallback), str(m.episodes)])
-        )
+        rows.append([name, DASH, *_metric_cells(m)])
     for pub in t.published:
-        rows.append([pub.label, DASH, DASH, f"{pub.cr:.2f}", f"{pub.rt:.2f}", DASH, "paper"])
-    headers = ["detector", "threshold", "SR", "CR", "RT [s]", "fallback share", "episodes"]
+        ours = t.force if pub.label.startswith("Force") else t.cql if pub.label.startswith("Att-CQL") else None
+        rows.append([pub.label, DASH, DASH, _published_cell(pub.cr, 2, ours, "cr"), _published_cell(pub.rt, 2, ours, "rt"), DASH, "paper"])
+    headers = ["detector", "threshold", "SR [95 %]", "CR [95 %]", "RT [s] [95 %]", "fallback share", "episodes"]
     return md_table(headers, rows, numeric=[False, False, True, True, True, True, True])
 
 
