@@ -2,6 +2,11 @@
 
 from __future__ import annotations
 
+import dataclasses
+import subprocess
+import sys
+from pathlib import Path
+
 import numpy as np
 import pytest
 from fakes import generate_cfg
@@ -18,39 +23,28 @@ def record():
     return simulate(cfg, episode_seeds(cfg.seed, cfg.episodes))[0]
 
 
-def _expected_scene(robot, humans, static):
-    """The SceneUpdate of one step, built field by field with the runtime."""
-    from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
+def _expected_poses(robot, humans, time_ns):
+    """The PosesInFrame of one step, built field by field with the runtime."""
+    from foxglove_schemas_protobuf.PosesInFrame_pb2 import PosesInFrame
 
-    update = SceneUpdate()
-    entity = update.entities.add(frame_id=WORLD_FRAME, id="agents")
-    states = np.concatenate([robot[None, 0:5], humans])
-    colors = [viewer.ROBOT_RGBA] + [viewer.STATIC_HUMAN_RGBA if s else viewer.HUMAN_RGBA for s in static]
-    for (px, py, _, _, radius), rgba in zip(states, colors, strict=True):
-        sphere = entity.spheres.add()
-        sphere.pose.position.x, sphere.pose.position.y, sphere.pose.orientation.w = px, py, 1.0
-        sphere.size.x = sphere.size.y = sphere.size.z = 2 * radius
-        sphere.color.r, sphere.color.g, sphere.color.b, sphere.color.a = rgba
-    for (px, py, vx, vy, _), rgba in zip(states, colors, strict=True):
-        arrow = entity.arrows.add(shaft_diameter=viewer.ARROW_SHAFT_DIAMETER, head_diameter=viewer.ARROW_HEAD_DIAMETER)
+    msg = PosesInFrame(frame_id=WORLD_FRAME)
+    msg.timestamp.FromNanoseconds(int(time_ns))
+    for px, py, vx, vy, _ in np.concatenate([robot[None, 0:5], humans]):
+        pose = msg.poses.add()
         heading = np.arctan2(vy, vx)
-        arrow.pose.position.x, arrow.pose.position.y = px, py
-        arrow.pose.orientation.z, arrow.pose.orientation.w = np.sin(heading / 2), np.cos(heading / 2)
-        arrow.shaft_length = np.hypot(vx, vy)
-        arrow.head_length = min(viewer.ARROW_HEAD_LENGTH, np.hypot(vx, vy))
-        arrow.color.r, arrow.color.g, arrow.color.b, arrow.color.a = rgba
-    return update
+        pose.position.x, pose.position.y = px, py
+        pose.orientation.z, pose.orientation.w = np.sin(heading / 2), np.cos(heading / 2)
+    return msg
 
 
-def test_patched_scene_updates_equal_runtime_built_ones(record):
-    from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
+def test_patched_velocity_poses_equal_runtime_built_ones(record):
+    from foxglove_schemas_protobuf.PosesInFrame_pb2 import PosesInFrame
 
-    payloads = viewer.scene_updates(record.robot, record.humans, record.human_static)
+    times = 7 + 250_000_000 * np.arange(record.length + 1, dtype=np.int64)
+    payloads = viewer.velocity_poses(record.robot, record.humans, times)
     assert len(payloads) == record.length + 1
-    assert record.human_static.any()  # the static scenario shows the grey colour too
     for t in (0, 1, record.length):
-        got = SceneUpdate.FromString(payloads[t])
-        assert got == _expected_scene(record.robot[t], record.humans[t], record.human_static)
+        assert PosesInFrame.FromString(payloads[t]) == _expected_poses(record.robot[t], record.humans[t], times[t])
 
 
 def test_patched_point_clouds_hold_the_agents(record):
@@ -67,6 +61,7 @@ def test_patched_point_clouds_hold_the_agents(record):
         np.testing.assert_array_equal(rows["xyz"][:, :2], expected)
         assert (rows["xyz"][:, 2] == 0).all() and tuple(rows["rgba"][0]) == (255, 140, 0, 255)
         assert [f.name for f in msg.fields] == ["x", "y", "z", "red", "green", "blue", "alpha"]
+        assert msg.pose.HasField("position")  # explicit, or Rerun imports a null translation
 
 
 def test_rerun_reads_the_dataset(tmp_path):
@@ -99,3 +94,20 @@ def test_rerun_reads_the_dataset(tmp_path):
         np.testing.assert_array_equal(xyz[0, :2], first.robot[t, 0:2].astype(np.float32))
     texts = [cell for cell in table.column("/viz/events:TextLog:text").to_pylist() if cell]
     assert len(texts) == 3 and texts[0][0].startswith("episode 0: ")
+
+
+@pytest.mark.parametrize("viz_topics", [True, False])
+def test_rerun_converts_the_dataset_into_a_recording_that_verifies(tmp_path, viz_topics: bool):
+    # The rerun CLI ships in the rerun-sdk wheel, beside this interpreter.
+    rerun = Path(sys.executable).with_name("rerun")
+    path, rrd = tmp_path / "d.mcap", tmp_path / "d.rrd"
+    generate_dataset(path, dataclasses.replace(generate_cfg(episodes=2, seed=1, scenario="static"), viz_topics=viz_topics))
+    subprocess.run([rerun, "mcap", "convert", path, "-o", rrd], check=True, capture_output=True, timeout=120)
+    verify = subprocess.run([rerun, "rrd", "verify", rrd], capture_output=True, text=True, timeout=120)
+    assert verify.returncode == 0, verify.stderr
+    listing = subprocess.run([rerun, "rrd", "print", rrd], check=True, capture_output=True, text=True, timeout=120).stdout
+    viz = [line for line in listing.splitlines() if " - /viz/" in line and "McapChannel" not in line]
+    assert len(viz) == (4 if viz_topics else 0)
+    assert not any("foxglove." in line for line in viz)  # every viewer topic became Rerun archetypes, none a raw struct
+    if viz_topics:
+        assert any("/viz/velocities - data columns: [CoordinateFrame:frame InstancePoses3D:" in line for line in viz)

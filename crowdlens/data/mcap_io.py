@@ -37,7 +37,7 @@ from crowdlens.data.schema import (
     VIZ_AGENTS_TOPIC,
     VIZ_EVENTS_TOPIC,
     VIZ_GOALS_TOPIC,
-    VIZ_SCENE_TOPIC,
+    VIZ_VELOCITIES_TOPIC,
     message_classes,
 )
 from crowdlens.errors import CrowdlensError
@@ -196,7 +196,7 @@ class DatasetWriter:
             schema_ids = {name: register_schema(self._writer, cls) for name, cls in foxglove.items()}
             self._register(VIZ_AGENTS_TOPIC, schema_ids["PointCloud"], {})
             self._register(VIZ_GOALS_TOPIC, schema_ids["PointCloud"], {})
-            self._register(VIZ_SCENE_TOPIC, schema_ids["SceneUpdate"], {})
+            self._register(VIZ_VELOCITIES_TOPIC, schema_ids["PosesInFrame"], {})
             self._register(VIZ_EVENTS_TOPIC, schema_ids["Log"], {})
         self._digests = {topic: hashlib.sha256() for topic in HASHED_TOPICS}
         self._next_start_ns = 0
@@ -235,16 +235,16 @@ class DatasetWriter:
         if self.viz_topics:
             robot, humans, static = record.robot, record.humans, record.human_static
             agents = viewer.agents_point_clouds(robot, humans, static, times)
-            scenes = viewer.scene_updates(robot, humans, static)
+            velocities = viewer.velocity_poses(robot, humans, times)
             add(
                 VIZ_GOALS_TOPIC,
                 viewer.goals_point_cloud(goal(robot[0]), record.human_goals, int(times[0])),
                 int(times[0]),
             )
-            for transition, agent, scene, time_ns in zip(transitions, agents, scenes, times.tolist(), strict=True):
+            for transition, agent, velocity, time_ns in zip(transitions, agents, velocities, times.tolist(), strict=True):
                 add(TRANSITION_TOPIC, transition, time_ns)
                 add(VIZ_AGENTS_TOPIC, agent, time_ns)
-                add(VIZ_SCENE_TOPIC, scene, time_ns)
+                add(VIZ_VELOCITIES_TOPIC, velocity, time_ns)
         else:
             for transition, time_ns in zip(transitions, times.tolist(), strict=True):
                 add(TRANSITION_TOPIC, transition, time_ns)

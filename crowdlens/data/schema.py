@@ -24,7 +24,7 @@ TRANSITION_TOPIC = "/crowdlens/transition"
 EPISODE_TOPIC = "/crowdlens/episode"
 VIZ_AGENTS_TOPIC = "/viz/agents"
 VIZ_GOALS_TOPIC = "/viz/goals"
-VIZ_SCENE_TOPIC = "/viz/scene"
+VIZ_VELOCITIES_TOPIC = "/viz/velocities"
 VIZ_EVENTS_TOPIC = "/viz/events"
 
 METADATA_NAME = "crowdlens.dataset"

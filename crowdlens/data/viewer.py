@@ -1,13 +1,18 @@
-"""Viewer topics of a dataset: agents and goals as Foxglove messages (drawn by Foxglove and Rerun).
+"""Viewer topics of a dataset: Foxglove messages that Foxglove draws and Rerun imports as archetypes.
 
-The per-step messages (``/viz/agents`` PointCloud, ``/viz/scene`` SceneUpdate) are encoded by
-*patching* a serialized template: the protobuf runtime serializes one message whose varying
+Only schemas with a Rerun importer are used (Rerun 0.41: PointCloud → Points3D, PosesInFrame →
+InstancePoses3D, Log → TextLog), so ``rerun mcap convert`` of a dataset passes ``rerun rrd
+verify`` and holds no undecoded struct. (A ``foxglove.SceneUpdate`` of spheres and arrows,
+written before, has no Rerun importer: it came out as a raw struct.)
+
+The per-step messages (``/viz/agents`` PointCloud, ``/viz/velocities`` PosesInFrame) are encoded
+by *patching* a serialized template: the protobuf runtime serializes one message whose varying
 fields hold unique sentinel values, and every step's message is that byte string with the
 sentinels' fixed-width payloads (doubles, the packed point bytes) overwritten, for a whole
-episode in a few numpy operations. Building each SceneUpdate with the runtime costs about
-65 µs (a second for 500 episodes); patching costs about 1 µs. Every fixed-width field stays
-present on the wire even when its value is 0, which is valid protobuf (decoders accept an
-explicit default). ``tests/test_data_viewer.py`` checks the bytes against runtime-built messages.
+episode in a few numpy operations. Building each message with the runtime costs tens of µs
+(a second for 500 episodes); patching costs about 1 µs. Every fixed-width field stays present on
+the wire even when its value is 0, which is valid protobuf (decoders accept an explicit
+default). ``tests/test_data_viewer.py`` checks the bytes against runtime-built messages.
 """
 
 from __future__ import annotations
@@ -28,10 +33,6 @@ HUMAN_RGBA = (0.2, 0.45, 0.9, 0.9)
 STATIC_HUMAN_RGBA = (0.55, 0.55, 0.55, 0.9)
 ROBOT_GOAL_RGBA = (0.1, 0.8, 0.2, 1.0)
 HUMAN_GOAL_RGBA = (0.4, 0.6, 1.0, 0.6)
-ARROW_SHAFT_DIAMETER = 0.05
-"""Velocity arrows (m); an arrow is as long as the distance covered in 1 s."""
-ARROW_HEAD_DIAMETER = 0.12
-ARROW_HEAD_LENGTH = 0.15
 POINT_STRIDE = 16
 """PointCloud rows: x, y, z float32 (m) then red, green, blue, alpha uint8."""
 LOG_LEVELS = {"success": 2, "timeout": 3, "collision": 4}
@@ -53,10 +54,11 @@ def _point_fields() -> list[Any]:
 
 
 def _timestamp_fields(log_times_ns: NDArray[np.int64]) -> list[bytes]:
-    """Field 1 (``timestamp``) of a PointCloud, serialized on its own, for each time (ns).
+    """Field 1 (``timestamp``) of a PointCloud or PosesInFrame, serialized on its own, for each time (ns).
 
     Serialized protobuf messages concatenate as a merge, so appending one of these to a
-    message that lacks a timestamp gives the message with that timestamp.
+    message that lacks a timestamp gives the message with that timestamp (both schemas number
+    their timestamp 1).
     """
     from foxglove_schemas_protobuf.PointCloud_pb2 import PointCloud
 
@@ -100,35 +102,22 @@ def _locate(serialized: bytes, n_sentinels: int) -> NDArray[np.int64]:
     return np.asarray(offsets, dtype=np.int64)
 
 
-SPHERE_DOUBLES = 9  # position x, y; size x, y, z; color r, g, b, a
-ARROW_DOUBLES = 10  # position x, y; orientation z, w; shaft length; head length; color r, g, b, a
+POSE_DOUBLES = 4  # position x, y; orientation z, w (a rotation about z)
 
 
 @functools.cache
-def _scene_template(n_agents: int) -> _Template:
-    """SceneUpdate with one entity ``agents``: a sphere and a velocity arrow per agent."""
-    from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
+def _poses_template(n_agents: int) -> _Template:
+    """PosesInFrame in the world frame with one pose per agent, without its timestamp (appended per message)."""
+    from foxglove_schemas_protobuf.PosesInFrame_pb2 import PosesInFrame
 
-    update = SceneUpdate()
-    entity = update.entities.add(frame_id=WORLD_FRAME, id="agents")
+    msg = PosesInFrame(frame_id=WORLD_FRAME)
     counter = iter(range(1 << 20))
     for _ in range(n_agents):
-        sphere = entity.spheres.add()
-        sphere.pose.position.x, sphere.pose.position.y = _sentinel(next(counter)), _sentinel(next(counter))
-        sphere.pose.orientation.w = 1.0
-        size, color = sphere.size, sphere.color
-        size.x, size.y, size.z = (_sentinel(next(counter)) for _ in range(3))
-        color.r, color.g, color.b, color.a = (_sentinel(next(counter)) for _ in range(4))
-    for _ in range(n_agents):
-        arrow = entity.arrows.add(shaft_diameter=ARROW_SHAFT_DIAMETER, head_diameter=ARROW_HEAD_DIAMETER)
-        arrow.pose.position.x, arrow.pose.position.y = _sentinel(next(counter)), _sentinel(next(counter))
-        arrow.pose.orientation.z, arrow.pose.orientation.w = _sentinel(next(counter)), _sentinel(next(counter))
-        arrow.shaft_length, arrow.head_length = _sentinel(next(counter)), _sentinel(next(counter))
-        color = arrow.color
-        color.r, color.g, color.b, color.a = (_sentinel(next(counter)) for _ in range(4))
-    serialized = update.SerializeToString()
-    n = n_agents * (SPHERE_DOUBLES + ARROW_DOUBLES)
-    return _Template(data=np.frombuffer(serialized, dtype=np.uint8).copy(), double_offsets=_locate(serialized, n))
+        pose = msg.poses.add()
+        pose.position.x, pose.position.y = _sentinel(next(counter)), _sentinel(next(counter))
+        pose.orientation.z, pose.orientation.w = _sentinel(next(counter)), _sentinel(next(counter))
+    serialized = msg.SerializeToString()
+    return _Template(data=np.frombuffer(serialized, dtype=np.uint8).copy(), double_offsets=_locate(serialized, n_agents * POSE_DOUBLES))
 
 
 @functools.cache
@@ -138,6 +127,9 @@ def _point_cloud_template(n_points: int) -> _Template:
 
     blob = bytes((i * 37 + 11) % 251 for i in range(n_points * POINT_STRIDE))
     msg = PointCloud(frame_id=WORLD_FRAME, point_stride=POINT_STRIDE, fields=_point_fields(), data=blob)
+    # An explicit (empty) position: proto3 drops a sub-message whose fields are all default, and
+    # Rerun's importer then reads the pose's translation as null (``rerun rrd verify`` fails).
+    msg.pose.position.SetInParent()
     msg.pose.orientation.w = 1.0
     serialized = msg.SerializeToString()
     at = serialized.find(blob)
@@ -194,31 +186,23 @@ def goals_point_cloud(robot_goal: NDArray[np.float64], human_goals: NDArray[np.f
     return template.fill(np.zeros((1, 0)), _points_blob(xy, rgba))[0] + _timestamp_fields(np.array([log_time_ns]))[0]
 
 
-def scene_updates(robot: NDArray[np.float64], humans: NDArray[np.float64], human_static: NDArray[np.bool_]) -> list[bytes]:
-    """``/viz/scene``: one foxglove.SceneUpdate per step, spheres of the agents' radii and velocity arrows.
+def velocity_poses(robot: NDArray[np.float64], humans: NDArray[np.float64], log_times_ns: NDArray[np.int64]) -> list[bytes]:
+    """``/viz/velocities``: one foxglove.PosesInFrame per step, a pose per agent heading along its velocity.
+
+    Foxglove draws each pose as an arrow; Rerun imports them as ``InstancePoses3D``. The speed
+    is not encoded (a pose has no length); an agent at rest points along +x.
 
     Args:
-        robot: (T, 9) robot states.
+        robot: (T, 9) robot states (m, m/s).
         humans: (T, N, 5) humans' observable states.
-        human_static: (N,) static humans.
+        log_times_ns: (T,) the messages' timestamps (ns).
     """
     states = np.concatenate([robot[:, None, : len(HUMAN_FIELDS)], humans], axis=1)  # (T, A, 5): px, py, vx, vy, radius
-    steps, agents = states.shape[:2]
-    colors = np.broadcast_to(_agent_colors(human_static), (steps, agents, 4))
-    diameter = 2.0 * states[..., 4]
-    spheres = np.concatenate([states[..., 0:2], np.stack([diameter] * 3, axis=-1), colors], axis=-1)  # (T, A, 9)
-    speed = np.hypot(states[..., 2], states[..., 3])
-    half_heading = 0.5 * np.arctan2(states[..., 3], states[..., 2])
-    arrows = np.concatenate(
-        [
-            states[..., 0:2],
-            np.stack([np.sin(half_heading), np.cos(half_heading), speed, np.minimum(ARROW_HEAD_LENGTH, speed)], axis=-1),
-            colors,
-        ],
-        axis=-1,
-    )  # (T, A, 10)
-    doubles = np.concatenate([spheres.reshape(steps, -1), arrows.reshape(steps, -1)], axis=1)
-    return _scene_template(agents).fill(doubles)
+    steps = states.shape[0]
+    half_heading = 0.5 * np.arctan2(states[..., 3], states[..., 2])  # quaternion about z: (0, 0, sin θ/2, cos θ/2)
+    doubles = np.stack([states[..., 0], states[..., 1], np.sin(half_heading), np.cos(half_heading)], axis=-1)  # (T, A, 4)
+    payloads = _poses_template(states.shape[1]).fill(doubles.reshape(steps, -1))
+    return [p + stamp for p, stamp in zip(payloads, _timestamp_fields(log_times_ns), strict=True)]
 
 
 def episode_log(message: str, outcome: str, log_time_ns: int) -> bytes:
@@ -235,6 +219,6 @@ def viewer_message_classes() -> dict[str, Any]:
     """Topic suffix → foxglove message class, for schema registration."""
     from foxglove_schemas_protobuf.Log_pb2 import Log
     from foxglove_schemas_protobuf.PointCloud_pb2 import PointCloud
-    from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
+    from foxglove_schemas_protobuf.PosesInFrame_pb2 import PosesInFrame
 
-    return {"PointCloud": PointCloud, "SceneUpdate": SceneUpdate, "Log": Log}
+    return {"PointCloud": PointCloud, "PosesInFrame": PosesInFrame, "Log": Log}
