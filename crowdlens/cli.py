@@ -515,6 +515,24 @@ def summary(
     typer.echo(json.dumps(summary_records(table)) if json_output else format_summary(table))
 
 
+@app.command()
+@user_errors
+def render(
+    run_dir: Annotated[str, typer.Argument(help="An evaluation run directory (the --out of evaluate, or a sweep cell).")],
+    episode: Annotated[int, typer.Option(help="Episode seed (the episode_seed column of episodes.parquet).")],
+    out: Annotated[str, typer.Option(help="Video file: .gif (Pillow) or .mp4 (extra crowdlens[video]).")],
+    json_output: JsonOpt = False,
+) -> None:
+    """A video of one recorded episode: robot, humans, goals, the fallback marker."""
+    from crowdlens.viz.video import render_episode
+
+    report = render_episode(run_dir, episode, out)
+    if json_output:
+        typer.echo(json.dumps(report.to_dict()))
+        return
+    typer.echo(f"wrote {report.path}: {report.frames} frames at {report.fps:g} fps ({report.seconds:.2f} s)")
+
+
 # --------------------------------------------------------------------------- train
 
 train_app = typer.Typer(name="train", help="Train the policy, ensemble, flow and LDM from MCAP datasets.", no_args_is_help=True)

@@ -1,6 +1,10 @@
-"""The Gymnasium environment follows the current API (checked by Gymnasium's own checker)."""
+"""The Gymnasium environment follows the current API (checked by Gymnasium's own checker) and renders."""
 
 from __future__ import annotations
+
+import json
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -13,9 +17,39 @@ import crowdlens.gym  # noqa: E402,F401
 from crowdlens.gym import CrowdNavEnv  # noqa: E402
 
 
-@pytest.mark.parametrize("scenario", ["circle", "street", "static"])
-def test_check_env_passes(scenario):
-    check_env(CrowdNavEnv(scenario=scenario, n_humans=3), skip_render_check=True)
+@pytest.mark.parametrize(("scenario", "observation"), [("circle", "ego"), ("street", "joint"), ("static", "ego")])
+def test_check_env_passes(scenario, observation):
+    env = CrowdNavEnv(scenario=scenario, n_humans=3, observation=observation, render_mode="rgb_array")
+    check_env(env)  # the render check included
+    assert env.observation_space.shape == ((3, 13) if observation == "ego" else (9 + 3 * 5,))
+
+
+def test_make_with_no_crowdlens_import_renders_a_frame():
+    # A fresh interpreter: Gymnasium imports the module named in the id (1.x has no plugin hook).
+    code = (
+        "import sys, gymnasium as gym\n"
+        "assert not any(m.startswith('crowdlens') for m in sys.modules)\n"
+        "env = gym.make('crowdlens.gym:crowdlens/CrowdNav-v0', n_humans=3, render_mode='rgb_array')\n"
+        "env.reset(seed=1)\n"
+        "frame = env.render()\n"
+        "print(json.dumps([list(frame.shape), str(frame.dtype), int(frame.min()), int(frame.max())]))\n"
+    )
+    out = subprocess.run([sys.executable, "-c", "import json\n" + code], check=True, capture_output=True, text=True, timeout=120)
+    shape, dtype, low, high = json.loads(out.stdout.splitlines()[-1])
+    assert (shape, dtype) == ([480, 480, 3], "uint8") and low < high  # a drawn scene, not a blank canvas
+
+
+def test_frames_follow_the_state_and_human_mode_needs_a_display(monkeypatch):
+    env = CrowdNavEnv(n_humans=2, render_mode="rgb_array")
+    env.reset(seed=3)
+    first = env.render()
+    env.step(21)
+    assert first.shape == (480, 480, 3) and not np.array_equal(first, env.render())
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    monkeypatch.setattr(sys, "platform", "linux")
+    with pytest.raises(RuntimeError, match="needs a display"):
+        CrowdNavEnv(render_mode="human")
 
 
 def test_make_reset_step_and_seeded_determinism():

@@ -8,6 +8,7 @@ World frame: x right, y up, metres. The robot's full state row is
 from __future__ import annotations
 
 import enum
+import typing
 from dataclasses import dataclass
 from typing import Any, TypeVar
 
@@ -149,3 +150,45 @@ def ego_rows(robot: NDArray[np.floating], humans: NDArray[np.floating]) -> NDArr
     out[..., 11] = np.hypot(rel_x, rel_y)
     out[..., 12] = radius[..., None] + humans[..., 4]
     return out
+
+
+ObservationKind = typing.Literal["ego", "joint"]
+OBSERVATION_KINDS: tuple[ObservationKind, ...] = typing.get_args(ObservationKind)
+OBSERVATION_BOUND = 100.0
+"""|feature| bound of the Gymnasium observation space: every feature is a distance (m) or a speed
+(m/s) of a ~10 m scene, so finite bounds hold with a wide margin."""
+
+
+def observation_shape(n_humans: int, kind: ObservationKind) -> tuple[int, ...]:
+    """The shape of one observation: ``ego`` (N, 13); ``joint`` (9 + 5N,)."""
+    if kind == "ego":
+        return (n_humans, EGO_DIM)
+    if kind == "joint":
+        return (len(ROBOT_FIELDS) + len(HUMAN_FIELDS) * n_humans,)
+    raise ValueError(f"unknown observation {kind!r}; choose one of {', '.join(OBSERVATION_KINDS)}")
+
+
+def observation_array(
+    robot: NDArray[np.floating], humans: NDArray[np.floating], kind: ObservationKind, mask: NDArray[np.bool_] | None = None
+) -> NDArray[np.float32]:
+    """The observations of the Gymnasium env and of the dataset exports, float32.
+
+    Args:
+        robot: (B, 9) robot states, world frame.
+        humans: (B, N, 5) humans' observable states, world frame.
+        kind: ``ego`` — (B, N, 13) :func:`ego_rows`, the paper's network input, invariant to where
+            the scene is; ``joint`` — (B, 9 + 5N) the robot's row then the humans' rows, world
+            frame, lossless (ego rows derive from it).
+        mask: (B, N) real humans; the rows of padding humans are zeros. None: all real.
+
+    Returns:
+        (B, *observation_shape(N, kind)) float32.
+    """
+    if mask is None:
+        mask = np.ones(humans.shape[:2], dtype=bool)
+    if kind == "ego":
+        return np.where(mask[..., None], ego_rows(robot, humans), 0.0).astype(np.float32)
+    if kind == "joint":
+        flat = np.where(mask[..., None], humans, 0.0).reshape(len(robot), -1)
+        return np.concatenate([robot, flat], axis=1).astype(np.float32)
+    raise ValueError(f"unknown observation {kind!r}; choose one of {', '.join(OBSERVATION_KINDS)}")

@@ -467,3 +467,62 @@ def read_episode_steps(path: str | Path) -> pl.DataFrame:
         logged (no LDM, no ensemble) are null.
     """
     return read_episode_recording(path).steps
+
+
+@dataclass(frozen=True, slots=True)
+class EpisodeScene:
+    """The top-down scene of an episode recording, state by state (world frame, m).
+
+    Attributes:
+        positions: (T + 1, A, 2) agent positions per state k = 0…T, the robot first.
+        radii: (A,) agent radii.
+        goals: (A, 2) the robot's goal, then the humans' hidden goals.
+        human_static: (A − 1,) humans that never move.
+        fallback: (T + 1,) the fallback takes the decision of state k (the final state repeats the last).
+        dt: seconds per step.
+        properties: the recording's ``episode`` properties (method, scenario, seed, outcome, …).
+    """
+
+    positions: NDArray[np.float64]
+    radii: NDArray[np.float64]
+    goals: NDArray[np.float64]
+    human_static: NDArray[np.bool_]
+    fallback: NDArray[np.bool_]
+    dt: float
+    properties: dict[str, Any]
+
+
+def read_episode_scene(path: str | Path) -> EpisodeScene:
+    """Read the scene (agents, goals, controller) of an episode .rrd written by :func:`write_episode_recording`.
+
+    Raises:
+        ValueError: the file does not hold exactly one recording, or no scene.
+    """
+    reader = rr.chunk.RrdReader(path)
+    entries = reader.recordings()
+    if len(entries) != 1:
+        raise ValueError(f"{path}: expected one recording, found {len(entries)}")
+    store = reader.stream(store=entries[0]).collect()
+    timed = pl.DataFrame(store.reader(index="step", contents=["/world/scene/agents", "/step_info"]).to_arrow_table())
+    column = "/world/scene/agents:Points2D:positions"
+    if column not in timed.columns:
+        raise ValueError(f"{path}: no /world/scene/agents in the recording")
+    states = timed.filter(pl.col(column).is_not_null()).sort("step")
+    positions = np.stack([np.asarray(cell, dtype=np.float64) for cell in states[column].to_list()])  # (T+1, A, 2)
+    radii = np.asarray(states["/world/scene/agents:Points2D:radii"][0], dtype=np.float64)
+    colors = np.asarray(states["/world/scene/agents:Points2D:colors"][0], dtype=np.uint32)  # packed 0xRRGGBBAA
+    grey = int.from_bytes(bytes([*_STATIC_HUMAN_COLOR, 255]), "big")
+    controller = states["/step_info:controller"].list.first().fill_null(strategy="forward").to_list()
+    static_cells = pl.DataFrame(store.reader(index=None, contents="/world/scene/goals").to_arrow_table())
+    goals = np.asarray(static_cells["/world/scene/goals:Points2D:positions"][0], dtype=np.float64)
+    nanos = states["sim_time"].dt.total_nanoseconds().to_numpy()
+    dt = float(nanos[1] - nanos[0]) / 1e9 if len(nanos) > 1 else 0.25
+    return EpisodeScene(
+        positions=positions,
+        radii=radii,
+        goals=goals,
+        human_static=colors[1:] == grey,
+        fallback=np.array([c == _CONTROLLER_NAMES[Controller.FALLBACK] for c in controller], dtype=bool),
+        dt=dt,
+        properties=_static_values(store, "property:episode:"),
+    )
