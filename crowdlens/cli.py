@@ -336,16 +336,21 @@ def data_export(
         typer.Option(case_sensitive=False, help="ego: N×13 ego-centric rows; joint: raw world-frame state."),
     ] = ObservationKind.ego,
     dataset_id: Annotated[str | None, typer.Option(help="Minari dataset id \\[default: crowdlens/<file stem>-v0].")] = None,
+    json_output: JsonOpt = False,
 ) -> None:
     """Hand the transitions to Minari or d3rlpy (needs the crowdlens[minari] / crowdlens[d3rlpy] extra)."""
     from crowdlens.data.export import export
 
     kind = observation.value
     report = export(fmt.value, file, out, observation=kind, dataset_id=dataset_id)  # type: ignore[arg-type]
+    if json_output:
+        typer.echo(json.dumps(report.to_dict()))
+        return
     what = f" id {report.dataset_id}" if report.dataset_id else ""
+    env = f"; recover_environment() gives {report.env_id}" if report.env_id else ""
     typer.echo(
         f"wrote {report.format} dataset {report.path}{what}: {report.episodes} episodes, "
-        f"{report.transitions} transitions, observation {report.observation} ({report.observation_dim} values)"
+        f"{report.transitions} transitions, observation {report.observation} {report.observation_shape}{env}"
     )
 
 

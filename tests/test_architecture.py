@@ -16,7 +16,7 @@ BASE = {"config", "errors", "seeding", "provenance"}
 ALLOWED = {
     "config": {"config", "errors"},
     "sim": {"sim"} | BASE,
-    "data": {"data", "sim"} | BASE,
+    "data": {"data", "sim", "gym"} | BASE,  # gym: the Gymnasium adapter over sim, the env a Minari export names
     "models": {"models", "sim"} | BASE,  # sim.observe / sim.actions only: the input layout (checked below)
     "train": {"train", "models", "data", "sim"} | BASE,
     "eval": {"eval", "train", "models", "data", "sim"} | BASE,

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import importlib
+import json
 
 import numpy as np
 import pytest
@@ -12,10 +13,10 @@ from typer.testing import CliRunner
 
 from crowdlens.cli import app
 from crowdlens.config import GenerateConfig
-from crowdlens.data.export import d3rlpy_arrays, observations, split_episodes
+from crowdlens.data.export import d3rlpy_arrays, split_episodes
 from crowdlens.data.generate import generate_dataset
 from crowdlens.data.loader import load_transitions
-from crowdlens.sim.observe import EGO_DIM, ego_rows
+from crowdlens.sim.observe import EGO_DIM, ego_rows, observation_array
 
 runner = CliRunner()
 
@@ -31,17 +32,17 @@ def dataset(tmp_path_factory):
     return path, arrays
 
 
-def test_observations_are_flat_ego_rows_or_the_joint_state(dataset):
+def test_observations_are_ego_rows_or_the_joint_state(dataset):
     _, arrays = dataset
-    ego = observations(arrays.robot, arrays.humans, arrays.human_mask, "ego")
-    assert ego.shape == (len(arrays), 3 * EGO_DIM) and ego.dtype == np.float32
-    np.testing.assert_allclose(ego[:, :EGO_DIM], ego_rows(arrays.robot, arrays.humans)[:, 0], rtol=1e-6)
-    joint = observations(arrays.robot, arrays.humans, arrays.human_mask, "joint")
+    ego = observation_array(arrays.robot, arrays.humans, "ego", arrays.human_mask)
+    assert ego.shape == (len(arrays), 3, EGO_DIM) and ego.dtype == np.float32
+    np.testing.assert_allclose(ego[:, 0], ego_rows(arrays.robot, arrays.humans)[:, 0], rtol=1e-6)
+    joint = observation_array(arrays.robot, arrays.humans, "joint", arrays.human_mask)
     np.testing.assert_array_equal(joint[:, :9], arrays.robot)
     np.testing.assert_array_equal(joint[:, 9:].reshape(-1, 3, 5), arrays.humans)
     mask = arrays.human_mask.copy()
     mask[:, 2] = False  # a padding human gives zero features
-    assert (observations(arrays.robot, arrays.humans, mask, "ego")[:, 2 * EGO_DIM :] == 0).all()
+    assert (observation_array(arrays.robot, arrays.humans, "ego", mask)[:, 2] == 0).all()
 
 
 def test_d3rlpy_arrays_keep_every_transition_of_timed_out_episodes(dataset):
@@ -70,21 +71,39 @@ def test_missing_extra_is_one_line(dataset, tmp_path, monkeypatch):
         assert f"crowdlens[{fmt}]" in result.output and len(result.output.strip().splitlines()) == 1
 
 
-def test_minari_export_round_trips(dataset, tmp_path, monkeypatch):
+@pytest.mark.parametrize("observation", ["ego", "joint"])
+def test_minari_export_round_trips_and_recovers_the_env(dataset, tmp_path, monkeypatch, observation):
     minari = pytest.importorskip("minari")
     path, arrays = dataset
-    result = runner.invoke(app, ["data", "export", str(path), "--format", "minari", "--out", str(tmp_path)])
+    args = ["data", "export", str(path), "--format", "minari", "--out", str(tmp_path), "--observation", observation, "--json"]
+    result = runner.invoke(app, args)
     assert result.exit_code == 0, result.output
+    report = json.loads(result.stdout)
+    assert (report["dataset_id"], report["env_id"], report["episodes"]) == ("crowdlens/mixed-v0", "crowdlens/CrowdNav-v0", 8)
     monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path))
     loaded = minari.load_dataset("crowdlens/mixed-v0")
     episodes = list(loaded.iterate_episodes())
     assert loaded.total_episodes == len(episodes) == 8 and loaded.total_steps == len(arrays)
-    expected = split_episodes(arrays, "ego")
+    expected = split_episodes(arrays, observation)
     for got, obs, actions, trunc in zip(episodes, expected.observations, expected.actions, expected.truncations, strict=True):
         np.testing.assert_array_equal(got.observations, obs)
         np.testing.assert_array_equal(got.actions, actions)
         assert got.truncations[-1] == trunc[-1] and got.terminations[-1] != trunc[-1]
-    again = runner.invoke(app, ["data", "export", str(path), "--format", "minari", "--out", str(tmp_path)])
+
+    env = loaded.recover_environment()
+    assert env.observation_space == loaded.observation_space and env.action_space == loaded.action_space
+    assert env.unwrapped.cfg.time_limit == 9.0  # the dataset's own simulator config, not the default
+    # Replaying an episode's actions from its seed reproduces its observations and rewards.
+    first = episodes[0]
+    obs, _ = env.reset(seed=expected.seeds[0])
+    np.testing.assert_allclose(obs, first.observations[0], atol=1e-5)
+    for t, action in enumerate(first.actions):
+        obs, reward, terminated, truncated, _ = env.step(int(action))
+        np.testing.assert_allclose(obs, first.observations[t + 1], atol=1e-5)
+        assert reward == pytest.approx(float(first.rewards[t]), abs=1e-6)
+    assert (terminated, truncated) == (bool(first.terminations[-1]), bool(first.truncations[-1]))
+
+    again = runner.invoke(app, args)
     assert again.exit_code == 2 and "exists" in again.output
 
 
@@ -99,6 +118,6 @@ def test_d3rlpy_export_round_trips(dataset, tmp_path):
     first = buffer.episodes[0]
     rows = arrays.episode == arrays.episode[0]
     np.testing.assert_array_equal(
-        first.observations[: rows.sum()], observations(arrays.robot, arrays.humans, arrays.human_mask, "joint")[rows]
+        first.observations[: rows.sum()], observation_array(arrays.robot, arrays.humans, "joint", arrays.human_mask)[rows]
     )
     np.testing.assert_array_equal(first.actions[: rows.sum(), 0], arrays.action[rows])

@@ -1,14 +1,20 @@
 """``crowdlens data export``: the same transitions as a Minari dataset or a d3rlpy MDPDataset.
 
-Observations are flat float32 vectors, one of:
+Observations are float32, in the layouts of the Gymnasium env (``crowdlens.gym``, built by
+``crowdlens.sim.observe.observation_array``):
 
 * ``ego`` (default): CrowdNav's ego-centric rows (``crowdlens.sim.observe.ego_rows``, frame at
-  the robot with x toward its goal) for the N humans, flattened row-major to N·13 values;
-  rows of padding humans (files with fewer humans) are all zeros. This is the input the
-  paper's value networks see, and it is invariant to where the scene is, so off-the-shelf
-  MLP learners can use it.
+  the robot with x toward its goal), (N, 13) per observation; rows of padding humans (files
+  with fewer humans) are all zeros. This is the input the paper's value networks see, and it
+  is invariant to where the scene is.
 * ``joint``: the raw world-frame joint state, the robot's 9 fields then N × 5 human fields
-  (``ROBOT_FIELDS``, ``HUMAN_FIELDS``), padding humans zero. Lossless; ego rows derive from it.
+  (``ROBOT_FIELDS``, ``HUMAN_FIELDS``), (9 + 5N,); padding humans zero. Lossless; ego rows
+  derive from it.
+
+A Minari dataset carries the env as its ``env_spec`` (``crowdlens/CrowdNav-v0`` with the files'
+simulator config and the observation layout as kwargs), so ``dataset.recover_environment()``
+returns the env the demonstrations came from, and its observation space is the dataset's.
+d3rlpy gets the observations flattened (N·13 values for ``ego``), the input its MLP encoders take.
 
 Flags: terminated = collision or goal (an MDP terminal), truncated = timeout (the state is
 not terminal; bootstrap from the final observation).
@@ -30,29 +36,17 @@ from typing import Any, Literal
 import numpy as np
 from numpy.typing import NDArray
 
+from crowdlens import __version__
+from crowdlens.config import SimConfig
 from crowdlens.data.loader import EPISODE_FILE_STRIDE, LoadedDataset, PathsLike, load_dataset
 from crowdlens.data.transitions import TransitionArrays
 from crowdlens.errors import CrowdlensError
 from crowdlens.sim.actions import N_ACTIONS
-from crowdlens.sim.observe import ego_rows
+from crowdlens.sim.observe import ObservationKind, observation_array
 
-Observation = Literal["ego", "joint"]
+Observation = ObservationKind
 Format = Literal["minari", "d3rlpy"]
 EXTRAS = {"minari": "crowdlens[minari]", "d3rlpy": "crowdlens[d3rlpy]"}
-
-
-def observations(
-    robot: NDArray[np.float32], humans: NDArray[np.float32], mask: NDArray[np.bool_], kind: Observation
-) -> NDArray[np.float32]:
-    """(M, D) flat observations from (M, 9) robot states, (M, N, 5) humans and their (M, N) mask."""
-    if kind == "ego":
-        rows = ego_rows(robot, humans)  # (M, N, 13)
-        rows = np.where(mask[..., None], rows, 0.0).astype(np.float32)
-        return rows.reshape(len(robot), -1)
-    if kind == "joint":
-        humans = np.where(mask[..., None], humans, 0.0)
-        return np.concatenate([robot, humans.reshape(len(robot), -1)], axis=1).astype(np.float32)
-    raise ValueError(f"unknown observation kind {kind!r}")
 
 
 @dataclass(frozen=True, slots=True)
@@ -70,8 +64,8 @@ class Episodes:
 
 def split_episodes(transitions: TransitionArrays, kind: Observation) -> Episodes:
     """Cut the transitions into episodes (contiguous runs of one episode id) with final observations."""
-    obs = observations(transitions.robot, transitions.humans, transitions.human_mask, kind)
-    next_obs = observations(transitions.next_robot, transitions.next_humans, transitions.next_human_mask, kind)
+    obs = observation_array(transitions.robot, transitions.humans, kind, transitions.human_mask)
+    next_obs = observation_array(transitions.next_robot, transitions.next_humans, kind, transitions.next_human_mask)
     ep = transitions.episode
     bounds = np.flatnonzero(np.r_[True, ep[1:] != ep[:-1], True]).tolist()
     out = Episodes([], [], [], [], [], [], [])
@@ -119,13 +113,43 @@ class ExportReport:
     episodes: int
     transitions: int
     observation: str
-    observation_dim: int
+    observation_shape: tuple[int, ...]
+    env_id: str | None = None
+    """The Gymnasium env a Minari dataset recovers (None for d3rlpy)."""
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "format": self.format,
+            "path": str(self.path),
+            "dataset_id": self.dataset_id,
+            "episodes": self.episodes,
+            "transitions": self.transitions,
+            "observation": self.observation,
+            "observation_shape": list(self.observation_shape),
+            "env_id": self.env_id,
+        }
 
 
 def default_dataset_id(loaded: LoadedDataset) -> str:
     """``crowdlens/<first file's stem>-v0`` (Minari's ``namespace/name-vN`` syntax)."""
     stem = "".join(c if c.isalnum() or c in "_" else "_" for c in loaded.files[0].path.stem)
     return f"crowdlens/{stem}-v0"
+
+
+def common_sim_config(loaded: LoadedDataset) -> SimConfig:
+    """The simulator config every file was generated with (the env a Minari dataset recovers).
+
+    Raises:
+        CrowdlensError: the files were generated with different simulator configs.
+    """
+    configs = [info.generate_config().sim for info in loaded.files]
+    for info, cfg in zip(loaded.files[1:], configs[1:], strict=True):
+        if cfg != configs[0]:
+            raise CrowdlensError(
+                f"{info.path} and {loaded.files[0].path} were generated with different simulator configs; "
+                "one Minari dataset recovers one environment, so export them separately"
+            )
+    return configs[0]
 
 
 def export_minari(
@@ -144,7 +168,10 @@ def export_minari(
     from gymnasium import spaces
     from minari.data_collector import EpisodeBuffer
 
+    from crowdlens.gym import env_spec, observation_space
+
     loaded = load_dataset(paths)
+    sim = common_sim_config(loaded)
     episodes = split_episodes(loaded.transitions, observation)
     dataset_id = dataset_id or default_dataset_id(loaded)
     root = Path(out_dir)
@@ -152,7 +179,10 @@ def export_minari(
     if final.exists():
         raise CrowdlensError(f"{final}: a Minari dataset with this id exists; remove it or pass --dataset-id")
     root.mkdir(parents=True, exist_ok=True)
-    dim = episodes.observations[0].shape[1]
+    spec = env_spec(sim, observation)
+    space = observation_space(sim.n_humans, observation)
+    if episodes.observations[0].shape[1:] != space.shape:
+        raise CrowdlensError(f"observations of shape {episodes.observations[0].shape[1:]} do not fit the env's {space.shape}")
     buffers = [
         EpisodeBuffer(
             id=i,
@@ -178,14 +208,16 @@ def export_minari(
     info = loaded.files[0]
     with tempfile.TemporaryDirectory(prefix=".minari-", dir=root) as tmp:
         with _minari_root(Path(tmp)), warnings.catch_warnings():
-            # Minari's advice for hub uploads (code permalink, e-mail, eval env, env spec) does
-            # not apply to a local export without a gymnasium env.
-            warnings.filterwarnings("ignore", message=".*(code_permalink|author_email|eval_env|env_spec).*")
+            # Minari's advice for hub uploads (code permalink, e-mail) does not apply to a local export.
+            warnings.filterwarnings("ignore", message=".*(code_permalink|author_email).*")
             minari.create_dataset_from_buffers(
                 dataset_id,
                 buffers,
-                observation_space=spaces.Box(low=-np.inf, high=np.inf, shape=(dim,), dtype=np.float32),
+                env=spec,
+                eval_env=spec,
+                observation_space=space,
                 action_space=spaces.Discrete(N_ACTIONS),
+                requirements=[f"crowdlens=={__version__}", "gymnasium>=1.0"],
                 algorithm_name=f"{info.metadata.get('expert', 'orca')} expert, quantized to 81 actions",
                 author="crowdlens",
                 description=(
@@ -200,12 +232,12 @@ def export_minari(
         if namespace_file.exists() and not (root / dataset_id.split("/")[0] / "namespace_metadata.json").exists():
             shutil.copy2(namespace_file, root / dataset_id.split("/")[0] / "namespace_metadata.json")
         os.replace(Path(tmp) / dataset_id, final)
-    return ExportReport("minari", final, dataset_id, len(buffers), len(loaded.transitions), observation, dim)
+    return ExportReport("minari", final, dataset_id, len(buffers), len(loaded.transitions), observation, space.shape, spec.id)
 
 
 def _observation_doc(kind: Observation) -> str:
     if kind == "ego":
-        return "N x 13 ego-centric rows of crowdlens.sim.observe.EGO_FIELDS, flattened; padding rows zero"
+        return "N x 13 ego-centric rows of crowdlens.sim.observe.EGO_FIELDS; padding rows zero"
     return "robot (px, py, vx, vy, radius, gx, gy, v_pref, theta) then N x (px, py, vx, vy, radius), world frame"
 
 
@@ -223,7 +255,7 @@ def d3rlpy_arrays(episodes: Episodes) -> dict[str, NDArray[Any]]:
         length = len(a)
         ended_by_timeout = not bool(term[-1])
         rows = length + 1 if ended_by_timeout else length
-        obs.append(o[:rows])
+        obs.append(o[:rows].reshape(rows, -1))  # flat rows: d3rlpy's MLP encoders take vectors
         actions.append(np.r_[a, 0] if ended_by_timeout else a)
         rewards.append(np.r_[r, 0.0] if ended_by_timeout else r)
         terminal = np.zeros(rows, dtype=np.float32)
@@ -263,8 +295,8 @@ def export_d3rlpy(paths: PathsLike, out_dir: str | os.PathLike[str], *, observat
     final = Path(out_dir) / f"{loaded.files[0].path.stem}.h5"
     with atomic_path(final) as tmp, open(tmp, "w+b") as handle:  # h5py reads back while writing
         dataset.dump(handle)
-    dim = arrays["observations"].shape[1]
-    return ExportReport("d3rlpy", final, None, len(episodes.ids), len(loaded.transitions), observation, dim)
+    shape = (int(arrays["observations"].shape[1]),)
+    return ExportReport("d3rlpy", final, None, len(episodes.ids), len(loaded.transitions), observation, shape)
 
 
 def export(
