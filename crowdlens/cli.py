@@ -556,18 +556,35 @@ EncoderOpt = Annotated[EncoderName | None, typer.Option(case_sensitive=False, he
 SetOpt = Annotated[list[str] | None, typer.Option("--set", help="Override a hyperparameter, e.g. --set n_steps=2000 (repeatable).")]
 ResumeOpt = Annotated[bool, typer.Option("--resume", help="Continue an interrupted run from its last checkpoint.")]
 ThreadsOpt = Annotated[int | None, typer.Option(min=1, help="torch threads \\[default: the cores no other crowdlens training holds].")]
+TensorBoardOpt = Annotated[
+    str | None, typer.Option("--tensorboard", help="Also write the training curves as TensorBoard events under this directory.")
+]
 
 
 def _train(
-    hyperparameters: Any, sets: Sequence[str] | None, datasets: Sequence[str], run: Callable[[Any, Any, dict[str, Any]], Any]
+    hyperparameters: Any,
+    sets: Sequence[str] | None,
+    datasets: Sequence[str],
+    run: Callable[[Any, Any, dict[str, Any]], Any],
+    *,
+    tensorboard: str | None = None,
+    json_output: bool = False,
 ) -> None:
     """The shape the four train commands share: --set onto the config, load the data, train, print."""
     from crowdlens.data.loader import load_dataset
 
     cfg = override(hyperparameters, parse_assignments(type(hyperparameters), sets or []))
     data = load_dataset(list(datasets))
-    result = run(cfg, data.transitions, {"dataset_hashes": data.inputs})
+    extras: dict[str, Any] = {"dataset_hashes": data.inputs}
+    if tensorboard is not None:
+        from crowdlens.train.sinks import TensorBoardSink
+
+        extras["sinks"] = [TensorBoardSink(tensorboard)]
+    result = run(cfg, data.transitions, extras)
     summary = result.summary()
+    if json_output:
+        typer.echo(json.dumps(summary, default=str))
+        return
     width = max(len(key) for key in summary)
     for key, value in summary.items():
         typer.echo(f"{key:<{width}}  {value:.6g}" if isinstance(value, float) else f"{key:<{width}}  {value}")
@@ -587,6 +604,8 @@ def train_policy_command(
     set_: SetOpt = None,
     resume: ResumeOpt = False,
     threads: ThreadsOpt = None,
+    tensorboard: TensorBoardOpt = None,
+    json_output: JsonOpt = False,
 ) -> None:
     """Discrete CQL (paper eq. 6) on the SARL or GCN encoder → policy.safetensors."""
     from crowdlens.config import CQLConfig
@@ -598,6 +617,8 @@ def train_policy_command(
         set_,
         dataset,
         lambda cfg, data, kw: train_policy(data, cfg, encoder=s.encoder, seed=s.seed, out_dir=out, resume=resume, threads=s.threads, **kw),
+        tensorboard=tensorboard,
+        json_output=json_output,
     )
 
 
@@ -612,6 +633,8 @@ def train_ensemble_command(
     set_: SetOpt = None,
     resume: ResumeOpt = False,
     threads: ThreadsOpt = None,
+    tensorboard: TensorBoardOpt = None,
+    json_output: JsonOpt = False,
 ) -> None:
     """Several CQL policies from different seeds (the paper's ESM baseline) → ensemble.safetensors."""
     from crowdlens.config import CQLConfig
@@ -633,6 +656,8 @@ def train_ensemble_command(
             threads=s.threads,
             **kw,
         ),
+        tensorboard=tensorboard,
+        json_output=json_output,
     )
 
 
@@ -646,6 +671,8 @@ def train_flow_command(
     set_: SetOpt = None,
     resume: ResumeOpt = False,
     threads: ThreadsOpt = None,
+    tensorboard: TensorBoardOpt = None,
+    json_output: JsonOpt = False,
 ) -> None:
     """Conditional neural spline flow of the latent given the action → flow.safetensors (E, m, σ)."""
     from crowdlens.config import FlowConfig
@@ -657,6 +684,8 @@ def train_flow_command(
         set_,
         dataset,
         lambda cfg, data, kw: train_flow(policy, data, cfg, seed=s.seed, out_dir=out, resume=resume, threads=s.threads, **kw),
+        tensorboard=tensorboard,
+        json_output=json_output,
     )
 
 
@@ -671,6 +700,8 @@ def train_ldm_command(
     set_: SetOpt = None,
     resume: ResumeOpt = False,
     threads: ThreadsOpt = None,
+    tensorboard: TensorBoardOpt = None,
+    json_output: JsonOpt = False,
 ) -> None:
     """Lyapunov density model G(h, ·) with the CQL-style loss → ldm.safetensors (δ = m + kσ)."""
     from crowdlens.config import LDMConfig
@@ -682,6 +713,8 @@ def train_ldm_command(
         set_,
         dataset,
         lambda cfg, data, kw: train_ldm(policy, flow, data, cfg, seed=s.seed, out_dir=out, resume=resume, threads=s.threads, **kw),
+        tensorboard=tensorboard,
+        json_output=json_output,
     )
 
 

@@ -15,7 +15,7 @@ from crowdlens.protocol import paper
 from crowdlens.protocol.cells import Cell
 from crowdlens.report.load import find_cell, read_optional
 from crowdlens.viz import plots
-from crowdlens.viz.tsne import tsne
+from crowdlens.viz.embedding import tsne_map
 
 TABLE3_TRAJ_PNG = "table3_trajectories.png"
 
@@ -178,7 +178,7 @@ def table3_section(run: Path, cells: Sequence[Cell], staging: Path, tsne_seed: i
     else:
         stacked = [train_x] if train_x is not None else []
         stacked += [x for _, x in blocks]
-        embedding = tsne(np.concatenate(stacked), seed=tsne_seed)
+        embedding = tsne_map(np.concatenate(stacked), seed=tsne_seed)
         offset = 0 if train_x is None else len(train_x)
         train_xy = None if train_x is None else embedding[:offset]
         latent_paths = []
@@ -202,7 +202,7 @@ def table3_section(run: Path, cells: Sequence[Cell], staging: Path, tsne_seed: i
             f"{len(train_x)} training latents (green)" if train_x is not None else "no training latents (train_latents.parquet missing)"
         )
         parts.append(
-            f"![Table III latents]({TABLE3_TSNE_PNG})\n\nt-SNE (exact, perplexity 30, seed {tsne_seed}) of {train_text} and the "
+            f"![Table III latents]({TABLE3_TSNE_PNG})\n\nt-SNE (scikit-learn, perplexity 30, seed {tsne_seed}) of {train_text} and the "
             "episode's latent path with LDM (blue) and without (red); grey centres: steps in fallback."
         )
     return "\n\n".join(parts), numbers

@@ -3,7 +3,8 @@
 A training loop hands ``(step, {name: value})`` rows to a ``MetricsLog``, which keeps them (they
 are part of a resumable state) and forwards them to injected sinks. ``ParquetSink`` writes the
 long table (step, name, value) with provenance in the parquet metadata; ``RerunSink`` writes the
-time series to a ``.rrd`` recording. Both write once, atomically, on ``close``.
+time series to a ``.rrd`` recording. Both write once, atomically, on ``close``. The optional
+``TensorBoardSink`` (``--tensorboard DIR`` on the train commands) writes event files as it goes.
 """
 
 from __future__ import annotations
@@ -97,6 +98,31 @@ class RerunSink:
                 )
             rec.flush()
             rec.disconnect()  # writes the footer; the file is complete before the rename
+
+
+class TensorBoardSink:
+    """Writes every metric as a TensorBoard scalar (``tensorboard --logdir DIR``) as it is logged.
+
+    Through ``torch.utils.tensorboard.SummaryWriter`` (tensorboard is installed with nflows). Tags
+    are the metric names (``train/cql/td_loss`` …), which TensorBoard groups by their first part.
+    Unlike the Parquet and Rerun sinks it writes as the training goes, so a running training
+    can be watched; a resumed run replays its earlier rows into a new event file of the same
+    directory.
+    """
+
+    def __init__(self, log_dir: str | Path) -> None:
+        from torch.utils.tensorboard import SummaryWriter  # imports tensorboard: only when asked for
+
+        self.log_dir = Path(log_dir)
+        self._writer = SummaryWriter(log_dir=str(self.log_dir))
+
+    def write(self, step: int, metrics: Mapping[str, float]) -> None:
+        for name, value in metrics.items():
+            self._writer.add_scalar(name, float(value), global_step=step)
+
+    def close(self) -> None:
+        self._writer.flush()
+        self._writer.close()
 
 
 def metrics_frame(rows: Sequence[MetricRow]) -> pl.DataFrame:
