@@ -69,7 +69,12 @@ class PolicyName(str, enum.Enum):
 
 
 def user_errors(func: F) -> F:
-    """Turn a ``CrowdlensError`` into one line on stderr and exit code 2 (no traceback)."""
+    """Turn a user error into one line on stderr and exit code 2 (no traceback).
+
+    User errors are ``CrowdlensError`` (bad input the library recognised) and file-system
+    errors on a path (a missing or unreadable input, an unwritable output: ``OSError`` with a
+    file name). Anything else is an internal failure: the traceback, exit code 1.
+    """
 
     @functools.wraps(func)
     def wrapper(*args: Any, **kwargs: Any) -> Any:
@@ -77,6 +82,11 @@ def user_errors(func: F) -> F:
             return func(*args, **kwargs)
         except CrowdlensError as exc:
             typer.echo(f"crowdlens: error: {exc}", err=True)
+            raise typer.Exit(code=2) from None
+        except OSError as exc:
+            if exc.filename is None:
+                raise
+            typer.echo(f"crowdlens: error: {exc.filename}: {exc.strerror or exc}", err=True)
             raise typer.Exit(code=2) from None
 
     return wrapper  # type: ignore[return-value]
@@ -317,11 +327,16 @@ def data_info(
 
 @data_app.command("validate")
 @user_errors
-def data_validate(file: Annotated[str, typer.Argument(help="A crowdlens .mcap dataset.")]) -> None:
+def data_validate(file: Annotated[str, typer.Argument(help="A crowdlens .mcap dataset.")], json_output: JsonOpt = False) -> None:
     """Check schema, step continuity and episode closure; exit 2 with the first problem found."""
+    import dataclasses
+
     from crowdlens.data.inspect import validate_dataset
 
     report = validate_dataset(file)
+    if json_output:
+        typer.echo(json.dumps({**dataclasses.asdict(report), "ok": True}))
+        return
     typer.echo(f"{report.path}: ok ({report.episodes} episodes, {report.transitions} transitions, content hash verified)")
 
 
@@ -481,10 +496,11 @@ def sweep(
     preset: PresetOpt = PresetName.paper,
     robot_visible: VisibleOpt = None,
     human_quantization: QuantizationOpt = None,
+    json_output: Annotated[bool, typer.Option("--json", help="Print the summary as a JSON list of rows.")] = False,
 ) -> None:
     """Evaluate a grid of cells (resumable: finished cells are skipped), then print the summary."""
     from crowdlens.config import SCENARIOS
-    from crowdlens.eval.metrics import format_summary, summary_table
+    from crowdlens.eval.metrics import format_summary, summary_records, summary_table
     from crowdlens.experiments.sweep import grid, method_grid, run_sweep
 
     scenario_list = _csv(scenarios, str, "--scenarios") if scenarios else [default(EvalConfig, "sim.scenario")]
@@ -504,7 +520,8 @@ def sweep(
     cells = grid(base, methods=specs, scenarios=scenario_list, humans=human_list)
     with progress_bar("sweep", len(cells)) as advance:
         run_sweep(cells, _paths(policy, ldm, ensemble), out, on_cell=lambda cell, skipped: advance(1))
-    typer.echo(format_summary(summary_table(out)))
+    table = summary_table(out)
+    typer.echo(json.dumps(summary_records(table)) if json_output else format_summary(table))
 
 
 @app.command()
@@ -749,7 +766,18 @@ def _task_display(total_label: str) -> Iterator[Callable[[Any], None]]:
         progress.update(bar, completed=progress.tasks[0].total or 0)
 
 
-def _closing_lines(root: Any, readme: Any) -> None:
+def _closing_lines(root: Any, readme: Any, json_output: bool) -> None:
+    if json_output:
+        paths = {
+            "run": str(root),
+            "report": str(readme),
+            "episodes": f"{root}/eval/*/episodes.parquet",
+            "summaries": f"{root}/eval/*/summary.parquet",
+            "recordings": f"{root}/eval/*/recordings",
+            "reproduce": f"{root}/reproduce.json",
+        }
+        typer.echo(json.dumps(paths))
+        return
     typer.echo(f"report      {readme}")
     typer.echo(f"tables      {root}/eval/*/episodes.parquet, summary.parquet")
     typer.echo(f"recordings  rerun {root}/eval/<cell>/recordings")
@@ -762,6 +790,7 @@ def _closing_lines(root: Any, readme: Any) -> None:
 def quickstart(
     out: Annotated[str, typer.Option(help="Run directory.")] = "runs/quickstart",
     tiny: Annotated[bool, typer.Option("--tiny", help="A seconds-long smoke run (tests).", hidden=True)] = False,
+    json_output: Annotated[bool, typer.Option("--json", help="Print the final paths as one JSON object.")] = False,
 ) -> None:
     """The main job: small dataset, brief training, evaluate cql / cql-ldm / force, write a report (≤ 5 min)."""
     from crowdlens.config import quickstart_config
@@ -770,7 +799,7 @@ def quickstart(
     pipeline = Pipeline(quickstart_config(tiny=tiny), out)
     with _task_display("quickstart") as on_event:
         readme = pipeline.run(on_event=on_event)
-    _closing_lines(pipeline.root, readme)
+    _closing_lines(pipeline.root, readme, json_output)
 
 
 @app.command()
@@ -782,6 +811,7 @@ def reproduce(
         RecordChoice | None,
         typer.Option(case_sensitive=False, help="Episodes that get a Rerun recording" + _default(PipelineConfig, "eval.record")),
     ] = None,
+    json_output: Annotated[bool, typer.Option("--json", help="Print the final paths as one JSON object.")] = False,
 ) -> None:
     """The paper's protocol (§V): dataset, SARL/GCN policies, ensemble, flows, LDMs, every table and figure."""
     from crowdlens.experiments.pipeline import Pipeline
@@ -790,7 +820,7 @@ def reproduce(
     pipeline = Pipeline(cfg, out)
     with _task_display("reproduce") as on_event:
         readme = pipeline.run(on_event=on_event)
-    _closing_lines(pipeline.root, readme)
+    _closing_lines(pipeline.root, readme, json_output)
 
 
 @app.command()
@@ -799,6 +829,7 @@ def report(
     directory: Annotated[str, typer.Argument(help="A reproduce or quickstart run directory.")],
     out: Annotated[str, typer.Option(help="Report directory, e.g. reports/NAME.")],
     discussion: Annotated[str | None, typer.Option(help="Markdown file whose text becomes the Discussion section.")] = None,
+    json_output: Annotated[bool, typer.Option("--json", help="Print the report's paths as one JSON object.")] = False,
 ) -> None:
     """A Markdown report with our numbers beside the paper's, the figures as PNG, commands and provenance."""
     from crowdlens.experiments.pipeline import run_cells
@@ -813,7 +844,11 @@ def report(
             text = Path(discussion).read_text()
         except OSError as exc:
             raise CrowdlensError(f"cannot read {discussion}: {exc.strerror or exc}") from None
-    typer.echo(build_report(root, out, cells=run_cells(root), discussion=text))
+    readme = build_report(root, out, cells=run_cells(root), discussion=text)
+    if json_output:
+        typer.echo(json.dumps({"report": str(readme), "directory": str(readme.parent), "numbers": str(readme.parent / "numbers.json")}))
+        return
+    typer.echo(readme)
 
 
 def main() -> None:

@@ -22,9 +22,10 @@ runner = CliRunner()
 @pytest.fixture(scope="module")
 def quick(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("qs") / "run"
-    result = runner.invoke(app, ["quickstart", "--tiny", "--out", str(out)])
+    result = runner.invoke(app, ["quickstart", "--tiny", "--out", str(out), "--json"])
     assert result.exit_code == 0, result.output
-    assert "report" in result.stdout and "rerun" in result.stdout
+    paths = json.loads(result.stdout)
+    assert paths["run"] == str(out) and Path(paths["report"]).is_file() and paths["recordings"].endswith("/recordings")
     return out
 
 

@@ -1,0 +1,141 @@
+"""The CLI contract: exit 2 and one line on every user error, 1 on an internal failure, --json that
+parses, and messages that name only commands that exist."""
+
+from __future__ import annotations
+
+import ast
+import json
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import typer
+from fakes import generate_cfg
+from typer.testing import CliRunner
+
+from crowdlens.cli import app
+from crowdlens.data.generate import generate_dataset
+
+ROOT = Path(__file__).resolve().parents[1]
+runner = CliRunner()
+
+
+@pytest.fixture(scope="module")
+def files(tmp_path_factory) -> dict[str, Path]:
+    root = tmp_path_factory.mktemp("contract")
+    dataset = root / "d.mcap"
+    generate_dataset(dataset, generate_cfg(episodes=2, seed=0, viz_topics=False))
+    (root / "garbage.mcap").write_bytes(b"not an mcap file")
+    (root / "bad").mkdir()
+    (root / "bad" / "episodes.parquet").write_bytes(b"not parquet")
+    return {"root": root, "dataset": dataset}
+
+
+def _bad_inputs(root: Path, dataset: Path) -> list[tuple[list[str], str]]:
+    """(arguments, a word of the one-line message) of inputs every command must refuse with exit code 2."""
+    missing, garbage = str(root / "missing.mcap"), str(root / "garbage.mcap")
+    return [
+        (["data", "info", missing], "no such file"),
+        (["data", "validate", garbage], "not an MCAP file"),
+        (["data", "validate", str(root)], "directory"),
+        (["data", "export", missing, "--format", "minari", "--out", str(root / "x")], "no such file"),
+        (["train", "policy", "--dataset", missing, "--out", str(root / "t")], "no such file"),
+        (["train", "policy", "--dataset", str(dataset), "--out", str(root / "t"), "--set", "bogus=1"], "bogus"),
+        (["train", "flow", "--policy", str(root / "none.safetensors"), "--dataset", str(dataset), "--out", str(root / "f")], "checkpoint"),
+        (["evaluate", "--method", "cql", "--policy", garbage, "--out", str(root / "e")], "not a crowdlens checkpoint"),
+        (["evaluate", "--method", "cql", "--out", str(root / "e")], "--policy"),
+        (["evaluate", "--method", "force", "--episodes", "1", "--out", "/proc/crowdlens-eval"], "/proc"),  # unwritable output
+        (["sweep", "--out", str(root / "s"), "--scenarios", "mars"], "mars"),
+        (["summary", str(root / "nowhere")], "no episodes.parquet"),
+        (["summary", str(root / "bad")], "not a readable Parquet file"),
+        (["report", str(root / "nowhere"), "--out", str(root / "r")], "not a run directory"),
+        (["report", str(root), "--out", str(root / "r"), "--discussion", str(root / "missing.md")], "missing.md"),
+        (["render", str(root), "--episode", "0", "--out", str(root / "v.gif")], "not an evaluation run directory"),
+        (["generate", "--episodes", "1", "--out", "/proc/crowdlens.mcap"], "cannot write"),
+        (["simulate", "--episodes", "0"], "--episodes"),
+        (["generte"], "No such command"),
+    ]
+
+
+def test_every_user_error_exits_2_with_one_line(files):
+    for args, needle in _bad_inputs(files["root"], files["dataset"]):
+        result = runner.invoke(app, args)
+        assert result.exit_code == 2, (args, result.output, result.exception)
+        # CliRunner runs the app without main(), so usage errors show as Typer's box here; main()
+        # turns them into one line (the subprocess test below).
+        assert needle in result.stderr, (args, result.stderr)
+
+
+@pytest.mark.parametrize("index", [0, 4, 12, 18])
+def test_the_real_cli_prints_one_line_and_exits_2(files, index):
+    args, needle = _bad_inputs(files["root"], files["dataset"])[index]
+    proc = subprocess.run([sys.executable, str(ROOT / "cli.py"), *args], capture_output=True, text=True, cwd=ROOT, timeout=120)
+    lines = [line for line in proc.stderr.splitlines() if line.strip()]
+    assert proc.returncode == 2 and len(lines) == 1 and lines[0].startswith("crowdlens: error: ") and needle in lines[0], proc.stderr
+    assert proc.stdout == ""
+
+
+def test_an_internal_failure_exits_1_with_a_traceback():
+    # A command that fails as a bug would: not a CrowdlensError, not a file-system error on a path.
+    code = (
+        "import sys\n"
+        "from crowdlens import cli\n"
+        "@cli.app.command('explode')\n"
+        "def explode() -> None:\n"
+        "    raise RuntimeError('a bug')\n"
+        "sys.argv = ['crowdlens', 'explode']\n"
+        "cli.main()\n"
+    )
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=120)
+    assert proc.returncode == 1 and "RuntimeError: a bug" in proc.stderr
+
+
+def test_json_outputs_parse(files, tmp_path):
+    dataset = str(files["dataset"])
+    validated = json.loads(runner.invoke(app, ["data", "validate", dataset, "--json"]).stdout)
+    assert validated["ok"] and validated["episodes"] == 2
+    run = tmp_path / "run"
+    args = ["sweep", "--out", str(run / "eval"), "--methods", "force", "--humans", "2", "--episodes", "2", "--json", "--preset", "crowdnav"]
+    swept = runner.invoke(app, [*args, "--robot-visible", "--human-quantization"])
+    assert swept.exit_code == 0, swept.output
+    (row,) = json.loads(swept.stdout)
+    assert (row["method"], row["humans"], row["episodes"]) == ("force", 2, 2) and "success_rate_lo" in row
+    reported = runner.invoke(app, ["report", str(run), "--out", str(tmp_path / "report"), "--json"])
+    assert reported.exit_code == 0, reported.output
+    assert Path(json.loads(reported.stdout)["report"]).is_file()
+
+
+def test_scenario_flags_are_on_every_command_that_builds_an_environment():
+    group = typer.main.get_command(app)
+    for command in ("simulate", "generate", "evaluate", "sweep"):
+        flags = {opt for param in group.commands[command].params for opt in (*param.opts, *param.secondary_opts)}  # type: ignore[attr-defined]
+        assert {"--preset", "--robot-visible", "--robot-invisible", "--human-quantization", "--no-human-quantization"} <= flags, command
+
+
+def _commands() -> set[str]:
+    """Every command path of the app: ``evaluate``, ``data info``, ``train policy``, …"""
+    names = {c.name or c.callback.__name__ for c in app.registered_commands}  # type: ignore[union-attr]
+    for group in app.registered_groups:
+        names |= {f"{group.name} {c.name}" for c in group.typer_instance.registered_commands}
+        names.add(str(group.name))
+    return names
+
+
+def test_messages_name_only_commands_that_exist():
+    # Commands named in the package's strings: `crowdlens X` in backticks (messages, docs) or
+    # "crowdlens X --…" (printed command lines).
+    pattern = re.compile(r"`crowdlens ([a-z][a-z-]*(?: [a-z][a-z-]*)?)|crowdlens ([a-z][a-z-]*(?: [a-z][a-z-]*)?) --")
+    commands = _commands()
+    named = []
+    for path in (ROOT / "crowdlens").rglob("*.py"):
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.Constant) and isinstance(node.value, str):
+                for match in pattern.finditer(node.value):
+                    words = (match.group(1) or match.group(2)).split()
+                    name = " ".join(words[:2]) if words[0] in ("data", "train") else words[0]
+                    named.append((name, path.name))
+    assert named  # the pattern finds them
+    unknown = [(name, where) for name, where in named if name not in commands]
+    assert not unknown, unknown
