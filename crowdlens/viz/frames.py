@@ -23,6 +23,8 @@ FALLBACK_COLOR = "#ff7f0e"
 HUMAN_COLOR = "#2ca02c"
 STATIC_HUMAN_COLOR = "#7f7f7f"
 GOAL_COLOR = "#00aa00"
+SCENE_COLORS = (ROBOT_COLOR, FALLBACK_COLOR, HUMAN_COLOR, STATIC_HUMAN_COLOR, GOAL_COLOR, "#ffffff", "#000000")
+"""Every colour a frame is drawn in (anti-aliased edges blend them with white)."""
 FRAME_PIXELS = 480
 """Frames are square, FRAME_PIXELS on a side (even, as H.264 with yuv420p needs)."""
 HALF_EXTENT_M = 6.0

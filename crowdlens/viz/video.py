@@ -14,6 +14,7 @@ import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import polars as pl
@@ -21,7 +22,7 @@ from numpy.typing import NDArray
 
 from crowdlens.errors import CrowdlensError
 from crowdlens.provenance import atomic_path
-from crowdlens.viz.frames import HALF_EXTENT_M, FrameRenderer, SceneFrame
+from crowdlens.viz.frames import HALF_EXTENT_M, SCENE_COLORS, FrameRenderer, SceneFrame
 from crowdlens.viz.rerun_log import EpisodeScene, read_episode_scene
 
 VIDEO_SUFFIXES = (".gif", ".mp4")
@@ -99,13 +100,27 @@ def write_video(frames: Sequence[NDArray[np.uint8]], path: str | Path, fps: floa
                 writer.send(np.ascontiguousarray(frame))
             writer.close()
         return final
-    from PIL import Image
-
-    images = [Image.fromarray(frame) for frame in frames]
+    images = _gif_frames(frames)
     with atomic_path(final) as tmp:
         # GIF frame durations are in ms (stored as centiseconds); loop=0 repeats forever.
         images[0].save(tmp, format="GIF", save_all=True, append_images=images[1:], duration=round(1000 / fps), loop=0)
     return final
+
+
+def _gif_frames(frames: Sequence[NDArray[np.uint8]]) -> list[Any]:
+    """The frames as palette images sharing one palette.
+
+    Pillow's default quantizes every frame on its own (median cut, ~35 ms a frame). One palette,
+    built once from a sample of the frames and a swatch of the scene colours (so the fallback
+    orange is in it even when the sample has none), then mapped without dithering, costs ~2 ms
+    a frame, and the flat colours of these frames lose nothing.
+    """
+    from PIL import Image, ImageColor
+
+    swatch = np.array([[ImageColor.getrgb(c) for c in SCENE_COLORS]], dtype=np.uint8)  # (1, K, 3)
+    sample = np.concatenate([f.reshape(-1, 3) for f in frames[:: max(1, len(frames) // 8)]] + [swatch.reshape(-1, 3)])
+    palette = Image.fromarray(sample[None]).quantize(colors=128, method=Image.Quantize.FASTOCTREE, dither=Image.Dither.NONE)
+    return [Image.fromarray(frame).quantize(palette=palette, dither=Image.Dither.NONE) for frame in frames]
 
 
 def episode_recording(run_dir: str | Path, episode_seed: int) -> Path:
