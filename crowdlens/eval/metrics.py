@@ -314,8 +314,9 @@ def summarize(episodes: pl.DataFrame | pl.LazyFrame) -> pl.DataFrame:
     """The Table I summary, one row per configuration (:data:`GROUP_KEYS`), with :data:`SUMMARY_SCHEMA`.
 
     Works on one run or on many concatenated (e.g. :func:`scan_runs`). Rows are sorted by
-    scenario, humans, method, encoder, k, novelty_threshold, run_id (nulls last), since
-    Polars 2 does not keep the order of groups.
+    scenario, humans, method, encoder, k, novelty_threshold, run_id (nulls last; the Enums
+    scenario and method in their declared order), since Polars 2 does not keep the order of
+    groups.
 
     Args:
         episodes: rows with (at least) the :data:`EPISODES_SCHEMA` columns.

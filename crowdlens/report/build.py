@@ -174,8 +174,10 @@ def build_report(
             f"Reproduction of *Risk-Sensitive Mobile Robot Navigation in Crowded Environment via Offline Reinforcement "
             f"Learning* (§V) from the run directory `{run.name}`: {ran} of {len(layout)} cells evaluated. Our numbers "
             f"are set beside the paper's; every sentence below is computed from the tables. Cells read "
-            f'"ours / paper (ours − paper)"; rates are fractions of episodes, RT is the mean navigation time of the '
-            f"successful episodes, CT the mean time per decision."
+            f'"ours [95 % interval] / paper (ours − paper, within|outside)": *within* when the paper\'s number lies in our '
+            f"interval (Wilson for the rates, a seeded bootstrap for RT; CT has none), so the difference may be sampling "
+            f"noise; rates are fractions of episodes, RT is the mean navigation time of the successful episodes, CT the "
+            f"mean time per decision."
         )
         body: list[tuple[str, str, str]] = [  # (anchor, heading, Markdown)
             ("summary", "Summary", bullets(headline)),
@@ -237,7 +239,8 @@ def build_report(
 def _metrics_dict(m: Metrics | None) -> dict[str, Any] | None:
     if m is None:
         return None
-    return {"episodes": m.episodes, "sr": m.sr, "tr": m.tr, "cr": m.cr, "rt": m.rt, "ct": m.ct, "fallback": m.fallback}
+    intervals = {f"{attr}_ci": list(ci) if (ci := m.interval(attr)) else None for attr in ("sr", "tr", "cr", "rt")}
+    return {"episodes": m.episodes, "sr": m.sr, "tr": m.tr, "cr": m.cr, "rt": m.rt, "ct": m.ct, "fallback": m.fallback, **intervals}
 
 
 def _sweep_dict(p: SweepPoint | None) -> dict[str, Any] | None:
