@@ -68,6 +68,13 @@ def scene_frames(scene: EpisodeScene, *, label: str = "") -> list[NDArray[np.uin
     return frames
 
 
+def _video_suffix(path: Path) -> str:
+    suffix = path.suffix.lower()
+    if suffix not in VIDEO_SUFFIXES:
+        raise CrowdlensError(f"{path}: unknown video format; use {' or '.join(VIDEO_SUFFIXES)}")
+    return suffix
+
+
 def write_video(frames: Sequence[NDArray[np.uint8]], path: str | Path, fps: float) -> Path:
     """Write (H, W, 3) uint8 frames as a GIF (Pillow) or an MP4 (H.264, yuv420p; extra crowdlens[video]), atomically.
 
@@ -80,10 +87,7 @@ def write_video(frames: Sequence[NDArray[np.uint8]], path: str | Path, fps: floa
         CrowdlensError: an unknown suffix, or MP4 without the extra installed.
     """
     final = Path(path)
-    suffix = final.suffix.lower()
-    if suffix not in VIDEO_SUFFIXES:
-        raise CrowdlensError(f"{final}: unknown video format; use {' or '.join(VIDEO_SUFFIXES)}")
-    if suffix == ".mp4":
+    if _video_suffix(final) == ".mp4":
         try:
             import imageio_ffmpeg
         except ImportError:
@@ -161,8 +165,7 @@ def render_episode(run_dir: str | Path, episode_seed: int, out: str | Path) -> V
         CrowdlensError: see :func:`episode_recording` and :func:`write_video`.
     """
     start = time.perf_counter()
-    if Path(out).suffix.lower() not in VIDEO_SUFFIXES:
-        raise CrowdlensError(f"{out}: unknown video format; use {' or '.join(VIDEO_SUFFIXES)}")
+    _video_suffix(Path(out))  # refuse an unknown format before any work
     path = episode_recording(run_dir, episode_seed)
     try:
         scene = read_episode_scene(path)
