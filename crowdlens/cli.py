@@ -69,7 +69,12 @@ class PolicyName(str, enum.Enum):
 
 
 def user_errors(func: F) -> F:
-    """Turn a ``CrowdlensError`` into one line on stderr and exit code 2 (no traceback)."""
+    """Turn a user error into one line on stderr and exit code 2 (no traceback).
+
+    User errors are ``CrowdlensError`` (bad input the library recognised) and file-system
+    errors on a path (a missing or unreadable input, an unwritable output: ``OSError`` with a
+    file name). Anything else is an internal failure: the traceback, exit code 1.
+    """
 
     @functools.wraps(func)
     def wrapper(*args: Any, **kwargs: Any) -> Any:
@@ -77,6 +82,11 @@ def user_errors(func: F) -> F:
             return func(*args, **kwargs)
         except CrowdlensError as exc:
             typer.echo(f"crowdlens: error: {exc}", err=True)
+            raise typer.Exit(code=2) from None
+        except OSError as exc:
+            if exc.filename is None:
+                raise
+            typer.echo(f"crowdlens: error: {exc.filename}: {exc.strerror or exc}", err=True)
             raise typer.Exit(code=2) from None
 
     return wrapper  # type: ignore[return-value]
@@ -175,7 +185,7 @@ def simulate(
     )
     with progress_bar(f"simulate {cfg.sim.scenario} × {cfg.sim.n_humans} humans ({cfg.policy})", cfg.episodes) as advance:
         row = run_simulation(cfg, on_episode_end=advance).row(0, named=True)
-    keys = ("episodes", "success_rate", "collision_rate", "timeout_rate", "nav_time", "min_separation")
+    keys = ("episodes", "success_rate", "collision_rate", "timeout_rate", "nav_time_s", "min_separation_m")
     stats = {key: row[key] for key in keys}
     if json_output:
         typer.echo(json.dumps(stats))
@@ -184,7 +194,7 @@ def simulate(
         f"{stats['episodes']} episodes of {cfg.sim.scenario} with {cfg.sim.n_humans} humans, {cfg.policy} robot "
         f"(robot {'visible' if cfg.sim.robot_visible else 'invisible'}):\n"
         f"  success {stats['success_rate']:.3f}  collision {stats['collision_rate']:.3f}  timeout {stats['timeout_rate']:.3f}\n"
-        f"  nav time {_fmt(stats['nav_time'], 's')} (successes)  min separation {_fmt(stats['min_separation'], 'm')}"
+        f"  nav time {_fmt(stats['nav_time_s'], 's')} (successes)  min separation {_fmt(stats['min_separation_m'], 'm')}"
     )
 
 
@@ -317,11 +327,16 @@ def data_info(
 
 @data_app.command("validate")
 @user_errors
-def data_validate(file: Annotated[str, typer.Argument(help="A crowdlens .mcap dataset.")]) -> None:
+def data_validate(file: Annotated[str, typer.Argument(help="A crowdlens .mcap dataset.")], json_output: JsonOpt = False) -> None:
     """Check schema, step continuity and episode closure; exit 2 with the first problem found."""
+    import dataclasses
+
     from crowdlens.data.inspect import validate_dataset
 
     report = validate_dataset(file)
+    if json_output:
+        typer.echo(json.dumps({**dataclasses.asdict(report), "ok": True}))
+        return
     typer.echo(f"{report.path}: ok ({report.episodes} episodes, {report.transitions} transitions, content hash verified)")
 
 
@@ -336,16 +351,21 @@ def data_export(
         typer.Option(case_sensitive=False, help="ego: N×13 ego-centric rows; joint: raw world-frame state."),
     ] = ObservationKind.ego,
     dataset_id: Annotated[str | None, typer.Option(help="Minari dataset id \\[default: crowdlens/<file stem>-v0].")] = None,
+    json_output: JsonOpt = False,
 ) -> None:
     """Hand the transitions to Minari or d3rlpy (needs the crowdlens[minari] / crowdlens[d3rlpy] extra)."""
     from crowdlens.data.export import export
 
     kind = observation.value
     report = export(fmt.value, file, out, observation=kind, dataset_id=dataset_id)  # type: ignore[arg-type]
+    if json_output:
+        typer.echo(json.dumps(report.to_dict()))
+        return
     what = f" id {report.dataset_id}" if report.dataset_id else ""
+    env = f"; recover_environment() gives {report.env_id}" if report.env_id else ""
     typer.echo(
         f"wrote {report.format} dataset {report.path}{what}: {report.episodes} episodes, "
-        f"{report.transitions} transitions, observation {report.observation} ({report.observation_dim} values)"
+        f"{report.transitions} transitions, observation {report.observation} {report.observation_shape}{env}"
     )
 
 
@@ -476,10 +496,11 @@ def sweep(
     preset: PresetOpt = PresetName.paper,
     robot_visible: VisibleOpt = None,
     human_quantization: QuantizationOpt = None,
+    json_output: Annotated[bool, typer.Option("--json", help="Print the summary as a JSON list of rows.")] = False,
 ) -> None:
     """Evaluate a grid of cells (resumable: finished cells are skipped), then print the summary."""
     from crowdlens.config import SCENARIOS
-    from crowdlens.eval.metrics import format_summary, summary_table
+    from crowdlens.eval.metrics import format_summary, summary_records, summary_table
     from crowdlens.experiments.sweep import grid, method_grid, run_sweep
 
     scenario_list = _csv(scenarios, str, "--scenarios") if scenarios else [default(EvalConfig, "sim.scenario")]
@@ -499,7 +520,8 @@ def sweep(
     cells = grid(base, methods=specs, scenarios=scenario_list, humans=human_list)
     with progress_bar("sweep", len(cells)) as advance:
         run_sweep(cells, _paths(policy, ldm, ensemble), out, on_cell=lambda cell, skipped: advance(1))
-    typer.echo(format_summary(summary_table(out)))
+    table = summary_table(out)
+    typer.echo(json.dumps(summary_records(table)) if json_output else format_summary(table))
 
 
 @app.command()
@@ -513,6 +535,24 @@ def summary(
 
     table = summary_table(directory)
     typer.echo(json.dumps(summary_records(table)) if json_output else format_summary(table))
+
+
+@app.command()
+@user_errors
+def render(
+    run_dir: Annotated[str, typer.Argument(help="An evaluation run directory (the --out of evaluate, or a sweep cell).")],
+    episode: Annotated[int, typer.Option(help="Episode seed (the episode_seed column of episodes.parquet).")],
+    out: Annotated[str, typer.Option(help="Video file: .gif (Pillow) or .mp4 (extra crowdlens[video]).")],
+    json_output: JsonOpt = False,
+) -> None:
+    """A video of one recorded episode: robot, humans, goals, the fallback marker."""
+    from crowdlens.viz.video import render_episode
+
+    report = render_episode(run_dir, episode, out)
+    if json_output:
+        typer.echo(json.dumps(report.to_dict()))
+        return
+    typer.echo(f"wrote {report.path}: {report.frames} frames at {report.fps:g} fps ({report.seconds:.2f} s)")
 
 
 # --------------------------------------------------------------------------- train
@@ -533,18 +573,35 @@ EncoderOpt = Annotated[EncoderName | None, typer.Option(case_sensitive=False, he
 SetOpt = Annotated[list[str] | None, typer.Option("--set", help="Override a hyperparameter, e.g. --set n_steps=2000 (repeatable).")]
 ResumeOpt = Annotated[bool, typer.Option("--resume", help="Continue an interrupted run from its last checkpoint.")]
 ThreadsOpt = Annotated[int | None, typer.Option(min=1, help="torch threads \\[default: the cores no other crowdlens training holds].")]
+TensorBoardOpt = Annotated[
+    str | None, typer.Option("--tensorboard", help="Also write the training curves as TensorBoard events under this directory.")
+]
 
 
 def _train(
-    hyperparameters: Any, sets: Sequence[str] | None, datasets: Sequence[str], run: Callable[[Any, Any, dict[str, Any]], Any]
+    hyperparameters: Any,
+    sets: Sequence[str] | None,
+    datasets: Sequence[str],
+    run: Callable[[Any, Any, dict[str, Any]], Any],
+    *,
+    tensorboard: str | None = None,
+    json_output: bool = False,
 ) -> None:
     """The shape the four train commands share: --set onto the config, load the data, train, print."""
     from crowdlens.data.loader import load_dataset
 
     cfg = override(hyperparameters, parse_assignments(type(hyperparameters), sets or []))
     data = load_dataset(list(datasets))
-    result = run(cfg, data.transitions, {"dataset_hashes": data.inputs})
+    extras: dict[str, Any] = {"dataset_hashes": data.inputs}
+    if tensorboard is not None:
+        from crowdlens.train.sinks import TensorBoardSink
+
+        extras["sinks"] = [TensorBoardSink(tensorboard)]
+    result = run(cfg, data.transitions, extras)
     summary = result.summary()
+    if json_output:
+        typer.echo(json.dumps(summary, default=str))
+        return
     width = max(len(key) for key in summary)
     for key, value in summary.items():
         typer.echo(f"{key:<{width}}  {value:.6g}" if isinstance(value, float) else f"{key:<{width}}  {value}")
@@ -564,6 +621,8 @@ def train_policy_command(
     set_: SetOpt = None,
     resume: ResumeOpt = False,
     threads: ThreadsOpt = None,
+    tensorboard: TensorBoardOpt = None,
+    json_output: JsonOpt = False,
 ) -> None:
     """Discrete CQL (paper eq. 6) on the SARL or GCN encoder → policy.safetensors."""
     from crowdlens.config import CQLConfig
@@ -575,6 +634,8 @@ def train_policy_command(
         set_,
         dataset,
         lambda cfg, data, kw: train_policy(data, cfg, encoder=s.encoder, seed=s.seed, out_dir=out, resume=resume, threads=s.threads, **kw),
+        tensorboard=tensorboard,
+        json_output=json_output,
     )
 
 
@@ -589,6 +650,8 @@ def train_ensemble_command(
     set_: SetOpt = None,
     resume: ResumeOpt = False,
     threads: ThreadsOpt = None,
+    tensorboard: TensorBoardOpt = None,
+    json_output: JsonOpt = False,
 ) -> None:
     """Several CQL policies from different seeds (the paper's ESM baseline) → ensemble.safetensors."""
     from crowdlens.config import CQLConfig
@@ -610,6 +673,8 @@ def train_ensemble_command(
             threads=s.threads,
             **kw,
         ),
+        tensorboard=tensorboard,
+        json_output=json_output,
     )
 
 
@@ -623,6 +688,8 @@ def train_flow_command(
     set_: SetOpt = None,
     resume: ResumeOpt = False,
     threads: ThreadsOpt = None,
+    tensorboard: TensorBoardOpt = None,
+    json_output: JsonOpt = False,
 ) -> None:
     """Conditional neural spline flow of the latent given the action → flow.safetensors (E, m, σ)."""
     from crowdlens.config import FlowConfig
@@ -634,6 +701,8 @@ def train_flow_command(
         set_,
         dataset,
         lambda cfg, data, kw: train_flow(policy, data, cfg, seed=s.seed, out_dir=out, resume=resume, threads=s.threads, **kw),
+        tensorboard=tensorboard,
+        json_output=json_output,
     )
 
 
@@ -648,6 +717,8 @@ def train_ldm_command(
     set_: SetOpt = None,
     resume: ResumeOpt = False,
     threads: ThreadsOpt = None,
+    tensorboard: TensorBoardOpt = None,
+    json_output: JsonOpt = False,
 ) -> None:
     """Lyapunov density model G(h, ·) with the CQL-style loss → ldm.safetensors (δ = m + kσ)."""
     from crowdlens.config import LDMConfig
@@ -659,6 +730,8 @@ def train_ldm_command(
         set_,
         dataset,
         lambda cfg, data, kw: train_ldm(policy, flow, data, cfg, seed=s.seed, out_dir=out, resume=resume, threads=s.threads, **kw),
+        tensorboard=tensorboard,
+        json_output=json_output,
     )
 
 
@@ -693,7 +766,18 @@ def _task_display(total_label: str) -> Iterator[Callable[[Any], None]]:
         progress.update(bar, completed=progress.tasks[0].total or 0)
 
 
-def _closing_lines(root: Any, readme: Any) -> None:
+def _closing_lines(root: Any, readme: Any, json_output: bool) -> None:
+    if json_output:
+        paths = {
+            "run": str(root),
+            "report": str(readme),
+            "episodes": f"{root}/eval/*/episodes.parquet",
+            "summaries": f"{root}/eval/*/summary.parquet",
+            "recordings": f"{root}/eval/*/recordings",
+            "reproduce": f"{root}/reproduce.json",
+        }
+        typer.echo(json.dumps(paths))
+        return
     typer.echo(f"report      {readme}")
     typer.echo(f"tables      {root}/eval/*/episodes.parquet, summary.parquet")
     typer.echo(f"recordings  rerun {root}/eval/<cell>/recordings")
@@ -706,6 +790,7 @@ def _closing_lines(root: Any, readme: Any) -> None:
 def quickstart(
     out: Annotated[str, typer.Option(help="Run directory.")] = "runs/quickstart",
     tiny: Annotated[bool, typer.Option("--tiny", help="A seconds-long smoke run (tests).", hidden=True)] = False,
+    json_output: Annotated[bool, typer.Option("--json", help="Print the final paths as one JSON object.")] = False,
 ) -> None:
     """The main job: small dataset, brief training, evaluate cql / cql-ldm / force, write a report (≤ 5 min)."""
     from crowdlens.config import quickstart_config
@@ -714,7 +799,7 @@ def quickstart(
     pipeline = Pipeline(quickstart_config(tiny=tiny), out)
     with _task_display("quickstart") as on_event:
         readme = pipeline.run(on_event=on_event)
-    _closing_lines(pipeline.root, readme)
+    _closing_lines(pipeline.root, readme, json_output)
 
 
 @app.command()
@@ -726,6 +811,7 @@ def reproduce(
         RecordChoice | None,
         typer.Option(case_sensitive=False, help="Episodes that get a Rerun recording" + _default(PipelineConfig, "eval.record")),
     ] = None,
+    json_output: Annotated[bool, typer.Option("--json", help="Print the final paths as one JSON object.")] = False,
 ) -> None:
     """The paper's protocol (§V): dataset, SARL/GCN policies, ensemble, flows, LDMs, every table and figure."""
     from crowdlens.experiments.pipeline import Pipeline
@@ -734,7 +820,7 @@ def reproduce(
     pipeline = Pipeline(cfg, out)
     with _task_display("reproduce") as on_event:
         readme = pipeline.run(on_event=on_event)
-    _closing_lines(pipeline.root, readme)
+    _closing_lines(pipeline.root, readme, json_output)
 
 
 @app.command()
@@ -743,6 +829,7 @@ def report(
     directory: Annotated[str, typer.Argument(help="A reproduce or quickstart run directory.")],
     out: Annotated[str, typer.Option(help="Report directory, e.g. reports/NAME.")],
     discussion: Annotated[str | None, typer.Option(help="Markdown file whose text becomes the Discussion section.")] = None,
+    json_output: Annotated[bool, typer.Option("--json", help="Print the report's paths as one JSON object.")] = False,
 ) -> None:
     """A Markdown report with our numbers beside the paper's, the figures as PNG, commands and provenance."""
     from crowdlens.experiments.pipeline import run_cells
@@ -757,7 +844,11 @@ def report(
             text = Path(discussion).read_text()
         except OSError as exc:
             raise CrowdlensError(f"cannot read {discussion}: {exc.strerror or exc}") from None
-    typer.echo(build_report(root, out, cells=run_cells(root), discussion=text))
+    readme = build_report(root, out, cells=run_cells(root), discussion=text)
+    if json_output:
+        typer.echo(json.dumps({"report": str(readme), "directory": str(readme.parent), "numbers": str(readme.parent / "numbers.json")}))
+        return
+    typer.echo(readme)
 
 
 def main() -> None:

@@ -22,9 +22,10 @@ runner = CliRunner()
 @pytest.fixture(scope="module")
 def quick(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("qs") / "run"
-    result = runner.invoke(app, ["quickstart", "--tiny", "--out", str(out)])
+    result = runner.invoke(app, ["quickstart", "--tiny", "--out", str(out), "--json"])
     assert result.exit_code == 0, result.output
-    assert "report" in result.stdout and "rerun" in result.stdout
+    paths = json.loads(result.stdout)
+    assert paths["run"] == str(out) and Path(paths["report"]).is_file() and paths["recordings"].endswith("/recordings")
     return out
 
 
@@ -58,8 +59,8 @@ def test_recordings_hold_every_step_of_steps_parquet(quick):
         recorded = read_episode_steps(cell / row["recording"])
         table = steps.filter(pl.col("episode_seed") == row["episode_seed"]).sort("step")
         assert recorded.height == table.height == row["steps"]
-        np.testing.assert_allclose(recorded["ldm_value"].to_numpy(), table["ldm_value"].to_numpy(), rtol=1e-6)
-        np.testing.assert_allclose(recorded["delta"].to_numpy(), table["delta"].to_numpy(), rtol=1e-6)
+        np.testing.assert_allclose(recorded["ldm_value_nats"].to_numpy(), table["ldm_value_nats"].to_numpy(), rtol=1e-6)
+        np.testing.assert_allclose(recorded["delta_nats"].to_numpy(), table["delta_nats"].to_numpy(), rtol=1e-6)
         assert recorded["switch"].to_list() == table["switch"].to_list()
         assert recorded["controller"].cast(pl.String).to_list() == table["controller"].cast(pl.String).to_list()
 

@@ -10,7 +10,7 @@ import polars as pl
 import pytest
 
 from crowdlens.errors import CrowdlensError
-from crowdlens.eval.metrics import EPISODES_SCHEMA
+from crowdlens.eval.metrics import EPISODES_SCHEMA, write_parquet_atomic
 from crowdlens.protocol import paper
 from crowdlens.protocol.cells import Cell, paper_cells, table3_cells
 from crowdlens.report import fig3, table3, tables, tradeoff
@@ -35,12 +35,13 @@ def episodes_frame(cell: Cell, outcomes: list[str], nav_time: float, *, threshol
                 "scenario": cell.scenario,
                 "humans": cell.humans,
                 "k": cell.k,
+                "delta_nats": None if cell.k is None else 10.0 + cell.k,
                 "novelty_threshold": threshold,
                 "episode_seed": FIRST_SEED + i,
                 "outcome": outcome,
-                "nav_time": nav_time if outcome == "success" else 6.0,
-                "path_length": 8.0,
-                "min_separation": 0.3,
+                "nav_time_s": nav_time if outcome == "success" else 6.0,
+                "path_length_m": 8.0,
+                "min_separation_m": 0.3,
                 "discomfort_steps": 0,
                 "fallback_steps": 5 if cell.method.name == "cql-ldm" else 0,
                 "switches": 2,
@@ -69,7 +70,7 @@ def outcomes(successes: int, timeouts: int = 0, collisions: tuple[int, ...] = ()
 def write_cell(run: Path, name: str, frame: pl.DataFrame) -> Path:
     directory = run / "eval" / name
     directory.mkdir(parents=True)
-    frame.write_parquet(directory / "episodes.parquet")
+    write_parquet_atomic(frame, directory / "episodes.parquet", {})
     manifest = {"config_hash": f"hash-{name[:6]}", "config": {"method": name}, "inputs": {}, "timings": {"rollout_s": 1.0}}
     (directory / "manifest.json").write_text(json.dumps(manifest))
     return directory
@@ -89,9 +90,9 @@ def trajectories(seeds: list[int], *, fallback_steps: range = range(0)) -> pl.Da
                     "episode_seed": np.full(t.size, seed, dtype=np.int64),
                     "step": t.astype(np.int32),
                     "agent": agent.astype(np.int16),
-                    "x": (4 * np.cos(angle) * (1 - 2 * frac)).astype(np.float32),
-                    "y": (4 * np.sin(angle) * (1 - 2 * frac) + 0.1 * agent).astype(np.float32),
-                    "radius": np.full(t.size, 0.3, dtype=np.float32),
+                    "x_m": (4 * np.cos(angle) * (1 - 2 * frac)).astype(np.float32),
+                    "y_m": (4 * np.sin(angle) * (1 - 2 * frac) + 0.1 * agent).astype(np.float32),
+                    "radius_m": np.full(t.size, 0.3, dtype=np.float32),
                     "fallback": (agent >= 0) & np.isin(t, list(fallback_steps)),
                 }
             )
@@ -204,10 +205,13 @@ def test_every_table_and_figure_is_written(built: Path):
 def test_table_i_numbers_and_prose(built: Path):
     text = section((built / "README.md").read_text(), "table-i")
     att = row_of(text, "Att-CQL")
-    assert "0.700 / 0.78 (-0.080)" in att  # SR
-    assert "0.100 / 0.02 (+0.080)" in att  # TR
-    assert "0.200 / 0.18 (+0.020)" in att  # CR
-    assert "13.00 / 13.40 (-0.40)" in att  # RT
+    # Wilson 95 % intervals over 10 episodes; the paper's value marked within or outside them.
+    assert "0.700 [0.397, 0.892] / 0.78 (-0.080, within)" in att  # SR
+    assert "0.100 [0.018, 0.404] / 0.02 (+0.080, within)" in att  # TR
+    assert "0.200 [0.057, 0.510] / 0.18 (+0.020, within)" in att  # CR
+    assert "13.00 [13.00, 13.00] / 13.40 (-0.40, outside)" in att  # RT: every success took 13 s, a zero-width bootstrap
+    assert "1.50 / 1.3 (+0.20) |" in att  # CT has no interval
+    assert "The paper's value lies within our 95 % interval in" in text
     assert "| 10 |" in att
     assert "| 25.0 % |" in row_of(text, "Att-CQL-LDM")  # fallback share: 5 of 20 decisions per episode
     assert row_of(text, "Att-CQL-ESM").endswith(f"| {NOT_RUN} |")
@@ -286,7 +290,7 @@ def test_report_is_reproducible_and_replaces_a_previous_report(run_dir: Path, bu
 
 def test_without_a_layout_the_found_cells_are_used(run_dir: Path, tmp_path: Path):
     text = build_report(run_dir, tmp_path / "found").read_text()
-    assert "0.700 / 0.78 (-0.080)" in row_of(section(text, "table-i"), "Att-CQL")
+    assert "0.700 [0.397, 0.892] / 0.78 (-0.080, within)" in row_of(section(text, "table-i"), "Att-CQL")
     assert row_of(section(text, "table-i"), "Att-CQL-ESM").endswith(f"| {NOT_RUN} |")
     assert "q0.90 / 0.031" in section(text, "fig-4")  # quantile recovered from reproduce.json
     assert "Episode seed **104**" in text

@@ -15,7 +15,7 @@ from crowdlens.protocol import paper
 from crowdlens.protocol.cells import Cell
 from crowdlens.report.load import find_cell, read_optional
 from crowdlens.viz import plots
-from crowdlens.viz.tsne import tsne
+from crowdlens.viz.embedding import tsne_map
 
 TABLE3_TRAJ_PNG = "table3_trajectories.png"
 
@@ -76,9 +76,9 @@ def episode_paths(trajectories: pl.DataFrame | None, seed: int) -> tuple[plots.A
     fallback = np.zeros(0, dtype=bool)
     humans = []
     for (agent,), group in rows.group_by("agent", maintain_order=True):
-        xy = group.select("x", "y").to_numpy().astype(np.float64)
+        xy = group.select("x_m", "y_m").to_numpy().astype(np.float64)
         goal = group.select("goal_x", "goal_y").row(0) if has_goal else None
-        path = plots.AgentPath(xy=xy, radius=float(group["radius"][0]), goal=None if goal is None else np.asarray(goal, dtype=np.float64))
+        path = plots.AgentPath(xy=xy, radius=float(group["radius_m"][0]), goal=None if goal is None else np.asarray(goal, dtype=np.float64))
         if agent == 0:
             robot = path
             fallback = group["fallback"].to_numpy().astype(bool)
@@ -98,7 +98,7 @@ def _outcomes(episodes: pl.DataFrame | None) -> dict[int, str]:
 def _dt_of(episodes: pl.DataFrame | None, seed: int) -> float | None:
     if episodes is None:
         return None
-    row = episodes.filter(pl.col("episode_seed") == seed).select("nav_time", "steps")
+    row = episodes.filter(pl.col("episode_seed") == seed).select("nav_time_s", "steps")
     if row.height == 0:
         return None
     nav_time, steps = row.row(0)
@@ -178,7 +178,7 @@ def table3_section(run: Path, cells: Sequence[Cell], staging: Path, tsne_seed: i
     else:
         stacked = [train_x] if train_x is not None else []
         stacked += [x for _, x in blocks]
-        embedding = tsne(np.concatenate(stacked), seed=tsne_seed)
+        embedding = tsne_map(np.concatenate(stacked), seed=tsne_seed)
         offset = 0 if train_x is None else len(train_x)
         train_xy = None if train_x is None else embedding[:offset]
         latent_paths = []
@@ -202,7 +202,7 @@ def table3_section(run: Path, cells: Sequence[Cell], staging: Path, tsne_seed: i
             f"{len(train_x)} training latents (green)" if train_x is not None else "no training latents (train_latents.parquet missing)"
         )
         parts.append(
-            f"![Table III latents]({TABLE3_TSNE_PNG})\n\nt-SNE (exact, perplexity 30, seed {tsne_seed}) of {train_text} and the "
+            f"![Table III latents]({TABLE3_TSNE_PNG})\n\nt-SNE (scikit-learn, perplexity 30, seed {tsne_seed}) of {train_text} and the "
             "episode's latent path with LDM (blue) and without (red); grey centres: steps in fallback."
         )
     return "\n\n".join(parts), numbers

@@ -23,7 +23,7 @@ entity                      content
 ``/events``                 ``TextLog``: one line per switch (and at k = 0 if the episode starts in
                             fallback), one line at k = T with the outcome
 ``/step_info``              ``AnyValues`` per decision: controller (``policy`` / ``fallback``),
-                            action (−1: continuous command), policy_action, switch, event, d_min (m)
+                            action (−1: continuous command), policy_action, switch, event, d_min_m
 ``/__properties``           the recording name and the ``episode`` properties (method, scenario, …)
 ==========================  =========================================================================
 
@@ -101,7 +101,7 @@ def episode_properties(ep: EvalEpisode) -> dict[str, Any]:
         "seed": rec.episode_seed,
         "humans": rec.n_humans,
         "outcome": rec.outcome,
-        "nav_time": rec.nav_time,
+        "nav_time_s": rec.nav_time,
         "switches": int(ep.switches.size),
     }
 
@@ -387,7 +387,7 @@ def _log_step_info(rec: rr.RecordingStream, ep: EvalEpisode) -> None:
             policy_action=ep.policy_action.astype(np.int64),
             switch=switch,
             event=[_EVENT_NAMES[int(e)] for e in record.events],
-            d_min=record.d_min.astype(np.float64),
+            d_min_m=record.d_min.astype(np.float64),
         ),
     )
 
@@ -438,15 +438,15 @@ def read_episode_recording(path: str | Path) -> EpisodeRecording:
     decisions = timed.filter(pl.col("/step_info:controller").is_not_null()) if "/step_info:controller" in timed.columns else timed.clear()
     steps = decisions.select(
         pl.col("step").cast(pl.Int64),
-        _list_item(decisions, "/metrics/ldm:Scalars:scalars", 0, "ldm_value", pl.Float64),
-        _list_item(decisions, "/metrics/ldm:Scalars:scalars", 1, "delta", pl.Float64),
+        _list_item(decisions, "/metrics/ldm:Scalars:scalars", 0, "ldm_value_nats", pl.Float64),
+        _list_item(decisions, "/metrics/ldm:Scalars:scalars", 1, "delta_nats", pl.Float64),
         _list_item(decisions, "/metrics/novelty:Scalars:scalars", 0, "novelty", pl.Float64),
         _list_item(decisions, "/step_info:controller", 0, "controller", pl.String),
         _list_item(decisions, "/step_info:action", 0, "action", pl.Int64),
         _list_item(decisions, "/step_info:policy_action", 0, "policy_action", pl.Int64),
         _list_item(decisions, "/step_info:switch", 0, "switch", pl.Boolean),
         _list_item(decisions, "/step_info:event", 0, "event", pl.String),
-        _list_item(decisions, "/step_info:d_min", 0, "d_min", pl.Float64),
+        _list_item(decisions, "/step_info:d_min_m", 0, "d_min_m", pl.Float64),
     ).sort("step")
     logged = timed.filter(pl.col("/events:TextLog:text").is_not_null()) if "/events:TextLog:text" in timed.columns else timed.clear()
     events = logged.select(
@@ -472,10 +472,69 @@ def read_episode_steps(path: str | Path) -> pl.DataFrame:
         path: a file written by :func:`write_episode_recording`.
 
     Returns:
-        One row per decision k = 0…T−1, sorted by step: step (Int64), ldm_value and delta
-        (nats), novelty, controller (``policy`` / ``fallback``), action, policy_action, switch
+        One row per decision k = 0…T−1, sorted by step: step (Int64), ldm_value_nats and
+        delta_nats, novelty, controller (``policy`` / ``fallback``), action, policy_action, switch
         (the controller differs from step k − 1), event (``none`` / ``discomfort`` / ``collision``
-        / ``goal`` / ``timeout``) and d_min (m). Values that were not logged (no LDM, no
-        ensemble) are null.
+        / ``goal`` / ``timeout``) and d_min_m, named as in ``steps.parquet``. Values that were not
+        logged (no LDM, no ensemble) are null.
     """
     return read_episode_recording(path).steps
+
+
+@dataclass(frozen=True, slots=True)
+class EpisodeScene:
+    """The top-down scene of an episode recording, state by state (world frame, m).
+
+    Attributes:
+        positions: (T + 1, A, 2) agent positions per state k = 0…T, the robot first.
+        radii: (A,) agent radii.
+        goals: (A, 2) the robot's goal, then the humans' hidden goals.
+        human_static: (A − 1,) humans that never move.
+        fallback: (T + 1,) the fallback takes the decision of state k (the final state repeats the last).
+        dt: seconds per step.
+        properties: the recording's ``episode`` properties (method, scenario, seed, outcome, …).
+    """
+
+    positions: NDArray[np.float64]
+    radii: NDArray[np.float64]
+    goals: NDArray[np.float64]
+    human_static: NDArray[np.bool_]
+    fallback: NDArray[np.bool_]
+    dt: float
+    properties: dict[str, Any]
+
+
+def read_episode_scene(path: str | Path) -> EpisodeScene:
+    """Read the scene (agents, goals, controller) of an episode .rrd written by :func:`write_episode_recording`.
+
+    Raises:
+        ValueError: the file does not hold exactly one recording, or no scene.
+    """
+    reader = rr.chunk.RrdReader(path)
+    entries = reader.recordings()
+    if len(entries) != 1:
+        raise ValueError(f"{path}: expected one recording, found {len(entries)}")
+    store = reader.stream(store=entries[0]).collect()
+    timed = pl.DataFrame(store.reader(index="step", contents=["/world/scene/agents", "/step_info"]).to_arrow_table())
+    column = "/world/scene/agents:Points2D:positions"
+    if column not in timed.columns:
+        raise ValueError(f"{path}: no /world/scene/agents in the recording")
+    states = timed.filter(pl.col(column).is_not_null()).sort("step")
+    positions = np.stack([np.asarray(cell, dtype=np.float64) for cell in states[column].to_list()])  # (T+1, A, 2)
+    radii = np.asarray(states["/world/scene/agents:Points2D:radii"][0], dtype=np.float64)
+    colors = np.asarray(states["/world/scene/agents:Points2D:colors"][0], dtype=np.uint32)  # packed 0xRRGGBBAA
+    grey = int.from_bytes(bytes([*_STATIC_HUMAN_COLOR, 255]), "big")
+    controller = states["/step_info:controller"].list.first().fill_null(strategy="forward").to_list()
+    static_cells = pl.DataFrame(store.reader(index=None, contents="/world/scene/goals").to_arrow_table())
+    goals = np.asarray(static_cells["/world/scene/goals:Points2D:positions"][0], dtype=np.float64)
+    nanos = states["sim_time"].dt.total_nanoseconds().to_numpy()
+    dt = float(nanos[1] - nanos[0]) / 1e9 if len(nanos) > 1 else 0.25
+    return EpisodeScene(
+        positions=positions,
+        radii=radii,
+        goals=goals,
+        human_static=colors[1:] == grey,
+        fallback=np.array([c == _CONTROLLER_NAMES[Controller.FALLBACK] for c in controller], dtype=bool),
+        dt=dt,
+        properties=_static_values(store, "property:episode:"),
+    )
