@@ -1,23 +1,35 @@
-"""Time the paper's training set at default hyperparameters, component by component.
+"""Training speed and memory: the bars of the architecture step (issue 9), measured on a real dataset.
 
-The paper's set: one SARL policy, the 4-member SARL ensemble, one GCN policy, and a flow and an
-LDM on each encoder's policy, on 500 episodes of 4-human circle crossing (≈ 20k–30k
-transitions). The issue's bar is 30 min on a 2-core CPU (aim: ≤ 20 min).
+    python benchmarks/train.py                       # all parts
+    python benchmarks/train.py --parts cql,ensemble  # a subset
+    python benchmarks/train.py --json
 
-    python benchmarks/train.py                   # everything, default settings
-    python benchmarks/train.py --scale 0.1       # 10 % of every step budget, extrapolated
-    python benchmarks/train.py --only sarl,flow_sarl --json
+Parts:
 
-``--scale`` runs each component with a fraction of its steps and extrapolates the loop time
-linearly (fixed costs such as latents and labels are not scaled). The ensemble is timed as one
-member × 4 unless ``--full-ensemble`` is given (``--workers 2`` trains two members at a time).
+* ``cql`` — CQL updates per second on the SARL encoder at batch 256 (the loop's step:
+  batch gather, Double-DQN target, loss, backward, clip, Adam, metrics; the target table once per
+  ``target_update_interval``), at 1 and 2 torch threads. ``--baseline DIR`` also times a checkout
+  of an older crowdlens (e.g. ``git worktree add /tmp/old 5f4f047``) on the same data, in the
+  same process order, alternating.
+* ``ensemble`` — a step of the 4-member ensemble (members on two threads) against one member
+  alone (2 threads).
+* ``reproduce`` — every training task of ``crowdlens reproduce`` (dataset, SARL and GCN
+  policies, the SARL ensemble, flows, LDMs) on the task runner with all cores: the wall time and
+  the peak resident memory of the driver and of the workers.
+
+The dataset is the paper's: 500 ORCA demonstrations of 4-human circle crossing (generated in a
+temporary directory, 2 s).
 """
 
 from __future__ import annotations
 
 import argparse
-import dataclasses
+import copy
 import json
+import os
+import resource
+import statistics
+import subprocess
 import sys
 import tempfile
 import time
@@ -26,178 +38,144 @@ from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from crowdlens.train.config import CQLConfig, FlowConfig, LDMConfig  # noqa: E402
+import torch  # noqa: E402
 
-from crowdlens.data.transitions import TransitionArrays  # noqa: E402
-from crowdlens.train.cql import train_ensemble, train_policy  # noqa: E402
-from crowdlens.train.features import synthetic_transitions  # noqa: E402
-from crowdlens.train.flow import train_flow  # noqa: E402
-from crowdlens.train.ldm import train_ldm  # noqa: E402
+from crowdlens.config import CQLConfig, GenerateConfig, PipelineConfig  # noqa: E402
+from crowdlens.data.generate import generate_dataset  # noqa: E402
+from crowdlens.data.loader import load_dataset  # noqa: E402
+from crowdlens.train.cql import CQLTraining  # noqa: E402
+from crowdlens.train.features import transition_tensors  # noqa: E402
+from crowdlens.train.sinks import PhaseTimer  # noqa: E402
 
-COMPONENTS = ("sarl", "gcn", "ensemble", "flow_sarl", "flow_gcn", "ldm_sarl", "ldm_gcn")
-LOOP_PHASES = ("sample", "forward", "backward", "optimizer", "target_table", "eval", "checkpoint")
+PARTS = ("cql", "ensemble", "reproduce")
+
+BASELINE_STEP = """
+import sys, time, copy, torch
+root, data_path, threads, steps = sys.argv[1], sys.argv[2], int(sys.argv[3]), int(sys.argv[4])
+sys.path.insert(0, root)
+torch.set_num_threads(threads)
+from crowdlens.train.config import CQLConfig
+from crowdlens.train.cql import build_q_network, cql_update, dataset_q_values
+from crowdlens.train.features import transition_tensors, batch_indices, torch_init_scope
+from crowdlens.data.loader import load_dataset
+cfg = CQLConfig()
+data = transition_tensors(load_dataset([data_path]).transitions, cfg.gamma)
+with torch_init_scope(0):
+    net = build_q_network("sarl", cfg)
+target = copy.deepcopy(net)
+opt = torch.optim.Adam(net.parameters(), lr=cfg.lr, eps=cfg.adam_eps, fused=True)
+n = len(data)
+def run(first, count):
+    table = None
+    for step in range(first, first + count):
+        if step % cfg.target_update_interval == 0 or table is None:
+            target.load_state_dict(net.state_dict())
+            table = dataset_q_values(target, data.next_obs, data.next_mask)
+        idx = batch_indices(0, step, n, cfg.batch_size)
+        cql_update(net, opt, data.take(idx), table[idx], cfg)
+run(0, 20)
+start = time.perf_counter()
+run(20, steps)
+print((time.perf_counter() - start) / steps)
+"""
 
 
-def dataset(episodes: int, seed: int) -> TransitionArrays:
-    """The benchmark dataset.
-
-    HOOK: replace with the simulator's ORCA rollouts (``crowdlens.sim``, 500 episodes of 4-human
-    circle crossing) or a loaded MCAP dataset once they exist; the synthetic stand-in has the
-    same shapes and a similar size (≈ 26k transitions for 500 episodes).
-    """
-    return synthetic_transitions(episodes, n_humans=4, seed=seed)
-
-
-def scaled(cfg: Any, scale: float) -> Any:
-    """``cfg`` with every step budget multiplied by ``scale`` (cadences kept consistent)."""
-    if scale == 1.0:
-        return cfg
-    if isinstance(cfg, CQLConfig):
-        steps = max(cfg.log_every, int(round(cfg.n_steps * scale / cfg.log_every)) * cfg.log_every)
-        return dataclasses.replace(cfg, n_steps=steps)
-    if isinstance(cfg, FlowConfig):
-        steps = max(cfg.eval_every, int(round(cfg.max_steps * scale / cfg.eval_every)) * cfg.eval_every)
-        return dataclasses.replace(cfg, max_steps=steps, patience=10**6)  # no early stop: time the budget
-    if isinstance(cfg, LDMConfig):
-        warm = int(round(cfg.warm_start_steps * scale / cfg.log_every)) * cfg.log_every
-        steps = max(cfg.log_every, int(round(cfg.n_steps * scale / cfg.log_every)) * cfg.log_every)
-        return dataclasses.replace(cfg, warm_start_steps=warm, n_steps=steps)
-    raise TypeError(type(cfg))
+def cql_step_seconds(data: Any, threads: int, steps: int, members: int = 1, workers: int = 1) -> float:
+    """Wall seconds per step of ``members`` CQL members (the loop's update, target tables included)."""
+    previous = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        with CQLTraining(data, CQLConfig(), encoder="sarl", seeds=list(range(members)), timer=PhaseTimer(), workers=workers) as algo:
+            for step in range(20):  # warm-up (first target table, allocator)
+                algo.update(step)
+            start = time.perf_counter()
+            for step in range(20, 20 + steps):
+                algo.update(step)
+            return (time.perf_counter() - start) / steps
+    finally:
+        torch.set_num_threads(previous)
 
 
-def extrapolate(wall: float, timing: dict[str, float], scale: float) -> float:
-    """Wall time with the loop phases scaled up by 1/scale."""
-    loop = sum(v for k, v in timing.items() if k in LOOP_PHASES)
-    return wall - loop + loop / scale
+def baseline_step_seconds(root: Path, data_path: Path, threads: int, steps: int) -> float:
+    env = {**os.environ, "PYTHONPATH": str(root)}
+    out = subprocess.run(
+        [sys.executable, "-c", BASELINE_STEP, str(root), str(data_path), str(threads), str(steps)],
+        capture_output=True,
+        text=True,
+        env=env,
+        check=True,
+    )
+    return float(out.stdout.strip().splitlines()[-1])
+
+
+def median_of(fn: Any, rounds: int) -> tuple[float, list[float]]:
+    values = [fn() for _ in range(rounds)]
+    return statistics.median(values), values
+
+
+def reproduce_trainings(root: Path) -> dict[str, Any]:
+    """Run every non-evaluation task of the paper's pipeline on all cores; wall time and peak memory."""
+    from crowdlens.experiments.pipeline import Pipeline
+    from crowdlens.experiments.tasks import run_tasks
+    from crowdlens.train.resources import usable_cores
+
+    pipeline = Pipeline(PipelineConfig(), root)
+    tasks = [t for t in pipeline.tasks() if not t.name.startswith("evaluate")]
+    start = time.perf_counter()
+    seconds = run_tasks(tasks, workers=usable_cores())
+    wall = time.perf_counter() - start
+    children = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024  # KiB → MiB (Linux)
+    return {
+        "wall_s": round(wall, 1),
+        "workers": usable_cores(),
+        "task_s": {name: round(s, 1) for name, s in seconds.items()},
+        "peak_rss_worker_mib": round(children, 0),
+        "peak_rss_driver_mib": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 0),
+    }
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--episodes", type=int, default=500)
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--scale", type=float, default=1.0, help="fraction of every step budget to run")
-    parser.add_argument("--threads", type=int, default=2)
-    parser.add_argument("--workers", type=int, default=1, help="ensemble members trained concurrently")
-    parser.add_argument("--full-ensemble", action="store_true", help="train all 4 members instead of 1 × 4")
-    parser.add_argument("--only", default=",".join(COMPONENTS), help="comma-separated subset of the components")
-    parser.add_argument("--out", type=Path, default=None, help="keep the artifacts here (default: a temp dir)")
-    parser.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
+    parser.add_argument("--parts", default=",".join(PARTS))
+    parser.add_argument("--steps", type=int, default=300, help="timed steps per measurement")
+    parser.add_argument("--rounds", type=int, default=3, help="measurements per figure (median reported)")
+    parser.add_argument("--baseline", type=Path, default=None, help="a checkout of an older crowdlens to time beside this one")
+    parser.add_argument("--json", action="store_true")
     args = parser.parse_args()
-    only = [c.strip() for c in args.only.split(",") if c.strip()]
-    unknown = set(only) - set(COMPONENTS)
-    if unknown:
-        parser.error(f"unknown components {sorted(unknown)}")
-
-    start = time.perf_counter()
-    data = dataset(args.episodes, args.seed)
-    data_seconds = time.perf_counter() - start
-    cql = scaled(CQLConfig(), args.scale)
-    flow_cfg = scaled(FlowConfig(), args.scale)
-    ldm_cfg = scaled(LDMConfig(), args.scale)
-    # Budgets are rounded to whole log/eval intervals, so the scale actually run differs per component.
-    scales = {
-        "cql": cql.n_steps / CQLConfig().n_steps,
-        "flow": flow_cfg.max_steps / FlowConfig().max_steps,
-        "ldm": ldm_cfg.total_steps / LDMConfig().total_steps,
-    }
-    hashes = {"benchmark": "synthetic"}
-    report: dict[str, Any] = {
-        "transitions": len(data),
-        "episodes": args.episodes,
-        "scale": args.scale,
-        "threads": args.threads,
-        "dataset_seconds": round(data_seconds, 2),
-        "components": {},
-    }
-    common = {"dataset_hashes": hashes, "progress": not args.json, "threads": args.threads}
-
+    parts = [p for p in args.parts.split(",") if p]
+    report: dict[str, Any] = {"cpu": os.cpu_count(), "torch": torch.__version__}
     with tempfile.TemporaryDirectory() as tmp:
-        root = args.out or Path(tmp)
-        policies: dict[str, Path] = {}
-        flows: dict[str, Path] = {}
-
-        def record(name: str, wall: float, timing: dict[str, float], scale: float, **extra: Any) -> None:
-            report["components"][name] = {
-                "seconds": round(extrapolate(wall, timing, scale), 1),
-                "measured_seconds": round(wall, 1),
-                "phases": {k: round(v, 2) for k, v in sorted(timing.items())},
-                **extra,
+        data_path = Path(tmp) / "circle4.mcap"
+        generate_dataset(data_path, GenerateConfig())
+        data = transition_tensors(load_dataset([data_path]).transitions, CQLConfig().gamma)
+        report["transitions"] = len(data)
+        if "cql" in parts:
+            for threads in (1, 2):
+                med, runs = median_of(lambda threads=threads: cql_step_seconds(data, threads, args.steps), args.rounds)
+                report[f"cql_updates_per_s_{threads}t"] = round(1 / med, 1)
+                report[f"cql_ms_per_step_{threads}t_runs"] = [round(1e3 * r, 2) for r in runs]
+                if args.baseline is not None:
+                    med_b, runs_b = median_of(lambda t=threads: baseline_step_seconds(args.baseline, data_path, t, args.steps), args.rounds)
+                    report[f"baseline_updates_per_s_{threads}t"] = round(1 / med_b, 1)
+                    report[f"baseline_ms_per_step_{threads}t_runs"] = [round(1e3 * r, 2) for r in runs_b]
+                    report[f"speedup_{threads}t"] = round(med_b / med, 2)
+        if "ensemble" in parts:
+            one, _ = median_of(lambda: cql_step_seconds(data, 2, args.steps // 2), args.rounds)
+            four, _ = median_of(lambda: cql_step_seconds(data, 1, args.steps // 2, members=4, workers=2), args.rounds)
+            serial, _ = median_of(lambda: cql_step_seconds(data, 2, args.steps // 4, members=4, workers=1), args.rounds)
+            report["ensemble"] = {
+                "one_member_ms_2t": round(1e3 * one, 2),
+                "four_members_two_threads_ms": round(1e3 * four, 2),
+                "four_members_serial_2t_ms": round(1e3 * serial, 2),
+                "four_over_one": round(four / one, 2),
             }
-
-        for enc in ("sarl", "gcn"):
-            needs_policy = enc in only or f"flow_{enc}" in only or f"ldm_{enc}" in only
-            if needs_policy:
-                r = train_policy(data, cql, encoder=enc, seed=args.seed, out_dir=root / f"policy_{enc}", **common)
-                policies[enc] = r.checkpoint
-                if enc in only:
-                    record(
-                        enc,
-                        r.wall_time_s,
-                        r.timing_s,
-                        scales["cql"],
-                        steps=r.steps,
-                        final_agreement=round(r.final_metrics["final/agreement"], 4),
-                    )
-        if "ensemble" in only:
-            members = 4 if args.full_ensemble else 1
-            e = train_ensemble(
-                data, cql, encoder="sarl", seed=args.seed + 100, members=members, out_dir=root / "ensemble", workers=args.workers, **common
-            )
-            timing: dict[str, float] = {}
-            for m in e.members:
-                for k, v in m.timing_s.items():
-                    timing[k] = timing.get(k, 0.0) + v
-            # Members run ``workers`` at a time, so their summed loop time overlaps in wall time.
-            parallel = max(1, min(args.workers, members))
-            loop = sum(v for k, v in timing.items() if k in LOOP_PHASES) / parallel
-            projected = e.wall_time_s - loop + loop / scales["cql"]
-            multiplier = 4 / members
-            report["components"]["ensemble"] = {
-                "seconds": round(projected * multiplier, 1),
-                "measured_seconds": round(e.wall_time_s * multiplier, 1),
-                "phases": {k: round(v * multiplier, 2) for k, v in sorted(timing.items())},
-                "members_trained": members,
-                "workers": args.workers,
-            }
-        for enc in ("sarl", "gcn"):
-            if f"flow_{enc}" in only or f"ldm_{enc}" in only:
-                f = train_flow(policies[enc], data, flow_cfg, seed=args.seed, out_dir=root / f"flow_{enc}", **common)
-                flows[enc] = f.checkpoint
-                if f"flow_{enc}" in only:
-                    record(
-                        f"flow_{enc}",
-                        f.wall_time_s,
-                        f.timing_s,
-                        scales["flow"],
-                        steps=f.steps,
-                        heldout_nll=round(f.heldout_nll, 3),
-                        m=round(f.stats.m, 3),
-                        sigma=round(f.stats.sigma, 3),
-                    )
-            if f"ldm_{enc}" in only:
-                ld = train_ldm(policies[enc], flows[enc], data, ldm_cfg, seed=args.seed, out_dir=root / f"ldm_{enc}", **common)
-                record(
-                    f"ldm_{enc}",
-                    ld.wall_time_s,
-                    ld.timing_s,
-                    scales["ldm"],
-                    steps=ld.steps,
-                    td_error=round(ld.td_error, 4),
-                    fallback_shares={f"{k:+g}": round(v, 3) for k, v in ld.fallback_shares.items()},
-                )
-
-    total = sum(c["seconds"] for c in report["components"].values())
-    report["total_seconds"] = round(total, 1)
-    report["total_minutes"] = round(total / 60, 2)
+        if "reproduce" in parts:
+            report["reproduce_trainings"] = reproduce_trainings(Path(tmp) / "run")
     if args.json:
         print(json.dumps(report, indent=2))
         return
-    print(f"{report['transitions']} transitions ({args.episodes} episodes), scale {args.scale}, {args.threads} threads")
-    print(f"{'component':<10} {'seconds':>8}  phases (s)")
-    for name, c in report["components"].items():
-        phases = ", ".join(f"{k} {v:.1f}" for k, v in c["phases"].items())
-        print(f"{name:<10} {c['seconds']:>8.1f}  {phases}")
-    print(f"{'total':<10} {total:>8.1f}  ({total / 60:.1f} min)")
+    for key, value in report.items():
+        print(f"{key:<36} {value}")
 
 
 if __name__ == "__main__":

@@ -174,6 +174,20 @@ def test_ensemble_members_are_the_policies_of_their_seeds(tmp_path: Path) -> Non
     assert again.sha256 == result.sha256
 
 
+def test_ensemble_members_on_two_threads_equal_the_serial_ones(tmp_path: Path) -> None:
+    data = synthetic_transitions(8, max_steps=20, seed=6)
+    cfg = dataclasses.replace(TINY, n_steps=30)
+    one = train_ensemble(
+        data, cfg, encoder="sarl", seed=2, members=3, out_dir=tmp_path / "one", dataset_hashes={}, progress=False, threads=1
+    )
+    two = train_ensemble(
+        data, cfg, encoder="sarl", seed=2, members=3, out_dir=tmp_path / "two", dataset_hashes={}, progress=False, threads=2
+    )
+    a, b = read_checkpoint(one.checkpoint).tensors, read_checkpoint(two.checkpoint).tensors
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    assert pl.read_parquet(one.metrics_path).equals(pl.read_parquet(two.metrics_path))
+
+
 def test_ensemble_resume_equals_uninterrupted(tmp_path: Path) -> None:
     data = synthetic_transitions(8, max_steps=20, seed=6)
     full = train_ensemble(data, TINY, encoder="gcn", seed=2, members=2, out_dir=tmp_path / "full", dataset_hashes={}, **QUIET)

@@ -56,7 +56,7 @@ def mlp(dims: Sequence[int], *, last_relu: bool) -> nn.Sequential:
     for k, (d_in, d_out) in enumerate(zip(dims[:-1], dims[1:], strict=True)):
         layers.append(nn.Linear(d_in, d_out))
         if k < len(dims) - 2 or last_relu:
-            layers.append(nn.ReLU())
+            layers.append(nn.ReLU(inplace=True))  # on the Linear's fresh output: no copy, same numbers
     return nn.Sequential(*layers)
 
 
@@ -107,26 +107,38 @@ class SARLEncoder(nn.Module):
     def encode(self, obs: Tensor, mask: Tensor) -> EncoderOutput:
         """Latent h (B, latent_dim) and attention weights (B, N) of ego rows (B, N, 13)."""
         _check_inputs(obs, mask, self.self_dim + self.human_dim)
-        keep = mask.unsqueeze(-1)  # (B, N, 1)
-        e = torch.where(keep, self.mlp1(obs), 0.0)  # (B, N, E)
+        b, n, d = obs.shape
+        # The per-human MLPs run on (B·N, ·) rows; padding humans are removed with where, which a
+        # batch without padding (every training batch of a fixed-size crowd) skips. Both are the
+        # same numbers: where(True, x, 0) is x, and the sum over N is divided by N either way.
+        padded = not bool(mask.all())
+        keep = mask.reshape(b * n, 1)
+        e = self.mlp1(obs.reshape(b * n, d))  # (B·N, E)
+        if padded:
+            e = torch.where(keep, e, 0.0)
+        e_dim = e.shape[-1]
         count = mask.sum(dim=1, keepdim=True).clamp(min=1).to(e.dtype)  # (B, 1)
-        global_state = e.sum(dim=1) / count  # (B, E)
+        global_state = e.view(b, n, e_dim).sum(dim=1) / count  # (B, E)
         # attention([e_i, g]): the first layer's g half is the same for every human, so it is
         # applied once per state instead of per row (identical result, ~10 % fewer FLOPs).
         first = self.attention[0]
         assert isinstance(first, nn.Linear)
-        e_dim = e.shape[-1]
         per_state = global_state @ first.weight[:, e_dim:].T + first.bias  # (B, A1)
-        pre = e @ first.weight[:, :e_dim].T + per_state.unsqueeze(1)  # (B, N, A1)
-        scores = self.attention[1:](pre).squeeze(-1)  # (B, N)
-        # Padding gets −inf before the softmax (exact zero weight). A scene with no human would
-        # give a row of −inf and NaN weights, so such rows are zeroed instead: c = 0.
-        has_any = mask.any(dim=1, keepdim=True)  # (B, 1)
-        scores = torch.where(mask, scores, -math.inf)
-        scores = torch.where(has_any, scores, 0.0)
-        weights = torch.where(mask, torch.softmax(scores, dim=1), 0.0)  # (B, N)
-        features = torch.where(keep, self.mlp2(e), 0.0)  # (B, N, F)
-        crowd = torch.einsum("bn,bnf->bf", weights, features)  # (B, F)
+        pre = (e @ first.weight[:, :e_dim].T).view(b, n, -1) + per_state.unsqueeze(1)  # (B, N, A1)
+        scores = self.attention[1:](pre.view(b * n, -1)).view(b, n)  # (B, N)
+        if padded:
+            # Padding gets −inf before the softmax (exact zero weight). A scene with no human would
+            # give a row of −inf and NaN weights, so such rows are zeroed instead: c = 0.
+            has_any = mask.any(dim=1, keepdim=True)  # (B, 1)
+            scores = torch.where(mask, scores, -math.inf)
+            scores = torch.where(has_any, scores, 0.0)
+            weights = torch.where(mask, torch.softmax(scores, dim=1), 0.0)  # (B, N)
+        else:
+            weights = torch.softmax(scores, dim=1)
+        features = self.mlp2(e)  # (B·N, F)
+        if padded:
+            features = torch.where(keep, features, 0.0)
+        crowd = torch.bmm(weights.unsqueeze(1), features.view(b, n, -1)).squeeze(1)  # (B, F)
         latent = torch.cat([obs[:, 0, : self.self_dim], crowd], dim=-1)  # (B, 6 + F)
         return EncoderOutput(latent, weights)
 

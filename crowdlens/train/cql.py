@@ -20,6 +20,7 @@ is exact and cheaper than a target forward pass per step.
 
 from __future__ import annotations
 
+import concurrent.futures
 import copy
 import dataclasses
 from collections.abc import Mapping, Sequence
@@ -51,6 +52,7 @@ from crowdlens.train.features import (
     transition_tensors,
 )
 from crowdlens.train.loop import LoopState, Schedule, TrainingRun, TrainResult
+from crowdlens.train.resources import torch_threads
 from crowdlens.train.sinks import MetricSink, PhaseTimer
 
 NOVELTY_QUANTILES = np.arange(101) / 100
@@ -182,11 +184,18 @@ class CQLTraining:
     K = 1 run with that seed trains. The target net is a hard copy every
     ``target_update_interval`` steps; its Q at every next state of the dataset is tabled once
     per copy. Metrics are ``train/cql/<name>`` (K = 1) or ``train/cql/member<k>/<name>``.
+
+    With ``workers`` > 1 the members are split into that many groups, each stepped by its own
+    Python thread (torch releases the GIL inside its kernels, so the groups use separate cores);
+    the caller runs the step with one torch thread, so each member computes exactly what it
+    computes alone with one thread. Use it as a context manager (it owns the thread pool).
     """
 
     status_keys: tuple[str, ...] = ("train/cql/td_loss", "train/cql/gap", "train/cql/q_data")
 
-    def __init__(self, data: TransitionTensors, cfg: CQLConfig, *, encoder: str, seeds: Sequence[int], timer: PhaseTimer) -> None:
+    def __init__(
+        self, data: TransitionTensors, cfg: CQLConfig, *, encoder: str, seeds: Sequence[int], timer: PhaseTimer, workers: int = 1
+    ) -> None:
         self.data, self.cfg, self.seeds, self.timer = data, cfg, tuple(seeds), timer
         self.nets: list[QNetwork] = []
         self.targets: list[QNetwork] = []
@@ -203,6 +212,22 @@ class CQLTraining:
         self.tables: list[Tensor | None] = [None] * len(self.seeds)
         if len(self.seeds) > 1:
             self.status_keys = tuple(f"train/cql/member0/{k.rsplit('/', 1)[-1]}" for k in CQLTraining.status_keys)
+        workers = max(1, min(workers, len(self.seeds)))
+        self.groups = [list(range(len(self.seeds)))[g::workers] for g in range(workers)]
+        self.timers = [PhaseTimer() for _ in self.groups]
+        # torch's thread count is per OS thread (OpenMP): set it in each worker, not only here.
+        self.pool = (
+            concurrent.futures.ThreadPoolExecutor(workers, initializer=torch.set_num_threads, initargs=(1,)) if workers > 1 else None
+        )
+
+    def __enter__(self) -> CQLTraining:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self.pool is not None:
+            self.pool.shutdown()
+        for timer in self.timers:
+            self.timer.absorb(timer)
 
     def _names(self, k: int, metrics: CQLStepMetrics) -> dict[str, Tensor]:
         named = metrics.named()
@@ -210,22 +235,33 @@ class CQLTraining:
             return named
         return {name.replace("train/cql/", f"train/cql/member{k}/"): value for name, value in named.items()}
 
-    def update(self, step: int) -> Mapping[str, Tensor]:
+    def _update_members(self, members: Sequence[int], step: int, timer: PhaseTimer) -> dict[str, Tensor]:
         interval, n = self.cfg.target_update_interval, len(self.data)
         out: dict[str, Tensor] = {}
-        for k, (net, target, optimizer) in enumerate(zip(self.nets, self.targets, self.optimizers, strict=True)):
+        for k in members:
+            net, target, optimizer = self.nets[k], self.targets[k], self.optimizers[k]
             if step % interval == 0 or self.tables[k] is None:
-                with self.timer("target_table"):
+                with timer("target_table"):
                     if step % interval == 0:
                         target.load_state_dict(net.state_dict())
                     self.tables[k] = dataset_q_values(target, self.data.next_obs, self.data.next_mask)
             table = self.tables[k]
             assert table is not None
-            with self.timer("sample"):
+            with timer("sample"):
                 idx = batch_indices(self.seeds[k], step, n, self.cfg.batch_size)
                 batch = self.data.take(idx)
-            out.update(self._names(k, cql_update(net, optimizer, batch, table[idx], self.cfg, self.timer)))
+            out.update(self._names(k, cql_update(net, optimizer, batch, table[idx], self.cfg, timer)))
         return out
+
+    def update(self, step: int) -> Mapping[str, Tensor]:
+        if self.pool is None:
+            return self._update_members(self.groups[0], step, self.timers[0])
+        futures = [self.pool.submit(self._update_members, g, step, t) for g, t in zip(self.groups, self.timers, strict=True)]
+        out: dict[str, Tensor] = {}
+        for future in futures:
+            out.update(future.result())
+        # one row per step in member order, whatever thread finished first
+        return {name: out[name] for k in range(len(self.seeds)) for name in out if name.startswith(f"train/cql/member{k}/")}
 
     def log_row(self, step: int, means: dict[str, float]) -> dict[str, float]:
         return means
@@ -326,8 +362,8 @@ def train_policy(
     with run:
         with run.phase("tensors"):
             data = transition_tensors(transitions, cfg.gamma)
-        algo = CQLTraining(data, cfg, encoder=encoder, seeds=[seed], timer=run.timer)
-        steps = run.fit(algo, Schedule(cfg.n_steps, cfg.log_every, cfg.checkpoint_every))
+        with CQLTraining(data, cfg, encoder=encoder, seeds=[seed], timer=run.timer) as algo:
+            steps = run.fit(algo, Schedule(cfg.n_steps, cfg.log_every, cfg.checkpoint_every))
         net = algo.nets[0].eval()
         with run.phase("final_eval"):
             final = {**run.log.last, **final_diagnostics(net, data)}
@@ -383,8 +419,10 @@ def train_ensemble(
     with run:
         with run.phase("tensors"):
             data = transition_tensors(transitions, cfg.gamma)
-        algo = CQLTraining(data, cfg, encoder=encoder, seeds=seeds, timer=run.timer)
-        steps = run.fit(algo, Schedule(cfg.n_steps, cfg.log_every, cfg.checkpoint_every))
+        # Members on parallel Python threads with one torch thread each: a member's numbers are
+        # the same however many cores are free (and equal to train_policy with threads=1).
+        with torch_threads(1), CQLTraining(data, cfg, encoder=encoder, seeds=seeds, timer=run.timer, workers=run.threads) as algo:
+            steps = run.fit(algo, Schedule(cfg.n_steps, cfg.log_every, cfg.checkpoint_every))
         nets = [net.eval() for net in algo.nets]
         with run.phase("final_eval"):
             per_member = [final_diagnostics(net, data) for net in nets]

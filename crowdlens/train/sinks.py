@@ -205,6 +205,11 @@ class PhaseTimer:
         finally:
             self.seconds[phase] += time.perf_counter() - start
 
+    def absorb(self, other: PhaseTimer) -> None:
+        """Add another timer's seconds (e.g. of a worker thread) to this one's."""
+        for phase, seconds in other.seconds.items():
+            self.seconds[phase] += seconds
+
     def as_dict(self) -> dict[str, float]:
         return dict(self.seconds)
 
