@@ -24,7 +24,6 @@ temporary directory, 2 s).
 from __future__ import annotations
 
 import argparse
-import copy
 import json
 import os
 import resource
