@@ -22,6 +22,7 @@ import typer
 
 from crowdlens import __version__
 from crowdlens.config import (
+    DetectorConfig,
     EvalConfig,
     GenerateConfig,
     PipelineConfig,
@@ -522,6 +523,57 @@ def sweep(
         run_sweep(cells, _paths(policy, ldm, ensemble), out, on_cell=lambda cell, skipped: advance(1))
     table = summary_table(out)
     typer.echo(json.dumps(summary_records(table)) if json_output else format_summary(table))
+
+
+def _model_names(paths: Sequence[str]) -> dict[str, Path]:
+    """Name → checkpoint: a file named like its kind (ldm.safetensors) is named after its run directory."""
+    named: dict[str, Path] = {}
+    for text in paths:
+        path = Path(text)
+        name = path.parent.name if path.stem in ("ldm", "flow") and path.parent.name else path.stem
+        if name in named:
+            raise CrowdlensError(f"two checkpoints are named {name!r}; put them in directories of different names")
+        named[name] = path
+    return named
+
+
+@app.command()
+@user_errors
+def detectors(
+    policy: Annotated[str, typer.Option(help="The vanilla CQL policy that drives the calibration episodes.")],
+    out: Annotated[str, typer.Option(help="Run directory to create.")],
+    ldm: Annotated[list[str] | None, typer.Option("--ldm", help="An LDM built on --policy (repeatable).")] = None,
+    flow: Annotated[list[str] | None, typer.Option("--flow", help="A flow built on --policy: its energy alone (repeatable).")] = None,
+    ensemble: EnsembleOpt = None,
+    episodes: Annotated[int | None, typer.Option(min=2, help="Calibration episodes" + _default(DetectorConfig, "episodes"))] = None,
+    seed: Annotated[
+        int | None, typer.Option(min=0, help="Root seed of the calibration episodes" + _default(DetectorConfig, "seed"))
+    ] = None,
+    horizons: Annotated[str | None, typer.Option(help="Comma-separated horizons in steps" + _default(DetectorConfig, "horizons"))] = None,
+    scenario: ScenarioOpt = None,
+    humans: HumansOpt = None,
+    preset: PresetOpt = PresetName.paper,
+    robot_visible: VisibleOpt = None,
+    human_quantization: QuantizationOpt = None,
+    json_output: Annotated[bool, typer.Option("--json", help="Print the results as a JSON list of rows.")] = False,
+) -> None:
+    """Rank every detector's scores against the collisions that follow (AUROC, AP, intervals), before any threshold."""
+    from crowdlens.experiments.detectors import DetectorModels, benchmark_detectors, format_results
+
+    changes: dict[str, Any] = {"episodes": episodes, "seed": seed}
+    if horizons:
+        changes["horizons"] = tuple(_csv(horizons, int, "--horizons"))
+    cfg = override(DetectorConfig(sim=_sim(preset, scenario, humans, robot_visible, human_quantization)), changes)
+    models = DetectorModels(
+        policy=Path(policy), ldms=_model_names(ldm or []), flows=_model_names(flow or []), ensemble=Path(ensemble) if ensemble else None
+    )
+    with progress_bar(f"detectors on {cfg.sim.scenario} × {cfg.sim.n_humans}", cfg.episodes) as advance:
+        outcome = benchmark_detectors(cfg, models, out, on_episode_end=advance)
+    if json_output:
+        typer.echo(json.dumps(outcome.results.to_dicts()))
+        return
+    typer.echo(format_results(outcome.results))
+    typer.echo(f"wrote {outcome.out_dir} in {outcome.seconds:.1f} s", err=True)
 
 
 @app.command()

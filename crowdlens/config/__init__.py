@@ -24,12 +24,21 @@ from crowdlens.config.core import (
     to_json,
 )
 from crowdlens.config.data import EXPERTS, Expert, GenerateConfig
-from crowdlens.config.eval import DEFAULT_EVAL_SEED, RECORD_MODES, EvalConfig, RecordMode, SimulateConfig
+from crowdlens.config.eval import (
+    CALIBRATION_SEED,
+    DEFAULT_EVAL_SEED,
+    RECORD_MODES,
+    DetectorConfig,
+    EvalConfig,
+    RecordMode,
+    SimulateConfig,
+)
 from crowdlens.config.pipeline import PROTOCOLS, PipelineConfig, quickstart_config
 from crowdlens.config.sim import PRESETS, SCENARIOS, OrcaParams, Scenario, SimConfig, SocialForceParams, is_scenario, sim_config
 from crowdlens.config.train import ENCODER_KINDS, CQLConfig, EncoderKind, FlowConfig, LDMConfig, TrainSettings
 
 __all__ = [
+    "CALIBRATION_SEED",
     "CONFIG_SCHEMA_VERSION",
     "DEFAULT_EVAL_SEED",
     "ENCODER_KINDS",
@@ -39,6 +48,7 @@ __all__ = [
     "RECORD_MODES",
     "SCENARIOS",
     "CQLConfig",
+    "DetectorConfig",
     "EncoderKind",
     "EvalConfig",
     "Expert",

@@ -73,3 +73,41 @@ class SimulateConfig:
             raise ValueError("episodes and batch_size must be at least 1")
         if self.seed < 0:
             raise ValueError("seed must be non-negative")
+
+
+CALIBRATION_SEED = 200_000
+"""Calibration episodes start here: disjoint from the dataset seeds (0, 1, …) and the test seeds (100000 …)."""
+
+
+@dataclass(frozen=True, kw_only=True, slots=True)
+class DetectorConfig:
+    """``crowdlens detectors``: rank every detector's scores against the collisions that follow.
+
+    Vanilla CQL drives ``episodes`` calibration episodes; each decision is labelled "a collision
+    follows within H steps" for every H in ``horizons`` and scored by every detector
+    (``crowdlens.eval.probe``).
+    """
+
+    sim: SimConfig = field(default_factory=SimConfig)
+    """The environment (the paper's training scenario unless overridden)."""
+    episodes: int = 500
+    seed: int = CALIBRATION_SEED
+    """Episode i has seed ``seed + i``: calibration seeds, never the test seeds."""
+    horizons: tuple[int, ...] = (4, 8, 20)
+    """Steps (of dt = 0.25 s: 1, 2 and 5 s) within which a collision makes a decision positive."""
+    recall: float = 0.9
+    """The share of positive decisions a threshold must catch for the reported fallback share."""
+    bootstrap: int = 1000
+    """Resamples of the episodes for the 95 % intervals."""
+    batch_size: int = 500
+    """Episodes stepped together (results do not depend on it)."""
+
+    def __post_init__(self) -> None:
+        if self.episodes < 2 or self.bootstrap < 1 or self.batch_size < 1:
+            raise ValueError("episodes must be at least 2, bootstrap and batch_size positive")
+        if self.seed < 0:
+            raise ValueError("seed must be non-negative")
+        if not self.horizons or min(self.horizons) < 1:
+            raise ValueError("horizons must be positive step counts")
+        if not 0.0 < self.recall <= 1.0:
+            raise ValueError("recall must be in (0, 1]")

@@ -67,8 +67,17 @@ class SocialForceParams:
     """Within this surface distance (m) of a human, the velocity component toward that human is removed."""
     cutoff: float = 3.0
     """Humans farther than this (m, surface to surface) exert no force."""
+    lookahead: float = 0.0
+    """Look-ahead (s) of the collision filter; 0 turns it off. When on, the force's velocity is
+    replaced by the nearest candidate (the 81 actions at up to the desired speed, and the force's
+    own velocity) that touches no human within ``lookahead`` seconds if the robot and every
+    human kept their velocities; if none qualifies, the candidate whose first contact is latest."""
+    clearance: float = 0.0
+    """Extra margin (m) added to the radii in the look-ahead's contact test."""
 
     def __post_init__(self) -> None:
+        if self.lookahead < 0 or self.clearance < 0:
+            raise ValueError("lookahead and clearance must be non-negative")
         if self.repulsion_range <= 0 or not 0.0 < self.speed_fraction <= 1.0:
             raise ValueError("repulsion_range must be positive and speed_fraction in (0, 1]")
         if self.goal_gain < 0 or self.repulsion_strength < 0 or self.stop_distance < 0 or self.cutoff < 0:

@@ -60,9 +60,9 @@ def run_config(method: MethodSpec, cfg: EvalConfig) -> dict[str, Any]:
     return {"method": method.to_dict(), "eval": cfg}
 
 
-def check_seed_overlap(cfg: EvalConfig, checkpoints: Sequence[Checkpoint]) -> None:
-    """Refuse test seeds that a model was trained on."""
-    first, last = cfg.seed, cfg.seed + cfg.episodes
+def check_seed_overlap(first: int, episodes: int, checkpoints: Sequence[Checkpoint]) -> None:
+    """Refuse episode seeds ``first`` … ``first + episodes − 1`` that a model was trained on."""
+    last = first + episodes
     for ckpt in checkpoints:
         for start, stop in ckpt.meta.get("dataset_episode_seeds", []):
             if int(start) < last and first < int(stop):
@@ -155,7 +155,7 @@ def evaluate(
     timings: dict[str, float] = {}
     start = time.perf_counter()
     models: Models = load_models(method, paths)
-    check_seed_overlap(cfg, models.checkpoints)
+    check_seed_overlap(cfg.seed, cfg.episodes, models.checkpoints)
     controller = method.controller(models, cfg.sim, keep_latents=cfg.save_latents)
     thresholds = method.thresholds(models)
     timings["load_s"] = time.perf_counter() - start

@@ -34,6 +34,7 @@ from matplotlib.figure import Figure
 from crowdlens.errors import CrowdlensError
 from crowdlens.protocol import paper
 from crowdlens.protocol.cells import Cell
+from crowdlens.report.detectors import detectors_section
 from crowdlens.report.fig3 import FIG3_PNG, SettingResult, fig3_findings, fig3_panels, fig3_results, fig3_speedups, fig3_table
 from crowdlens.report.load import Metrics, infer_cells, load_run, novelty_thresholds_of, results_by_cell
 from crowdlens.report.markdown import bullets
@@ -120,7 +121,7 @@ def build_report(
     data = load_run(run)
     thresholds = novelty_thresholds_of(data.reproduce)
     layout: list[Cell] = list(cells) if cells is not None else list(infer_cells(data.summary, thresholds))
-    results = results_by_cell(data.summary)
+    results = results_by_cell(data.summary, data.per_seed)
 
     final.parent.mkdir(parents=True, exist_ok=True)
     staging = Path(tempfile.mkdtemp(prefix=f".{final.name}.", suffix=".part", dir=final.parent))
@@ -157,8 +158,9 @@ def build_report(
             "No 6- or 8-human circle cell with a successful episode: figure not drawn.",
         )
         table3, table3_numbers = table3_section(run, layout, staging, tsne_seed)
+        detectors, detector_numbers = detectors_section(run, staging)
 
-        numbers = _numbers(table1, table2, settings, curves, table3_numbers)
+        numbers = {**_numbers(table1, table2, settings, curves, table3_numbers), "detectors": detector_numbers}
         ran = sum(c.name in results for c in layout)
         headline = [
             t1[0],
@@ -216,6 +218,7 @@ def build_report(
                 ),
             ),
             ("table-iii", "Table III: one collision of Att-CQL, with and without LDM", table3),
+            ("detectors", "Detectors: ranking risk before any threshold", detectors),
             (
                 "discussion",
                 "Discussion",

@@ -44,10 +44,10 @@ def fig3_table(settings: Sequence[SettingResult]) -> str:
                 [DASH] * 5 + [NOT_RUN]
                 if m is None
                 else [
-                    with_interval(m.sr, m.sr_ci, 3),
-                    with_interval(m.tr, m.tr_ci, 3),
-                    with_interval(m.cr, m.cr_ci, 3),
-                    with_interval(m.rt, m.rt_ci, 2),
+                    with_interval(m.sr, m.sr_ci, 3, m.std("sr")),
+                    with_interval(m.tr, m.tr_ci, 3, m.std("tr")),
+                    with_interval(m.cr, m.cr_ci, 3, m.std("cr")),
+                    with_interval(m.rt, m.rt_ci, 2, m.std("rt")),
                     pct(m.fallback),
                     str(m.episodes),
                 ]

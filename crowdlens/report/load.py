@@ -9,8 +9,9 @@ from __future__ import annotations
 import json
 import logging
 import math
+import re
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -51,11 +52,20 @@ class Metrics:
     tr_ci: Interval = None
     cr_ci: Interval = None
     rt_ci: Interval = None
+    seeds: int = 1
+    """Training seeds the numbers pool: rates and RT are means over the seeds' evaluations, the
+    intervals those of all their episodes together."""
+    spread: Mapping[str, float] = field(default_factory=dict)
+    """Std over the training seeds of ``sr``, ``tr``, ``cr``, ``rt`` (empty for one seed)."""
 
     def interval(self, attr: str) -> Interval:
         """The interval of metric ``attr`` (``sr``, ``tr``, ``cr``, ``rt``); None for the others."""
         value: Interval = getattr(self, f"{attr}_ci", None)
         return value
+
+    def std(self, attr: str) -> float | None:
+        """The std of metric ``attr`` over the training seeds; None for one seed."""
+        return self.spread.get(attr)
 
 
 def finite(value: Any) -> float | None:
@@ -67,8 +77,36 @@ def _interval(row: Mapping[str, Any], column: str) -> Interval:
     return None if low is None or high is None else (low, high)
 
 
-def results_by_cell(summary: pl.DataFrame) -> dict[str, Metrics]:
-    """Cell name (run_id) → its metrics, from a :func:`~crowdlens.eval.metrics.summarize` table."""
+SEED_SUFFIX = re.compile(r"^(?P<cell>.+)_s(?P<seed>\d+)$")
+"""An evaluation directory ``<cell>_s<seed>`` holds one training seed's run of ``<cell>``."""
+
+
+def results_by_cell(summary: pl.DataFrame, per_seed: Mapping[str, pl.DataFrame] | None = None) -> dict[str, Metrics]:
+    """Cell name (run_id) → its metrics, from a :func:`~crowdlens.eval.metrics.summarize` table.
+
+    Args:
+        summary: one row per cell (pooled over seeds where it has several).
+        per_seed: cell name → its seeds' summary rows; their means replace the pooled rates and
+            RT, and their std becomes the spread.
+    """
+    out: dict[str, Metrics] = {}
+    for name, metrics in _rows(summary).items():
+        seeds = (per_seed or {}).get(name)
+        if seeds is None or seeds.height < 2:
+            out[name] = metrics
+            continue
+        by_seed = list(_rows(seeds).values())
+        means, spread = {}, {}
+        for attr in ("sr", "tr", "cr", "rt"):
+            values = [v for v in (getattr(m, attr) for m in by_seed) if v is not None]
+            if values:
+                means[attr] = sum(values) / len(values)
+                spread[attr] = (sum((v - means[attr]) ** 2 for v in values) / max(len(values) - 1, 1)) ** 0.5
+        out[name] = replace(metrics, seeds=len(by_seed), spread=spread, **means)
+    return out
+
+
+def _rows(summary: pl.DataFrame) -> dict[str, Metrics]:
     out: dict[str, Metrics] = {}
     for row in summary.iter_rows(named=True):
         out[row["run_id"]] = Metrics(
@@ -136,7 +174,10 @@ class RunData:
     """What :func:`load_run` found in a run directory."""
 
     summary: pl.DataFrame
-    """:data:`SUMMARY_SCHEMA`, one row per evaluated cell, run_id = the cell's directory name."""
+    """:data:`SUMMARY_SCHEMA`, one row per evaluated cell (the episodes of all its training seeds
+    together), run_id = the cell's name (its directory, without a ``_s<seed>`` suffix)."""
+    per_seed: dict[str, pl.DataFrame]
+    """Cell name → one summary row per training seed (cells evaluated once per seed only)."""
     reproduce: dict[str, Any] | None
     reproduce_error: str | None
     manifests: dict[str, dict[str, Any]]
@@ -152,12 +193,18 @@ def _cell_dirs(eval_dir: Path) -> list[Path]:
 def load_run(run_dir: str | Path) -> RunData:
     """Read the summary of every cell under ``run_dir/eval``, reproduce.json and the cells' manifests."""
     run = Path(run_dir)
-    frames = []
+    groups: dict[str, list[pl.LazyFrame]] = {}
+    seed_rows: dict[str, list[pl.DataFrame]] = {}
     manifests: dict[str, dict[str, Any]] = {}
     for cell_dir in _cell_dirs(run / "eval"):
+        match = SEED_SUFFIX.match(cell_dir.name)
+        cell = match.group("cell") if match else cell_dir.name
         try:
-            # The directory name identifies the cell, whatever run_id the file carries.
-            frames.append(summarize(scan_runs(cell_dir / "episodes.parquet").with_columns(run_id=pl.lit(cell_dir.name))))
+            # The directory name identifies the cell (and seed), whatever run_id the file carries.
+            episodes = scan_runs(cell_dir / "episodes.parquet").with_columns(run_id=pl.lit(cell))
+            if match:
+                seed_rows.setdefault(cell, []).append(summarize(episodes))
+            groups.setdefault(cell, []).append(episodes)
         except (OSError, pl.exceptions.PolarsError, CrowdlensError) as exc:
             logger.warning("skipping %s: %s", cell_dir, exc)
             continue
@@ -167,8 +214,16 @@ def load_run(run_dir: str | Path) -> RunData:
                 manifests[cell_dir.name] = dict(json.loads(manifest_path.read_text()))
             except (OSError, ValueError) as exc:
                 logger.warning("unreadable %s: %s", manifest_path, exc)
+    # Pooled over seeds, a cell's per-seed thresholds (each seed's δ and novelty threshold) are
+    # not one configuration: they are dropped from the pooled row (the per-seed rows keep them).
+    pooled = pl.lit(None, dtype=pl.Float32)
+    frames = [
+        summarize(pl.concat(parts).with_columns(delta_nats=pooled, novelty_threshold=pooled) if len(parts) > 1 else parts[0])
+        for parts in groups.values()
+    ]
     summary = pl.concat(frames) if frames else SUMMARY_SCHEMA.to_frame()
     summary = summary.filter(pl.col("episodes") > 0)
+    per_seed = {cell: pl.concat(rows) for cell, rows in seed_rows.items()}
     reproduce: dict[str, Any] | None = None
     error: str | None = None
     path = run / "reproduce.json"
@@ -179,7 +234,7 @@ def load_run(run_dir: str | Path) -> RunData:
             error = f"unreadable: {exc}"
     else:
         error = "missing"
-    return RunData(summary=summary, reproduce=reproduce, reproduce_error=error, manifests=manifests)
+    return RunData(summary=summary, per_seed=per_seed, reproduce=reproduce, reproduce_error=error, manifests=manifests)
 
 
 def read_optional(path: Path) -> pl.DataFrame | None:

@@ -19,9 +19,12 @@ def signed(value: float | None, digits: int) -> str:
     return DASH if value is None else f"{value:+.{digits}f}"
 
 
-def with_interval(value: float | None, interval: tuple[float, float] | None, digits: int) -> str:
-    """``0.700 [0.658, 0.739]``: a value with its 95 % interval (just the value when it has none)."""
+def with_interval(value: float | None, interval: tuple[float, float] | None, digits: int, std: float | None = None) -> str:
+    """``0.700 [0.658, 0.739]``: a value with its 95 % interval (just the value when it has none);
+    with ``std`` (the spread over training seeds) ``0.700 ± 0.030 [0.658, 0.739]``."""
     text = num(value, digits)
+    if value is not None and std is not None:
+        text += f" ± {std:.{digits}f}"
     if value is not None and interval is not None:
         text += f" [{interval[0]:.{digits}f}, {interval[1]:.{digits}f}]"
     return text

@@ -65,7 +65,8 @@ def comparison_table(rows: Sequence[Compared]) -> str:
         for _, attr, ours_digits, paper_digits in TABLE_METRICS:
             ours, published = ours_value(row, attr), getattr(row.paper, attr)
             interval = ours_interval(row, attr)
-            text = f"{with_interval(ours, interval, ours_digits)} / {published:.{paper_digits}f}"
+            std = None if row.ours is None else row.ours.std(attr)
+            text = f"{with_interval(ours, interval, ours_digits, std)} / {published:.{paper_digits}f}"
             if ours is not None:
                 verdict = versus_interval(published, interval)
                 text += f" ({signed(ours - published, ours_digits)}{', ' + verdict if verdict else ''})"

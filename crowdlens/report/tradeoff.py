@@ -170,9 +170,9 @@ def _metric_cells(m: Metrics | None) -> list[str]:
     if m is None:
         return [DASH] * 4 + [NOT_RUN]
     return [
-        with_interval(m.sr, m.sr_ci, 3),
-        with_interval(m.cr, m.cr_ci, 3),
-        with_interval(m.rt, m.rt_ci, 2),
+        with_interval(m.sr, m.sr_ci, 3, m.std("sr")),
+        with_interval(m.cr, m.cr_ci, 3, m.std("cr")),
+        with_interval(m.rt, m.rt_ci, 2, m.std("rt")),
         pct(m.fallback),
         str(m.episodes),
     ]

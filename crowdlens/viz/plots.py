@@ -196,6 +196,44 @@ def tradeoff_figure(panels: Sequence[TradeoffPanel]) -> Figure:
     return fig
 
 
+# --- detectors: ROC curves ----------------------------------------------------------------------
+
+
+@dataclass(frozen=True, kw_only=True, slots=True)
+class RocCurve:
+    """One detector's ROC curve (false- and true-positive rates) and its AUROC."""
+
+    name: str
+    fpr: NDArray[np.float64]
+    tpr: NDArray[np.float64]
+    auroc: float
+
+
+@dataclass(frozen=True, kw_only=True, slots=True)
+class RocPanel:
+    title: str
+    curves: tuple[RocCurve, ...]
+
+
+def roc_figure(panels: Sequence[RocPanel]) -> Figure:
+    """One ROC panel per horizon: every detector's curve, the chance diagonal, AUROC in the legend."""
+    with _style():
+        fig = Figure(figsize=(4.6 * len(panels), 4.6), layout="constrained")
+        axes = fig.subplots(1, len(panels), squeeze=False)[0]
+        for ax, panel in zip(axes, panels, strict=True):
+            ax.plot([0, 1], [0, 1], color="0.6", linestyle=":", linewidth=0.8)
+            for curve in panel.curves:
+                ax.plot(curve.fpr, curve.tpr, linewidth=1.4, label=f"{curve.name} ({curve.auroc:.2f})")
+            ax.set_xlim(0, 1)
+            ax.set_ylim(0, 1.01)
+            ax.set_aspect("equal")
+            ax.set_xlabel("false-positive rate (share of safe decisions flagged)")
+            ax.set_ylabel("true-positive rate (share of risky decisions flagged)")
+            ax.set_title(panel.title)
+            ax.legend(loc="lower right", fontsize="small", title="detector (AUROC)")
+    return fig
+
+
 # --- Table III: trajectories and latent paths ----------------------------------------------------
 
 

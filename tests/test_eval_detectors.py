@@ -1,0 +1,122 @@
+"""Detector measurement: labels, AUROC / AP against known answers, the bootstrap, TTC, the benchmark end to end."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import polars as pl
+import pytest
+from fakes import synthetic_transitions
+
+from crowdlens.config import CQLConfig, DetectorConfig, FlowConfig, LDMConfig, SimConfig
+from crowdlens.errors import CrowdlensError
+from crowdlens.eval.detectors import (
+    auroc,
+    average_precision,
+    bootstrap,
+    collision_labels,
+    episode_weights,
+    roc_curve,
+    share_to_catch,
+)
+from crowdlens.experiments.detectors import DetectorModels, benchmark_detectors
+from crowdlens.sim.geometry import time_to_collision
+from crowdlens.train.cql import train_ensemble, train_policy
+from crowdlens.train.flow import train_flow
+from crowdlens.train.ldm import train_ldm
+
+
+def test_a_collision_at_step_t_marks_exactly_the_h_steps_before_it() -> None:
+    # Episode 0: 10 decisions, ends in a collision at state index 10; episode 1: 6 decisions, success.
+    labels = collision_labels(np.array([10, 6]), np.array([True, False]), horizon=4)
+    assert labels.tolist() == [False] * 6 + [True] * 4 + [False] * 6
+    # A horizon longer than the episode marks all of it.
+    assert collision_labels(np.array([3]), np.array([True]), horizon=8).tolist() == [True] * 3
+    with pytest.raises(ValueError):
+        collision_labels(np.array([3]), np.array([True]), horizon=0)
+
+
+def test_auroc_and_ap_on_known_answers() -> None:
+    labels = np.array([True, False, True, False])
+    assert auroc(np.array([4.0, 3.0, 2.0, 1.0]), labels) == pytest.approx(0.75)  # 3 of 4 pairs ordered
+    assert auroc(np.array([1.0, 1.0, 1.0, 1.0]), labels) == pytest.approx(0.5)  # all tied
+    assert auroc(np.array([9.0, 0.0, 8.0, 1.0]), labels) == pytest.approx(1.0)
+    # AP: positives at ranks 1 and 3 → (1/1 + 2/3) / 2
+    assert average_precision(np.array([4.0, 3.0, 2.0, 1.0]), labels) == pytest.approx((1 + 2 / 3) / 2)
+    assert np.isnan(auroc(np.array([1.0, 2.0]), np.array([True, True])))
+    fpr, tpr = roc_curve(np.array([4.0, 3.0, 2.0, 1.0]), labels)
+    assert fpr.tolist() == [0.0, 0.0, 0.5, 0.5, 1.0] and tpr.tolist() == [0.0, 0.5, 0.5, 1.0, 1.0]
+
+
+def test_auroc_equals_the_pairwise_definition_on_random_scores() -> None:
+    rng = np.random.default_rng(3)
+    scores = np.round(rng.normal(size=400), 1)  # many ties
+    labels = rng.random(400) < 0.2
+    pos, neg = scores[labels], scores[~labels]
+    pairwise = np.mean((pos[:, None] > neg[None, :]) + 0.5 * (pos[:, None] == neg[None, :]))
+    assert auroc(scores, labels) == pytest.approx(pairwise)
+
+
+def test_share_to_catch_and_the_bootstrap() -> None:
+    scores = np.arange(10.0)
+    labels = scores >= 7  # positives 7, 8, 9
+    assert share_to_catch(scores, labels, 1.0) == pytest.approx(0.3)
+    assert share_to_catch(scores, labels, 0.5) == pytest.approx(0.2)  # catching 2 of 3 flags 8 and 9
+    rng = np.random.default_rng(0)
+    noisy = rng.normal(size=2000) + 1.5 * (rng.random(2000) < 0.3)
+    noisy_labels = noisy > 0.8
+    weights = episode_weights(np.full(100, 20), 200, np.random.default_rng(1))
+    assert weights.shape == (200, 2000) and np.all(weights.sum(axis=1) == 2000)
+    interval = bootstrap(auroc, noisy, noisy_labels, weights)
+    assert interval.lo <= interval.value <= interval.hi and interval.hi - interval.lo < 0.05
+
+
+def test_time_to_collision_by_hand() -> None:
+    # two unit discs 3 m apart closing at 1 m/s touch after 1 s; moving apart never; overlapping now: 0
+    rel = np.array([[3.0, 0.0], [3.0, 0.0], [0.5, 0.0], [3.0, 5.0]])
+    vel = np.array([[-1.0, 0.0], [1.0, 0.0], [0.0, 0.0], [-1.0, 0.0]])
+    ttc = time_to_collision(rel, vel, np.full(4, 2.0))
+    assert ttc[0] == pytest.approx(1.0) and np.isinf(ttc[1]) and ttc[2] == 0.0 and np.isinf(ttc[3])
+
+
+CQL = CQLConfig(n_steps=20, batch_size=16, log_every=10, checkpoint_every=20, target_update_interval=10, head_dims=(16,),
+                sarl_mlp1_dims=(16, 8), sarl_mlp2_dims=(8, 4), sarl_attention_dims=(8,))  # fmt: skip
+
+
+def test_the_benchmark_end_to_end(tmp_path: Path) -> None:
+    data = synthetic_transitions(8, n_humans=3, max_steps=20, seed=2)
+    kw = {"dataset_hashes": {"d": "0" * 64}, "progress": False, "threads": 1}
+    policy = train_policy(data, CQL, encoder="sarl", seed=0, out_dir=tmp_path / "policy", **kw)
+    ensemble = train_ensemble(data, CQL, encoder="sarl", seed=5, members=2, out_dir=tmp_path / "ens", **kw)
+    flow = train_flow(policy.checkpoint, data, FlowConfig(num_layers=1, hidden_features=8, context_dim=2, batch_size=32,
+                      max_steps=10, eval_every=10), seed=0, out_dir=tmp_path / "flow", **kw)  # fmt: skip
+    ldm = train_ldm(policy.checkpoint, flow.checkpoint, data, LDMConfig(hidden_dims=(8,), batch_size=16, warm_start_steps=10,
+                    n_steps=10, log_every=10, checkpoint_every=20), seed=0, out_dir=tmp_path / "ldm", **kw)  # fmt: skip
+    cfg = DetectorConfig(sim=SimConfig(n_humans=8), episodes=40, horizons=(4, 8), bootstrap=50)
+    models = DetectorModels(
+        policy=policy.checkpoint, ldms={"g": ldm.checkpoint}, flows={"e": flow.checkpoint}, ensemble=ensemble.checkpoint
+    )
+    outcome = benchmark_detectors(cfg, models, tmp_path / "det")
+    results = pl.read_parquet(outcome.out_dir / "detectors.parquet")
+    assert set(results["detector"]) == {"ldm:g", "energy:e", "esm_novelty", "neg_ttc", "neg_distance"}
+    assert set(results["horizon_steps"]) == {4, 8}
+    assert ((results["auroc_lo"] <= results["auroc"]) & (results["auroc"] <= results["auroc_hi"])).all()
+    scores = pl.read_parquet(outcome.out_dir / "scores.parquet")
+    lengths = scores.group_by("episode_seed").len()
+    assert scores.height == lengths["len"].sum() and lengths.height == 40
+    # labels are recomputed from the outcomes the table holds
+    per_episode = scores.group_by("episode_seed", maintain_order=True).agg(pl.len(), pl.col("outcome").first())
+    expected = collision_labels(per_episode["len"].to_numpy(), (per_episode["outcome"] == "collision").to_numpy(), 4)
+    assert scores["label_h4"].to_list() == expected.tolist()
+    assert (outcome.out_dir / "roc.png").read_bytes()[:4] == b"\x89PNG"
+    manifest = json.loads((outcome.out_dir / "manifest.json").read_text())
+    assert manifest["config"]["detectors"]["episodes"] == 40 and set(manifest["config"]["models"]) == {
+        "policy",
+        "ldm:g",
+        "flow:e",
+        "ensemble",
+    }
+    with pytest.raises(CrowdlensError, match="already exists"):
+        benchmark_detectors(cfg, models, tmp_path / "det")
