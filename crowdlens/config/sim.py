@@ -49,10 +49,13 @@ class SocialForceParams:
     v_new = v + dt·(F_goal + Σ_j F_j), clipped to v_des = ``speed_fraction``·v_pref, with
     F_goal = goal_gain·(v_des·e_goal − v) and F_j = repulsion_strength·exp((r_i + r_j − d_ij)/repulsion_range)·n_ij.
     The paper gives no values. Starting from CrowdNav++'s form (K = 1, A = 2, B = 1, full speed),
-    the defaults were chosen by measurement (200 episodes of 4-human circle crossing): 3× the
-    repulsion with a short range, and 60 % of v_pref — the attraction toward the goal is a
-    slow desired speed, so the force field, not the goal, dominates near people. Measured:
-    success 0.985, collision 0.0, 16.5 s mean navigation time (ORCA robot: 9.3 s).
+    the gains are 3× the repulsion with a short range and 60 % of v_pref — the attraction toward
+    the goal is a slow desired speed, so the force field, not the goal, dominates near people —
+    and a 4 s constant-velocity look-ahead over the robot's 81 actions vetoes the force's velocity
+    when it would touch a human. All were chosen on calibration seeds (1000 episodes of circle
+    crossing from seed 200000; ``reports/calibration/``): SR 0.988 at 4 humans, CR 0.1 / 0.8 / 0.9 %
+    at 4 / 6 / 8 humans, RT 16.6 / 18.1 / 19.5 s (without the look-ahead: CR 1.8 / 3.8 / 7.8 % on
+    the test seeds).
     """
 
     goal_gain: float = 2.0
@@ -67,7 +70,7 @@ class SocialForceParams:
     """Within this surface distance (m) of a human, the velocity component toward that human is removed."""
     cutoff: float = 3.0
     """Humans farther than this (m, surface to surface) exert no force."""
-    lookahead: float = 0.0
+    lookahead: float = 4.0
     """Look-ahead (s) of the collision filter; 0 turns it off. When on, the force's velocity is
     replaced by the nearest candidate (the 81 actions at up to the desired speed, and the force's
     own velocity) that touches no human within ``lookahead`` seconds if the robot and every
