@@ -832,7 +832,7 @@ def _closing_lines(root: Any, readme: Any, json_output: bool) -> None:
         return
     typer.echo(f"report      {readme}")
     typer.echo(f"tables      {root}/eval/*/episodes.parquet, summary.parquet")
-    typer.echo(f"recordings  rerun {root}/eval/<cell>/recordings")
+    typer.echo(f"recordings  rerun {root}/eval/<cell>[_s<training seed>]/recordings")
     typer.echo(f"query       python -c \"import polars as pl; print(pl.read_parquet('{root}/eval/*/summary.parquet'))\"")
     typer.echo(f"summary     crowdlens summary {root}/eval")
 
@@ -863,12 +863,17 @@ def reproduce(
         RecordChoice | None,
         typer.Option(case_sensitive=False, help="Episodes that get a Rerun recording" + _default(PipelineConfig, "eval.record")),
     ] = None,
+    training_seeds: Annotated[
+        int | None,
+        typer.Option(min=1, help="Seeds every learned model is trained with" + _default(PipelineConfig, "training_seeds")),
+    ] = None,
     json_output: Annotated[bool, typer.Option("--json", help="Print the final paths as one JSON object.")] = False,
 ) -> None:
     """The paper's protocol (§V): dataset, SARL/GCN policies, ensemble, flows, LDMs, every table and figure."""
     from crowdlens.experiments.pipeline import Pipeline
 
-    cfg = override(PipelineConfig(), {"eval.episodes": episodes, "eval.record": record.value if record else None})
+    overrides = {"eval.episodes": episodes, "eval.record": record.value if record else None, "training_seeds": training_seeds}
+    cfg = override(PipelineConfig(), overrides)
     pipeline = Pipeline(cfg, out)
     with _task_display("reproduce") as on_event:
         readme = pipeline.run(on_event=on_event)

@@ -100,3 +100,61 @@ def atomic_write_bytes(final_path: str | os.PathLike[str], data: bytes) -> None:
     """Write ``data`` to ``final_path`` atomically."""
     with atomic_path(final_path) as tmp:
         tmp.write_bytes(data)
+
+
+_LIBRARIES = ("numpy", "torch", "polars", "rerun-sdk", "mcap", "nflows", "typer")
+
+
+def environment_facts() -> dict[str, Any]:
+    """Where a run was made: the code's git commit (and whether its tracked files were edited),
+    the CPU, torch's thread count and the versions of Python and the libraries results depend on.
+
+    Results are bit-reproducible only for the same seed, thread count and CPU; these facts are
+    what a reader needs to tell whether a rerun should match. The commit is None outside a git
+    checkout (an installed wheel).
+    """
+    from importlib import metadata
+
+    import torch
+
+    source = Path(__file__).resolve().parent.parent
+    commit = _git(source, "rev-parse", "HEAD")
+    status = _git(source, "status", "--porcelain", "--untracked-files=no") if commit else None
+    versions: dict[str, str | None] = {"python": sys.version.split()[0], "crowdlens": __version__}
+    for name in _LIBRARIES:
+        try:
+            versions[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            versions[name] = None
+    return {
+        "git_commit": commit,
+        "git_dirty": None if status is None else bool(status),
+        "cpu": _cpu_model(),
+        "cpu_count": os.cpu_count(),
+        "torch_threads": torch.get_num_threads(),
+        "versions": versions,
+    }
+
+
+def _git(directory: Path, *args: str) -> str | None:
+    """``git <args>`` in ``directory``; None when git or the repository is missing."""
+    import subprocess
+
+    try:
+        done = subprocess.run(["git", "-C", str(directory), *args], capture_output=True, text=True, timeout=10, check=False)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return done.stdout.strip() if done.returncode == 0 else None
+
+
+def _cpu_model() -> str:
+    import platform
+
+    try:
+        with open("/proc/cpuinfo") as handle:
+            for line in handle:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()

@@ -39,8 +39,10 @@ def test_quickstart_produces_report_tables_and_readable_recordings(quick):
     assert (quick / "report" / "README.md").read_text().startswith("# crowdlens")
     assert list((quick / "report").glob("*.png"))
     ledger = json.loads((quick / "reproduce.json").read_text())
-    assert [s["name"] for s in ledger["stages"]][:2] == ["generate", "train sarl policy"]
-    for cell in ("sarl-cql_circle4", "sarl-cql-ldm_circle4_k-0.5", "force_circle4"):
+    assert [s["name"] for s in ledger["stages"]][:2] == ["generate", "train sarl policy s0"]
+    assert ledger["environment"]["versions"]["crowdlens"] and ledger["environment"]["torch_threads"] >= 1
+    assert set(ledger["models"]) == {f"s{seed}/sarl{kind}" for seed in (0, 1) for kind in ("", "-flow", "-ldm")}
+    for cell in ("sarl-cql_circle4_s0", "sarl-cql-ldm_circle4_k-0.5_s0", "force_circle4"):
         episodes = pl.read_parquet(quick / "eval" / cell / "episodes.parquet")
         assert episodes.height == 6
         for rel in episodes["recording"].drop_nulls():
@@ -48,10 +50,21 @@ def test_quickstart_produces_report_tables_and_readable_recordings(quick):
             assert rec.application_id == "crowdlens" and rec.steps.height > 0
 
 
+def test_learned_cells_are_averaged_over_the_training_seeds(quick):
+    numbers = json.loads((quick / "report" / "numbers.json").read_text())
+    ours = numbers["table1"]["Att-CQL"]["ours"]
+    per_seed = [pl.read_parquet(quick / "eval" / f"sarl-cql_circle4_s{seed}" / "episodes.parquet") for seed in (0, 1)]
+    rates = [float((frame["outcome"] == "success").mean()) for frame in per_seed]
+    assert ours["seeds"] == 2 and ours["episodes"] == sum(frame.height for frame in per_seed)
+    assert ours["sr"] == pytest.approx(np.mean(rates)) and ours["sr_std"] == pytest.approx(np.std(rates, ddof=1))
+    assert numbers["table1"]["Force-based"]["ours"]["seeds"] == 1  # a rule-based cell is evaluated once
+    assert sorted(p.name for p in (quick / "detectors").iterdir()) == ["s0", "s1"]
+
+
 def test_recordings_hold_every_step_of_steps_parquet(quick):
     from crowdlens.viz.rerun_log import read_episode_steps
 
-    cell = quick / "eval" / "sarl-cql-ldm_circle4_k-0.5"
+    cell = quick / "eval" / "sarl-cql-ldm_circle4_k-0.5_s0"
     steps = pl.read_parquet(cell / "steps.parquet")
     episodes = pl.read_parquet(cell / "episodes.parquet")
     assert episodes["recording"].null_count() == 0
@@ -66,8 +79,8 @@ def test_recordings_hold_every_step_of_steps_parquet(quick):
 
 
 def test_evaluate_refusals_leave_nothing_behind(quick, tmp_path):
-    policy = quick / "models" / "sarl" / "policy.safetensors"
-    ldm = quick / "models" / "sarl-ldm" / "ldm.safetensors"
+    policy = quick / "models" / "s0" / "sarl" / "policy.safetensors"
+    ldm = quick / "models" / "s0" / "sarl-ldm" / "ldm.safetensors"
     # a second policy, so that the LDM's parent differs
     other = tmp_path / "other"
     trained = runner.invoke(
@@ -110,8 +123,8 @@ def test_evaluate_refusals_leave_nothing_behind(quick, tmp_path):
 
 
 def test_sweep_is_resumable_and_summary_reads_every_cell(quick, tmp_path):
-    policy = quick / "models" / "sarl" / "policy.safetensors"
-    ldm = quick / "models" / "sarl-ldm" / "ldm.safetensors"
+    policy = quick / "models" / "s0" / "sarl" / "policy.safetensors"
+    ldm = quick / "models" / "s0" / "sarl-ldm" / "ldm.safetensors"
     out = tmp_path / "grid"
     args = [
         "sweep",

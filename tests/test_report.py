@@ -161,11 +161,9 @@ def run_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
     trajectories([101, 104], fallback_steps=range(5, 9)).write_parquet(ldm_dir / "trajectories.parquet")
     latents([101, 104], rng, 0.0).write_parquet(cql_dir / "latents.parquet")
     latents([101, 104], rng, 0.5).write_parquet(ldm_dir / "latents.parquet")
-    (run / "models" / "sarl").mkdir(parents=True)
+    (run / "models").mkdir(parents=True)
     train = rng.normal(0, 1, (60, 8)).astype(np.float32)
-    pl.DataFrame({"latent": pl.Series(train).cast(pl.Array(pl.Float32, 8))}).write_parquet(
-        run / "models" / "sarl" / "train_latents.parquet"
-    )
+    pl.DataFrame({"latent": pl.Series(train).cast(pl.Array(pl.Float32, 8))}).write_parquet(run / "models" / "train_latents.parquet")
     staging = run / "eval" / ".force_circle8.x.part"
     staging.mkdir()
     episodes_frame(CELLS["force_circle8"], outcomes(10), 1.0).write_parquet(staging / "episodes.parquet")
@@ -308,6 +306,28 @@ def test_an_empty_run_directory_still_gives_a_report(tmp_path: Path):
     assert "not run: no collided episode" in section(text, "table-iii")
     assert "No readable reproduce.json (missing)" in text
     assert f"0 of {len(paper_cells())} cells run." in text
+
+
+def test_training_seeds_are_averaged_with_their_spread(tmp_path: Path):
+    from crowdlens.report.load import load_run, results_by_cell
+    from crowdlens.report.provenance import cells_section, environment_section
+
+    cell = CELLS["sarl-cql_circle6"]
+    # Seed 0: SR 0.6, CR 0.4; seed 1: SR 1.0, CR 0.0; seed 2: SR 0.8, CR 0.2 → means 0.8 / 0.2, std 0.2.
+    for seed, successes, collided in ((0, 6, (100, 101, 102, 103)), (1, 10, ()), (2, 8, (100, 101))):
+        write_cell(tmp_path, f"{cell.name}_s{seed}", episodes_frame(cell, outcomes(successes, 0, collided), 10.0 + seed))
+    data = load_run(tmp_path)
+    m = results_by_cell(data.summary, data.per_seed)[cell.name]
+    assert m.seeds == 3 and m.episodes == 30
+    assert m.sr == pytest.approx(0.8) and m.cr == pytest.approx(0.2) and m.rt == pytest.approx(11.0)
+    assert m.std("sr") == pytest.approx(0.2) and m.std("cr") == pytest.approx(0.2) and m.std("rt") == pytest.approx(1.0)
+    assert m.sr_ci is not None and m.sr_ci[0] < 0.8 < m.sr_ci[1]  # the interval pools all 30 episodes
+    row = row_of(cells_section([cell], {cell.name: m}, data.manifests), f"`{cell.name}`")
+    assert "| 30 | 3 |" in row and row.count("`hash-") == 3
+    env = {"git_commit": "c" * 40, "git_dirty": False, "cpu": "Test CPU", "cpu_count": 2, "torch_threads": 2, "training_threads": 1}
+    text = environment_section({**env, "versions": {"torch": "2.13.0+cpu"}})
+    assert f"`{'c' * 40}` (clean)" in text and "Test CPU (2 cores)" in text and "`2.13.0+cpu`" in text
+    assert "not recorded" in environment_section(None)
 
 
 def test_pick_table3_seed_is_deterministic():

@@ -11,7 +11,7 @@ from dataclasses import dataclass, field, replace
 from typing import Literal
 
 from crowdlens.config.data import GenerateConfig
-from crowdlens.config.eval import EvalConfig
+from crowdlens.config.eval import DetectorConfig, EvalConfig
 from crowdlens.config.train import CQLConfig, FlowConfig, LDMConfig, TrainSettings
 
 Protocol = Literal["paper", "quickstart"]
@@ -31,11 +31,19 @@ class PipelineConfig:
     ldm: LDMConfig = field(default_factory=LDMConfig)
     train: TrainSettings = field(default_factory=TrainSettings)
     """Encoder-independent training settings (seeds, ensemble size, threads)."""
+    training_seeds: int = 3
+    """Every learned model is trained with this many seeds: ``train.seed + i`` for i < training_seeds
+    (ensemble i: members from ``train.ensemble_seed + i·ensemble_members``), and every learned cell
+    is evaluated once per seed; the report shows the mean ± std over the seeds."""
+    detectors: DetectorConfig | None = field(default_factory=DetectorConfig)
+    """The detector benchmark of each seed's SARL models (``crowdlens detectors``); None skips it."""
     eval: EvalConfig = field(default_factory=lambda: EvalConfig(record="failures"))
     """Settings of every evaluation cell (the cells' scenario and crowd size replace ``eval.sim``'s;
     the Table III cells always record every episode with latents and steps)."""
 
     def __post_init__(self) -> None:
+        if self.training_seeds < 1:
+            raise ValueError("training_seeds must be at least 1")
         if self.protocol not in PROTOCOLS:
             raise ValueError(f"unknown protocol {self.protocol!r}; choose one of {', '.join(PROTOCOLS)}")
 
@@ -52,6 +60,8 @@ def quickstart_config(*, tiny: bool = False) -> PipelineConfig:
             flow=replace(base.flow, max_steps=20, eval_every=10, batch_size=64),
             ldm=replace(base.ldm, n_steps=40, warm_start_steps=10, log_every=10, checkpoint_every=20, batch_size=32),
             eval=replace(base.eval, episodes=6, record="all"),
+            training_seeds=2,  # exercises the seed aggregation end to end
+            detectors=DetectorConfig(episodes=12, bootstrap=20),
         )
     return replace(
         base,
@@ -61,4 +71,6 @@ def quickstart_config(*, tiny: bool = False) -> PipelineConfig:
         flow=replace(base.flow, max_steps=400),
         ldm=replace(base.ldm, n_steps=3_000, warm_start_steps=1_000),
         eval=replace(base.eval, episodes=200, record="all"),
+        training_seeds=1,
+        detectors=DetectorConfig(episodes=200, bootstrap=200),
     )

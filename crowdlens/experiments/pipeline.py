@@ -1,8 +1,9 @@
 """``crowdlens reproduce`` and ``crowdlens quickstart``: the whole method, stage by stage.
 
-Tasks: generate the ORCA dataset → train the SARL and GCN policies, the SARL ensemble, the
-flows and the LDMs → sample training latents → evaluate every cell of the protocol → write the
-report. Every task writes its output atomically and is skipped when the output exists, so an
+Tasks: generate the ORCA dataset → for every training seed, train the SARL and GCN policies,
+the SARL ensemble, the flows and the LDMs, and benchmark the SARL detectors → sample training
+latents → evaluate every cell of the protocol (learned cells once per seed) → write the report.
+Every task writes its output atomically and is skipped when the output exists, so an
 interrupted run resumes where it stopped (training itself resumes from its last checkpoint).
 Tasks run in worker processes, as many at a time as there are cores, each with its fixed
 thread count (``crowdlens.experiments.tasks``). ``reproduce.json`` records the config, the
@@ -11,11 +12,13 @@ equivalent command of each task and its wall time.
 Layout of ``<out>``::
 
     data/circle4.mcap
-    models/{sarl,gcn}/policy.safetensors, models/sarl-ensemble/ensemble.safetensors,
-    models/{sarl,gcn}-flow/flow.safetensors, models/{sarl,gcn}-ldm/ldm.safetensors,
-    models/sarl/train_latents.parquet
-    eval/<cell>/...            (one ``crowdlens evaluate`` run directory per protocol cell)
-    report/README.md + PNGs    (``crowdlens report``)
+    models/s<seed>/{sarl,gcn}/policy.safetensors, models/s<seed>/sarl-ensemble/ensemble.safetensors,
+    models/s<seed>/{sarl,gcn}-flow/flow.safetensors, models/s<seed>/{sarl,gcn}-ldm/ldm.safetensors
+    models/train_latents.parquet   (the first seed's SARL policy on a sample of training states)
+    detectors/s<seed>/...          (``crowdlens detectors`` on that seed's SARL models)
+    eval/<cell>_s<seed>/...        (``crowdlens evaluate``: a learned cell, once per training seed)
+    eval/<cell>/...                (a rule-based cell: force, orca)
+    report/README.md + PNGs        (``crowdlens report``)
     reproduce.json
 """
 
@@ -36,6 +39,7 @@ import torch
 from crowdlens import __version__
 from crowdlens.config import (
     CQLConfig,
+    DetectorConfig,
     EvalConfig,
     FlowConfig,
     GenerateConfig,
@@ -50,11 +54,12 @@ from crowdlens.data.loader import LoadedDataset, load_dataset
 from crowdlens.errors import CrowdlensError
 from crowdlens.eval.methods import CQLESMNE, CQLLDM, CheckpointPaths, MethodSpec
 from crowdlens.eval.metrics import write_parquet_atomic
+from crowdlens.experiments.detectors import DetectorModels, benchmark_detectors
 from crowdlens.experiments.evaluate import evaluate
 from crowdlens.experiments.sweep import remove_interrupted
 from crowdlens.experiments.tasks import Task, TaskEvent, run_tasks
 from crowdlens.protocol.cells import NOVELTY_QUANTILES, Cell, protocol_cells, table3_cells
-from crowdlens.provenance import atomic_write_bytes, file_sha256
+from crowdlens.provenance import atomic_write_bytes, environment_facts, file_sha256
 from crowdlens.report.build import build_report
 from crowdlens.seeding import named_rng
 from crowdlens.train.artifacts import load_ensemble, load_policy
@@ -152,6 +157,19 @@ class SampleLatentsJob:
 
 
 @dataclass(frozen=True, slots=True)
+class DetectorJob:
+    """``crowdlens detectors``: one seed's SARL detectors on calibration episodes."""
+
+    cfg: DetectorConfig
+    models: DetectorModels
+    out: Path
+    threads: int
+
+    def __call__(self) -> None:
+        benchmark_detectors(self.cfg, self.models, self.out, threads=self.threads)
+
+
+@dataclass(frozen=True, slots=True)
 class EvaluateJob:
     """``crowdlens evaluate``: one cell."""
 
@@ -228,6 +246,7 @@ class Pipeline:
         sim = cfg.dataset.sim
         self.data_path = self.root / "data" / f"{sim.scenario}{sim.n_humans}.mcap"
         self.cells = protocol_cells(cfg.protocol)
+        self.seeds = [cfg.train.seed + i for i in range(cfg.training_seeds)]
         encoders = {c.encoder for c in self.cells if c.encoder}
         self.encoders = [e for e in ("sarl", "gcn") if e in encoders]
         self.ensemble_encoders = [e for e in self.encoders if any("ensemble" in c.method.needs and c.encoder == e for c in self.cells)]
@@ -235,17 +254,27 @@ class Pipeline:
         self._dataset: LoadedDataset | None = None
 
     # ---- paths
-    def model(self, name: str, kind: str) -> Path:
-        return self.root / "models" / name / f"{kind}.safetensors"
+    def model(self, seed: int, name: str, kind: str) -> Path:
+        """``models/s<seed>/<name>/<kind>.safetensors``."""
+        return self.root / "models" / f"s{seed}" / name / f"{kind}.safetensors"
 
-    def cell_paths(self, cell: Cell) -> CheckpointPaths:
-        """The checkpoints of a cell's method (the models its encoder was trained into)."""
+    def ensemble_seed(self, seed: int) -> int:
+        """The first member seed of training seed ``seed``'s ensemble (members never share a seed)."""
+        train = self.cfg.train
+        return train.ensemble_seed + (seed - train.seed) * train.ensemble_members
+
+    def cell_dir(self, cell: Cell, seed: int) -> Path:
+        """``eval/<cell>_s<seed>`` for a learned cell, ``eval/<cell>`` for a rule-based one."""
+        return self.root / "eval" / (cell.name if cell.encoder is None else f"{cell.name}_s{seed}")
+
+    def cell_paths(self, cell: Cell, seed: int) -> CheckpointPaths:
+        """The checkpoints of a cell's method (the models its encoder was trained into with ``seed``)."""
         enc = cell.encoder
         needs = cell.method.needs
         return CheckpointPaths(
-            policy=self.model(f"{enc}", "policy") if "policy" in needs else None,
-            ldm=self.model(f"{enc}-ldm", "ldm") if "ldm" in needs else None,
-            ensemble=self.model(f"{enc}-ensemble", "ensemble") if "ensemble" in needs else None,
+            policy=self.model(seed, f"{enc}", "policy") if "policy" in needs else None,
+            ldm=self.model(seed, f"{enc}-ldm", "ldm") if "ldm" in needs else None,
+            ensemble=self.model(seed, f"{enc}-ensemble", "ensemble") if "ensemble" in needs else None,
         )
 
     def dataset(self) -> LoadedDataset:
@@ -257,54 +286,92 @@ class Pipeline:
     def tasks(self) -> list[Task]:
         """Every task of the run, dependencies first."""
         cfg, data = self.cfg, self.data_path
-        d, train = cfg.dataset, cfg.train
+        d = cfg.dataset
         generate_cmd = (
             f"crowdlens generate --scenario {d.sim.scenario} --humans {d.sim.n_humans} --episodes {d.episodes} "
             f"--seed {d.seed} --out {data}" + ("" if d.viz_topics else " --no-viz-topics")
         )
         tasks = [Task("generate", data, generate_cmd, GenerateJob(data, d))]
+        for seed in self.seeds:
+            tasks += self._training_tasks(seed)
+        if "sarl" in self.encoders:
+            out = self.root / "models" / "train_latents.parquet"
+            first = self.seeds[0]
+            sample = SampleLatentsJob(data, self.model(first, "sarl", "policy"), out, first)
+            tasks.append(
+                Task("sample training latents", out, "(part of crowdlens reproduce)", sample, deps=(f"train sarl policy s{first}",))
+            )
+        if cfg.detectors is not None and "sarl" in self.ldm_encoders:
+            tasks += [self._detector_task(cfg.detectors, seed) for seed in self.seeds]
+        for cell in self.cells:
+            tasks += [self._cell_task(cell, seed) for seed in (self.seeds if cell.encoder is not None else self.seeds[:1])]
+        return tasks
+
+    def _training_tasks(self, seed: int) -> list[Task]:
+        """The trainings of one seed: policies, ensemble, flows and LDMs."""
+        cfg, data = self.cfg, self.data_path
         cql_set, flow_set, ldm_set = _set_args(cfg.cql, CQLConfig()), _set_args(cfg.flow, FlowConfig()), _set_args(cfg.ldm, LDMConfig())
         # A fixed thread count per training (1 unless set): the pipeline fills the cores with
         # parallel tasks instead, so no result depends on what else runs.
-        cpus = train.threads or 1
-        train = dataclasses.replace(train, threads=cpus)
+        cpus = cfg.train.threads or 1
+        train = dataclasses.replace(cfg.train, threads=cpus)
         threads = f" --threads {cpus}"
+        tag = f"s{seed}"
+        tasks = []
         for enc in self.encoders:
-            out = self.model(enc, "policy")
+            out = self.model(seed, enc, "policy")
             settings = dataclasses.replace(train, encoder=enc)
-            command = f"crowdlens train policy --dataset {data} --encoder {enc} --seed {train.seed} --out {out.parent}{cql_set}{threads}"
-            job = TrainJob("policy", data, out.parent, cfg.cql, settings, train.seed)
-            tasks.append(Task(f"train {enc} policy", out, command, job, deps=("generate",), cpus=cpus))
+            command = f"crowdlens train policy --dataset {data} --encoder {enc} --seed {seed} --out {out.parent}{cql_set}{threads}"
+            job = TrainJob("policy", data, out.parent, cfg.cql, settings, seed)
+            tasks.append(Task(f"train {enc} policy {tag}", out, command, job, deps=("generate",), cpus=cpus))
         for enc in self.ensemble_encoders:
-            out = self.model(f"{enc}-ensemble", "ensemble")
+            out = self.model(seed, f"{enc}-ensemble", "ensemble")
             settings = dataclasses.replace(train, encoder=enc)
+            first = self.ensemble_seed(seed)
             command = (
                 f"crowdlens train ensemble --members {train.ensemble_members} --dataset {data} --encoder {enc} "
-                f"--seed {train.ensemble_seed} --out {out.parent}{cql_set}{threads}"
+                f"--seed {first} --out {out.parent}{cql_set}{threads}"
             )
-            job = TrainJob("ensemble", data, out.parent, cfg.cql, settings, train.ensemble_seed)
-            tasks.append(Task(f"train {enc} ensemble", out, command, job, deps=("generate",), cpus=cpus))
+            job = TrainJob("ensemble", data, out.parent, cfg.cql, settings, first)
+            tasks.append(Task(f"train {enc} ensemble {tag}", out, command, job, deps=("generate",), cpus=cpus))
         for enc in self.ldm_encoders:
-            policy, flow, ldm = self.model(enc, "policy"), self.model(f"{enc}-flow", "flow"), self.model(f"{enc}-ldm", "ldm")
-            command = f"crowdlens train flow --policy {policy} --dataset {data} --seed {train.seed} --out {flow.parent}{flow_set}{threads}"
-            job = TrainJob("flow", data, flow.parent, cfg.flow, train, train.seed, policy=policy)
-            tasks.append(Task(f"train {enc} flow", flow, command, job, deps=(f"train {enc} policy",), cpus=cpus))
-            command = (
-                f"crowdlens train ldm --policy {policy} --flow {flow} --dataset {data} --seed {train.seed} "
-                f"--out {ldm.parent}{ldm_set}{threads}"
+            policy, flow, ldm = (
+                self.model(seed, enc, "policy"),
+                self.model(seed, f"{enc}-flow", "flow"),
+                self.model(seed, f"{enc}-ldm", "ldm"),
             )
-            job = TrainJob("ldm", data, ldm.parent, cfg.ldm, train, train.seed, policy=policy, flow=flow)
-            tasks.append(Task(f"train {enc} ldm", ldm, command, job, deps=(f"train {enc} flow",), cpus=cpus))
-        if "sarl" in self.encoders:
-            out = self.root / "models" / "sarl" / "train_latents.parquet"
-            sample = SampleLatentsJob(data, self.model("sarl", "policy"), out, train.seed)
-            tasks.append(Task("sample training latents", out, "(part of crowdlens reproduce)", sample, deps=("train sarl policy",)))
-        tasks += [self._cell_task(cell) for cell in self.cells]
+            command = f"crowdlens train flow --policy {policy} --dataset {data} --seed {seed} --out {flow.parent}{flow_set}{threads}"
+            job = TrainJob("flow", data, flow.parent, cfg.flow, train, seed, policy=policy)
+            tasks.append(Task(f"train {enc} flow {tag}", flow, command, job, deps=(f"train {enc} policy {tag}",), cpus=cpus))
+            command = (
+                f"crowdlens train ldm --policy {policy} --flow {flow} --dataset {data} --seed {seed} --out {ldm.parent}{ldm_set}{threads}"
+            )
+            job = TrainJob("ldm", data, ldm.parent, cfg.ldm, train, seed, policy=policy, flow=flow)
+            tasks.append(Task(f"train {enc} ldm {tag}", ldm, command, job, deps=(f"train {enc} flow {tag}",), cpus=cpus))
         return tasks
 
-    def _cell_task(self, cell: Cell) -> Task:
-        out = self.root / "eval" / cell.name
-        table3 = cell.name in {c.name for c in table3_cells()}
+    def _detector_task(self, cfg: DetectorConfig, seed: int) -> Task:
+        out = self.root / "detectors" / f"s{seed}"
+        models = DetectorModels(
+            policy=self.model(seed, "sarl", "policy"),
+            ldms={"sarl-ldm": self.model(seed, "sarl-ldm", "ldm")},
+            flows={"sarl-flow": self.model(seed, "sarl-flow", "flow")},
+            ensemble=self.model(seed, "sarl-ensemble", "ensemble") if "sarl" in self.ensemble_encoders else None,
+        )
+        command = (
+            f"crowdlens detectors --policy {models.policy} --ldm {models.ldms['sarl-ldm']} --flow {models.flows['sarl-flow']}"
+            + (f" --ensemble {models.ensemble}" if models.ensemble else "")
+            + f" --episodes {cfg.episodes} --seed {cfg.seed} --out {out}"
+        )
+        deps = tuple(
+            self._producer(path) for path in (models.policy, *models.ldms.values(), *models.flows.values(), models.ensemble) if path
+        )
+        return Task(f"detectors s{seed}", out, command, DetectorJob(cfg, models, out, threads=1), deps=deps)
+
+    def _cell_task(self, cell: Cell, seed: int) -> Task:
+        out = self.cell_dir(cell, seed)
+        # Table III draws the first seed's episodes: only those record every step and latent.
+        table3 = cell.name in {c.name for c in table3_cells()} and seed == self.seeds[0]
         base = self.cfg.eval
         cfg = dataclasses.replace(
             base,
@@ -313,7 +380,7 @@ class Pipeline:
             save_steps=table3 or base.save_steps,
             save_latents=table3 or base.save_latents,
         )
-        paths = self.cell_paths(cell)
+        paths = self.cell_paths(cell, seed)
         command = (
             f"crowdlens evaluate --method {cell.method.name} --scenario {cell.scenario} --humans {cell.humans} "
             f"--episodes {cfg.episodes} --seed {cfg.seed} --out {out}"
@@ -325,20 +392,21 @@ class Pipeline:
             command += f" --novelty-quantile {cell.method.novelty_quantile}"
         command += f" --record {cfg.record}" + (" --latents --steps" if table3 else "")
         deps = tuple(self._producer(path) for path in (paths.policy, paths.ldm, paths.ensemble) if path is not None)
-        return Task(f"evaluate {cell.name}", out, command, EvaluateJob(cell.method, cfg, paths, out), deps=deps, cpus=cfg.threads)
+        return Task(f"evaluate {out.name}", out, command, EvaluateJob(cell.method, cfg, paths, out), deps=deps, cpus=cfg.threads)
 
     def _producer(self, model: Path) -> str:
-        """The name of the task that writes a model file."""
-        name, kind = model.parent.name, model.stem  # models/<enc>[-flow|-ldm|-ensemble]/<kind>.safetensors
+        """The name of the task that writes a model file (``models/s<seed>/<enc>[-kind]/<kind>.safetensors``)."""
+        name, kind, seed = model.parent.name, model.stem, model.parent.parent.name
         encoder = name.split("-")[0]
-        return f"train {encoder} {kind}"
+        return f"train {encoder} {kind} {seed}"
 
-    def novelty_thresholds(self) -> dict[str, float]:
-        """The absolute ESM-NE thresholds of the protocol's quantiles, per ensemble encoder."""
-        out = {}
-        for enc in self.ensemble_encoders:
-            ensemble = load_ensemble(self.model(f"{enc}-ensemble", "ensemble"))
-            out.update({f"{q:.2f}": ensemble.novelty_threshold(q) for q in NOVELTY_QUANTILES})
+    def novelty_thresholds(self) -> dict[str, dict[str, float]]:
+        """The absolute ESM-NE thresholds of the protocol's quantiles, per training seed (``s<seed>``)."""
+        out: dict[str, dict[str, float]] = {}
+        for seed in self.seeds:
+            for enc in self.ensemble_encoders:
+                ensemble = load_ensemble(self.model(seed, f"{enc}-ensemble", "ensemble"))
+                out.setdefault(f"s{seed}", {}).update({f"{q:.2f}": ensemble.novelty_threshold(q) for q in NOVELTY_QUANTILES})
         return out
 
     # ---- driver
@@ -367,12 +435,16 @@ class Pipeline:
 
         run_tasks(tasks, workers=workers or usable_cores(), on_event=recorded)
         if self.ensemble_encoders:
-            ledger.extra["novelty_thresholds"] = self.novelty_thresholds()
+            by_seed = self.novelty_thresholds()
+            ledger.extra["novelty_thresholds_by_seed"] = by_seed
+            ledger.extra["novelty_thresholds"] = by_seed[f"s{self.seeds[0]}"]
         ledger.extra["dataset"] = {"path": str(self.data_path), "sha256": self.dataset().inputs}
+        models = self.root / "models"
         ledger.extra["models"] = {
-            path.parent.name: {"path": str(path), "sha256": file_sha256(path)}
-            for path in sorted((self.root / "models").glob("*/*.safetensors"))
+            str(path.parent.relative_to(models)): {"path": str(path), "sha256": file_sha256(path)}
+            for path in sorted(models.glob("s*/*/*.safetensors"))
         }
+        ledger.extra["environment"] = {**environment_facts(), "training_threads": self.cfg.train.threads or 1}
         ledger.save()
         if not report:
             return self.root

@@ -2,10 +2,11 @@
 
 :func:`build_report` reads a ``crowdlens reproduce`` run directory::
 
-    <run>/reproduce.json                      commands, configs, version, dataset and model hashes, stage times
-    <run>/eval/<cell>/episodes.parquet        one directory per evaluated cell (+ summary, manifest.json, ...)
-    <run>/eval/<cell>/{latents,trajectories}.parquet    Table III material (recorded episodes)
-    <run>/models/sarl/train_latents.parquet   a sample of the training latents under the SARL policy
+    <run>/reproduce.json                      commands, configs, code and machine, dataset and model hashes, stage times
+    <run>/eval/<cell>[_s<seed>]/episodes.parquet   one directory per evaluated cell and training seed (+ manifest.json, ...)
+    <run>/eval/<cell>_s<first seed>/{latents,trajectories}.parquet   Table III material (recorded episodes)
+    <run>/models/train_latents.parquet        a sample of the training latents under the first seed's SARL policy
+    <run>/detectors/s<seed>/detectors.parquet the detector benchmark of each seed's models
 
 and writes ``<out>/README.md`` (Markdown), the figures as PNG and ``numbers.json`` (the
 headline numbers the prose is generated from), all into a temporary sibling directory that
@@ -243,7 +244,19 @@ def _metrics_dict(m: Metrics | None) -> dict[str, Any] | None:
     if m is None:
         return None
     intervals = {f"{attr}_ci": list(ci) if (ci := m.interval(attr)) else None for attr in ("sr", "tr", "cr", "rt")}
-    return {"episodes": m.episodes, "sr": m.sr, "tr": m.tr, "cr": m.cr, "rt": m.rt, "ct": m.ct, "fallback": m.fallback, **intervals}
+    spread = {f"{attr}_std": m.std(attr) for attr in ("sr", "tr", "cr", "rt")}
+    return {
+        "episodes": m.episodes,
+        "seeds": m.seeds,
+        "sr": m.sr,
+        "tr": m.tr,
+        "cr": m.cr,
+        "rt": m.rt,
+        "ct": m.ct,
+        "fallback": m.fallback,
+        **intervals,
+        **spread,
+    }
 
 
 def _sweep_dict(p: SweepPoint | None) -> dict[str, Any] | None:

@@ -81,6 +81,23 @@ SEED_SUFFIX = re.compile(r"^(?P<cell>.+)_s(?P<seed>\d+)$")
 """An evaluation directory ``<cell>_s<seed>`` holds one training seed's run of ``<cell>``."""
 
 
+def first_seed_dir(eval_dir: Path, cell: str) -> Path:
+    """The directory of ``cell``'s evaluation: ``<cell>`` itself, else its lowest-numbered ``<cell>_s<seed>``."""
+    plain = eval_dir / cell
+    if plain.is_dir() or not eval_dir.is_dir():
+        return plain
+    seeds = [int(m.group("seed")) for d in eval_dir.iterdir() if (m := SEED_SUFFIX.match(d.name)) and m.group("cell") == cell]
+    return eval_dir / f"{cell}_s{min(seeds)}" if seeds else plain
+
+
+def manifests_of(manifests: Mapping[str, Mapping[str, Any]], cell: str) -> list[Mapping[str, Any]]:
+    """The manifests of ``cell``'s evaluations: its own directory's, or one per training seed, by seed."""
+    if cell in manifests:
+        return [manifests[cell]]
+    seeded = [(int(m.group("seed")), v) for k, v in manifests.items() if (m := SEED_SUFFIX.match(k)) and m.group("cell") == cell]
+    return [v for _, v in sorted(seeded, key=lambda kv: kv[0])]
+
+
 def results_by_cell(summary: pl.DataFrame, per_seed: Mapping[str, pl.DataFrame] | None = None) -> dict[str, Metrics]:
     """Cell name (run_id) → its metrics, from a :func:`~crowdlens.eval.metrics.summarize` table.
 
@@ -95,7 +112,8 @@ def results_by_cell(summary: pl.DataFrame, per_seed: Mapping[str, pl.DataFrame] 
         if seeds is None or seeds.height < 2:
             out[name] = metrics
             continue
-        by_seed = list(_rows(seeds).values())
+        # One row per seed, all with the cell's run_id: read them as a list, not keyed by run_id.
+        by_seed = [_metrics(row) for row in seeds.iter_rows(named=True)]
         means, spread = {}, {}
         for attr in ("sr", "tr", "cr", "rt"):
             values = [v for v in (getattr(m, attr) for m in by_seed) if v is not None]
@@ -107,23 +125,24 @@ def results_by_cell(summary: pl.DataFrame, per_seed: Mapping[str, pl.DataFrame] 
 
 
 def _rows(summary: pl.DataFrame) -> dict[str, Metrics]:
-    out: dict[str, Metrics] = {}
-    for row in summary.iter_rows(named=True):
-        out[row["run_id"]] = Metrics(
-            episodes=int(row["episodes"]),
-            sr=float(row["success_rate"]),
-            tr=float(row["timeout_rate"]),
-            cr=float(row["collision_rate"]),
-            rt=finite(row["nav_time_s"]),
-            ct=finite(row["decision_ms"]),
-            fallback=finite(row["fallback_share"]),
-            novelty_threshold=finite(row["novelty_threshold"]),
-            sr_ci=_interval(row, "success_rate"),
-            tr_ci=_interval(row, "timeout_rate"),
-            cr_ci=_interval(row, "collision_rate"),
-            rt_ci=_interval(row, "nav_time_s"),
-        )
-    return out
+    return {row["run_id"]: _metrics(row) for row in summary.iter_rows(named=True)}
+
+
+def _metrics(row: Mapping[str, Any]) -> Metrics:
+    return Metrics(
+        episodes=int(row["episodes"]),
+        sr=float(row["success_rate"]),
+        tr=float(row["timeout_rate"]),
+        cr=float(row["collision_rate"]),
+        rt=finite(row["nav_time_s"]),
+        ct=finite(row["decision_ms"]),
+        fallback=finite(row["fallback_share"]),
+        novelty_threshold=finite(row["novelty_threshold"]),
+        sr_ci=_interval(row, "success_rate"),
+        tr_ci=_interval(row, "timeout_rate"),
+        cr_ci=_interval(row, "collision_rate"),
+        rt_ci=_interval(row, "nav_time_s"),
+    )
 
 
 def same_threshold(a: float | None, b: float | None) -> bool:

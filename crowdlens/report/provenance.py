@@ -1,4 +1,4 @@
-"""The report's provenance: version, commands, stage times, dataset and model hashes, configs, cells."""
+"""The report's provenance: version, code and machine, commands, stage times, dataset and model hashes, configs, cells."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ from typing import Any
 
 from crowdlens import __version__
 from crowdlens.protocol.cells import Cell
-from crowdlens.report.load import Metrics
+from crowdlens.report.load import Metrics, manifests_of
 from crowdlens.report.markdown import DASH, NOT_RUN, json_block, md_table, scalar, seconds
 
 
@@ -16,6 +16,7 @@ def provenance_section(reproduce: Mapping[str, Any] | None, error: str | None = 
     if reproduce is None:
         return f"_No readable reproduce.json ({error or 'missing'}): commands, configs and timings unknown._"
     parts = [f"crowdlens version of the run: `{reproduce.get('crowdlens_version', DASH)}`; of this report: `{__version__}`."]
+    parts.append(environment_section(reproduce.get("environment")))
     commands = reproduce.get("commands") or []
     parts.append("### Commands\n\n" + ("```sh\n" + "\n".join(str(c) for c in commands) + "\n```" if commands else "_none recorded_"))
     stages = reproduce.get("stages") or []
@@ -40,16 +41,45 @@ def provenance_section(reproduce: Mapping[str, Any] | None, error: str | None = 
                 [str(name), f"`{info.get('path', DASH)}`", f"`{info.get('sha256', DASH)}`", DASH if wall is None else seconds(float(wall))]
             )
         parts.append("### Models\n\n" + md_table(["model", "path", "sha256", "training time"], rows, numeric=[False, False, False, True]))
-    thresholds = reproduce.get("novelty_thresholds")
-    if isinstance(thresholds, Mapping) and thresholds:
-        rows = [[str(q), f"{float(v):.4g}"] for q, v in sorted(thresholds.items(), key=lambda kv: float(kv[0]))]
+    by_seed = reproduce.get("novelty_thresholds_by_seed")
+    if not isinstance(by_seed, Mapping) or not by_seed:
+        by_seed = {"": reproduce.get("novelty_thresholds")}
+    by_seed = {seed: t for seed, t in by_seed.items() if isinstance(t, Mapping) and t}
+    if by_seed:
+        seeds = sorted(by_seed)
+        quantiles = sorted({q for t in by_seed.values() for q in t}, key=float)
+        rows = [[str(q), *(f"{float(by_seed[s][q]):.4g}" if q in by_seed[s] else DASH for s in seeds)] for q in quantiles]
+        head = ["quantile", *(f"threshold {s}".rstrip() for s in seeds)]
         parts.append(
-            "### ESM-NE thresholds\n\nQuantiles of the ensemble's novelty on the training states and the absolute thresholds they give.\n\n"
-            + md_table(["quantile", "threshold"], rows, numeric=[True, True])
+            "### ESM-NE thresholds\n\nQuantiles of each ensemble's novelty on the training states and the absolute thresholds they give"
+            " (one column per training seed).\n\n" + md_table(head, rows, numeric=[True] * len(head))
         )
     config = reproduce.get("config")
     parts.append("### Configuration\n\n<details><summary>reproduce config (JSON)</summary>\n\n" + json_block(config) + "\n\n</details>")
     return "\n\n".join(parts)
+
+
+def environment_section(environment: Any) -> str:
+    """The code and machine a run was made with: git commit, CPU, torch threads, library versions."""
+    if not isinstance(environment, Mapping):
+        return "### Environment\n\n_not recorded (a run made before crowdlens recorded it)_"
+    commit = environment.get("git_commit")
+    dirty = environment.get("git_dirty")
+    code = (
+        DASH
+        if commit is None
+        else f"`{commit}`" + (" (with uncommitted changes to tracked files)" if dirty else " (clean)" if dirty is False else "")
+    )
+    rows = [
+        ["git commit", code],
+        ["CPU", f"{environment.get('cpu', DASH)} ({environment.get('cpu_count', DASH)} cores)"],
+        ["torch threads per training", scalar(environment.get("training_threads", DASH))],
+        ["torch threads of the driver (evaluation, report)", scalar(environment.get("torch_threads", DASH))],
+    ]
+    versions = environment.get("versions")
+    if isinstance(versions, Mapping):
+        rows += [[str(name), f"`{version}`" if version else DASH] for name, version in versions.items()]
+    return "### Environment\n\n" + md_table(["", "value"], rows)
 
 
 def cells_section(cells: Sequence[Cell], results: Mapping[str, Metrics], manifests: Mapping[str, Mapping[str, Any]]) -> str:
@@ -58,16 +88,19 @@ def cells_section(cells: Sequence[Cell], results: Mapping[str, Metrics], manifes
     rows = []
     for cell in cells:
         m = results.get(cell.name)
-        manifest = manifests.get(cell.name, {})
-        rows.append([f"`{cell.name}`", NOT_RUN if m is None else str(m.episodes), f"`{manifest.get('config_hash', DASH)}`"])
+        hashes = ", ".join(f"`{manifest.get('config_hash', DASH)}`" for manifest in manifests_of(manifests, cell.name)) or DASH
+        rows.append([f"`{cell.name}`", NOT_RUN if m is None else str(m.episodes), NOT_RUN if m is None else str(m.seeds), hashes])
     extra = sorted(set(results) - expected)
     for name in extra:
-        rows.append([f"`{name}` (not in the layout)", str(results[name].episodes), f"`{manifests.get(name, {}).get('config_hash', DASH)}`"])
+        hashes = ", ".join(f"`{manifest.get('config_hash', DASH)}`" for manifest in manifests_of(manifests, name)) or DASH
+        rows.append([f"`{name}` (not in the layout)", str(results[name].episodes), str(results[name].seeds), hashes])
     ran = sum(c.name in results for c in cells)
     head = f"{ran} of {len(cells)} cells run" + (f"; {len(extra)} further evaluated directories." if extra else ".")
     if not rows:
         return head
-    text = head + "\n\n" + md_table(["cell", "episodes", "config hash"], rows, numeric=[False, True, False])
+    text = (
+        head + "\n\n" + md_table(["cell", "episodes", "training seeds", "config hash (per seed)"], rows, numeric=[False, True, True, False])
+    )
     # Only the reproducible parts of each manifest: no timings, no creation times.
     kept = {
         name: {key: manifest[key] for key in ("config_hash", "config", "inputs") if key in manifest}

@@ -13,7 +13,7 @@ from numpy.typing import NDArray
 
 from crowdlens.protocol import paper
 from crowdlens.protocol.cells import Cell
-from crowdlens.report.load import find_cell, read_optional
+from crowdlens.report.load import find_cell, first_seed_dir, read_optional
 from crowdlens.viz import plots
 from crowdlens.viz.embedding import tsne_map
 
@@ -115,9 +115,10 @@ def table3_section(run: Path, cells: Sequence[Cell], staging: Path, tsne_seed: i
     if found[0] is None or found[1] is None:
         return "_The layout has no Att-CQL / Att-CQL-LDM 4-human circle cells: not drawn._", {}
     cql_cell, ldm_cell = found[0], found[1]
-    frames = {}
+    frames, sources = {}, []
     for cell in (cql_cell, ldm_cell):
-        base = run / "eval" / cell.name
+        base = first_seed_dir(run / "eval", cell.name)
+        sources.append(f"`eval/{base.name}`")
         frames[cell.name] = {name: read_optional(base / f"{name}.parquet") for name in ("episodes", "trajectories", "latents")}
     cql, ldm = frames[cql_cell.name], frames[ldm_cell.name]
     if cql["episodes"] is None:
@@ -134,7 +135,8 @@ def table3_section(run: Path, cells: Sequence[Cell], staging: Path, tsne_seed: i
     dt = _dt_of(cql["episodes"], seed) or _dt_of(ldm["episodes"], seed)
     parts = [
         f"Episode seed **{seed}**: the smallest of {choice.candidates} seed(s) in which Att-CQL collides and both cells "
-        f"recorded the episode, preferring one where Att-CQL-LDM succeeds (here it ends in **{choice.ldm_outcome or 'unknown'}**)."
+        f"recorded the episode, preferring one where Att-CQL-LDM succeeds (here it ends in **{choice.ldm_outcome or 'unknown'}**); "
+        f"from {' and '.join(sources)}."
     ]
     # Trajectories: the robot's goal is where a successful run ended (no goal column is stored).
     paths = {name: episode_paths(frames[name]["trajectories"], seed) for name in (cql_cell.name, ldm_cell.name)}
@@ -165,7 +167,7 @@ def table3_section(run: Path, cells: Sequence[Cell], staging: Path, tsne_seed: i
     else:
         parts.append("_No trajectories recorded for this episode: trajectory panel not drawn._")
     # Latents: one t-SNE over the training sample and both episodes.
-    train = read_optional(run / "models" / "sarl" / "train_latents.parquet")
+    train = read_optional(run / "models" / "train_latents.parquet")
     train_x = _latent_array(train["latent"]) if train is not None and train.height and "latent" in train.columns else None
     episodes = {name: episode_latents(frames[name]["latents"], seed) for name in (cql_cell.name, ldm_cell.name)}
     blocks = [(name, x) for name, x in episodes.items() if x is not None and len(x)]
