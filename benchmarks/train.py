@@ -15,7 +15,8 @@ Parts:
   alone (2 threads).
 * ``reproduce`` — every training task of ``crowdlens reproduce`` (dataset, SARL and GCN
   policies, the SARL ensemble, flows, LDMs) on the task runner with all cores: the wall time and
-  the peak resident memory of the driver and of the workers.
+  the peak resident memory of the driver and of the workers. ``--training-seeds 1`` (default)
+  times one seed's trainings, the protocol the issue-9 bar names; ``reproduce`` itself trains 3.
 
 The dataset is the paper's: 500 ORCA demonstrations of 4-human circle crossing (generated in a
 temporary directory, 2 s).
@@ -112,19 +113,21 @@ def median_of(fn: Any, rounds: int) -> tuple[float, list[float]]:
     return statistics.median(values), values
 
 
-def reproduce_trainings(root: Path) -> dict[str, Any]:
-    """Run every non-evaluation task of the paper's pipeline on all cores; wall time and peak memory."""
+def reproduce_trainings(root: Path, training_seeds: int) -> dict[str, Any]:
+    """Run every training task of the paper's pipeline (no evaluation, no detector benchmark) on
+    all cores; wall time and peak memory."""
     from crowdlens.experiments.pipeline import Pipeline
     from crowdlens.experiments.tasks import run_tasks
     from crowdlens.train.resources import usable_cores
 
-    pipeline = Pipeline(PipelineConfig(), root)
-    tasks = [t for t in pipeline.tasks() if not t.name.startswith("evaluate")]
+    pipeline = Pipeline(PipelineConfig(training_seeds=training_seeds), root)
+    tasks = [t for t in pipeline.tasks() if not t.name.startswith(("evaluate", "detectors"))]
     start = time.perf_counter()
     seconds = run_tasks(tasks, workers=usable_cores())
     wall = time.perf_counter() - start
     children = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024  # KiB → MiB (Linux)
     return {
+        "training_seeds": training_seeds,
         "wall_s": round(wall, 1),
         "workers": usable_cores(),
         "task_s": {name: round(s, 1) for name, s in seconds.items()},
@@ -139,6 +142,9 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=300, help="timed steps per measurement")
     parser.add_argument("--rounds", type=int, default=3, help="measurements per figure (median reported)")
     parser.add_argument("--baseline", type=Path, default=None, help="a checkout of an older crowdlens to time beside this one")
+    parser.add_argument(
+        "--training-seeds", type=int, default=1, help="seeds of the reproduce part (1: the single-seed protocol the issue-9 bar names)"
+    )
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args()
     parts = [p for p in args.parts.split(",") if p]
@@ -169,7 +175,7 @@ def main() -> None:
                 "four_over_one": round(four / one, 2),
             }
         if "reproduce" in parts:
-            report["reproduce_trainings"] = reproduce_trainings(Path(tmp) / "run")
+            report["reproduce_trainings"] = reproduce_trainings(Path(tmp) / "run", args.training_seeds)
     if args.json:
         print(json.dumps(report, indent=2))
         return

@@ -230,6 +230,26 @@ def _is_interrupt(exc: BaseException | None) -> bool:
 
 
 @contextmanager
+def _resumable(kept: str) -> Iterator[None]:
+    """Ctrl-C or SIGTERM in a long resumable run: one line saying what was kept and how to go on, exit 130."""
+    import signal
+
+    def terminate(signum: int, frame: Any) -> None:
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGTERM, terminate)
+    try:
+        yield
+    except BaseException as exc:
+        if not _is_interrupt(exc):
+            raise
+        typer.echo(f"crowdlens: interrupted; {kept}", err=True)
+        raise typer.Exit(130) from None
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+@contextmanager
 def _interrupts_as_errors(path: Any) -> Iterator[None]:
     """Ctrl-C or SIGTERM while writing: the atomic writer drops its temporary; report it in one line."""
     import signal
@@ -497,9 +517,12 @@ def sweep(
     preset: PresetOpt = PresetName.paper,
     robot_visible: VisibleOpt = None,
     human_quantization: QuantizationOpt = None,
+    overwrite: Annotated[
+        bool, typer.Option("--overwrite", help="Recompute finished cells made with another configuration or other checkpoints.")
+    ] = False,
     json_output: Annotated[bool, typer.Option("--json", help="Print the summary as a JSON list of rows.")] = False,
 ) -> None:
-    """Evaluate a grid of cells (resumable: finished cells are skipped), then print the summary."""
+    """Evaluate a grid of cells (resumable: finished cells of the same configuration are skipped), then print the summary."""
     from crowdlens.config import SCENARIOS
     from crowdlens.eval.metrics import format_summary, summary_records, summary_table
     from crowdlens.experiments.sweep import grid, method_grid, run_sweep
@@ -519,8 +542,11 @@ def sweep(
     specs = method_grid(_csv(methods, str, "--methods"), params, OPTION_NAMES)
     base = _eval_config(_sim(preset, None, None, robot_visible, human_quantization), episodes, seed, record, steps, False)
     cells = grid(base, methods=specs, scenarios=scenario_list, humans=human_list)
-    with progress_bar("sweep", len(cells)) as advance:
-        run_sweep(cells, _paths(policy, ldm, ensemble), out, on_cell=lambda cell, skipped: advance(1))
+    with (
+        _resumable(f"the finished cells in {out} are kept: rerun the same command to continue"),
+        progress_bar("sweep", len(cells)) as advance,
+    ):
+        run_sweep(cells, _paths(policy, ldm, ensemble), out, overwrite=overwrite, on_cell=lambda cell, skipped: advance(1))
     table = summary_table(out)
     typer.echo(json.dumps(summary_records(table)) if json_output else format_summary(table))
 
@@ -624,6 +650,7 @@ TrainSeedOpt = Annotated[int | None, typer.Option(min=0, help="Training seed" + 
 EncoderOpt = Annotated[EncoderName | None, typer.Option(case_sensitive=False, help="State encoder" + _default(TrainSettings, "encoder"))]
 SetOpt = Annotated[list[str] | None, typer.Option("--set", help="Override a hyperparameter, e.g. --set n_steps=2000 (repeatable).")]
 ResumeOpt = Annotated[bool, typer.Option("--resume", help="Continue an interrupted run from its last checkpoint.")]
+OverwriteOpt = Annotated[bool, typer.Option("--overwrite", help="Replace the training files of a non-empty --out (other files are kept).")]
 ThreadsOpt = Annotated[int | None, typer.Option(min=1, help="torch threads \\[default: the cores no other crowdlens training holds].")]
 TensorBoardOpt = Annotated[
     str | None, typer.Option("--tensorboard", help="Also write the training curves as TensorBoard events under this directory.")
@@ -636,20 +663,26 @@ def _train(
     datasets: Sequence[str],
     run: Callable[[Any, Any, dict[str, Any]], Any],
     *,
+    out: str,
+    resume: bool,
+    overwrite: bool,
     tensorboard: str | None = None,
     json_output: bool = False,
 ) -> None:
-    """The shape the four train commands share: --set onto the config, load the data, train, print."""
+    """The shape the four train commands share: --set onto the config, claim --out, load the data, train, print."""
     from crowdlens.data.loader import load_dataset
+    from crowdlens.train.loop import claim_out_dir
 
     cfg = override(hyperparameters, parse_assignments(type(hyperparameters), sets or []))
+    claim_out_dir(out, resume=resume, overwrite=overwrite)
     data = load_dataset(list(datasets))
     extras: dict[str, Any] = {"dataset_hashes": data.inputs}
     if tensorboard is not None:
         from crowdlens.train.sinks import TensorBoardSink
 
         extras["sinks"] = [TensorBoardSink(tensorboard)]
-    result = run(cfg, data.transitions, extras)
+    with _resumable(f"the last resumable state in {out} is kept: rerun the same command with --resume to continue"):
+        result = run(cfg, data.transitions, extras)
     summary = result.summary()
     if json_output:
         typer.echo(json.dumps(summary, default=str))
@@ -672,6 +705,7 @@ def train_policy_command(
     seed: TrainSeedOpt = None,
     set_: SetOpt = None,
     resume: ResumeOpt = False,
+    overwrite: OverwriteOpt = False,
     threads: ThreadsOpt = None,
     tensorboard: TensorBoardOpt = None,
     json_output: JsonOpt = False,
@@ -686,6 +720,9 @@ def train_policy_command(
         set_,
         dataset,
         lambda cfg, data, kw: train_policy(data, cfg, encoder=s.encoder, seed=s.seed, out_dir=out, resume=resume, threads=s.threads, **kw),
+        out=out,
+        resume=resume,
+        overwrite=overwrite,
         tensorboard=tensorboard,
         json_output=json_output,
     )
@@ -701,6 +738,7 @@ def train_ensemble_command(
     seed: Annotated[int | None, typer.Option(min=0, help="Member k uses seed + k" + _default(TrainSettings, "ensemble_seed"))] = None,
     set_: SetOpt = None,
     resume: ResumeOpt = False,
+    overwrite: OverwriteOpt = False,
     threads: ThreadsOpt = None,
     tensorboard: TensorBoardOpt = None,
     json_output: JsonOpt = False,
@@ -725,6 +763,9 @@ def train_ensemble_command(
             threads=s.threads,
             **kw,
         ),
+        out=out,
+        resume=resume,
+        overwrite=overwrite,
         tensorboard=tensorboard,
         json_output=json_output,
     )
@@ -739,6 +780,7 @@ def train_flow_command(
     seed: TrainSeedOpt = None,
     set_: SetOpt = None,
     resume: ResumeOpt = False,
+    overwrite: OverwriteOpt = False,
     threads: ThreadsOpt = None,
     tensorboard: TensorBoardOpt = None,
     json_output: JsonOpt = False,
@@ -753,6 +795,9 @@ def train_flow_command(
         set_,
         dataset,
         lambda cfg, data, kw: train_flow(policy, data, cfg, seed=s.seed, out_dir=out, resume=resume, threads=s.threads, **kw),
+        out=out,
+        resume=resume,
+        overwrite=overwrite,
         tensorboard=tensorboard,
         json_output=json_output,
     )
@@ -768,6 +813,7 @@ def train_ldm_command(
     seed: TrainSeedOpt = None,
     set_: SetOpt = None,
     resume: ResumeOpt = False,
+    overwrite: OverwriteOpt = False,
     threads: ThreadsOpt = None,
     tensorboard: TensorBoardOpt = None,
     json_output: JsonOpt = False,
@@ -782,6 +828,9 @@ def train_ldm_command(
         set_,
         dataset,
         lambda cfg, data, kw: train_ldm(policy, flow, data, cfg, seed=s.seed, out_dir=out, resume=resume, threads=s.threads, **kw),
+        out=out,
+        resume=resume,
+        overwrite=overwrite,
         tensorboard=tensorboard,
         json_output=json_output,
     )
@@ -849,7 +898,7 @@ def quickstart(
     from crowdlens.experiments.pipeline import Pipeline
 
     pipeline = Pipeline(quickstart_config(tiny=tiny), out)
-    with _task_display("quickstart") as on_event:
+    with _resumable(f"the finished stages in {out} are kept: rerun the same command to continue"), _task_display("quickstart") as on_event:
         readme = pipeline.run(on_event=on_event)
     _closing_lines(pipeline.root, readme, json_output)
 
@@ -875,7 +924,7 @@ def reproduce(
     overrides = {"eval.episodes": episodes, "eval.record": record.value if record else None, "training_seeds": training_seeds}
     cfg = override(PipelineConfig(), overrides)
     pipeline = Pipeline(cfg, out)
-    with _task_display("reproduce") as on_event:
+    with _resumable(f"the finished stages in {out} are kept: rerun the same command to continue"), _task_display("reproduce") as on_event:
         readme = pipeline.run(on_event=on_event)
     _closing_lines(pipeline.root, readme, json_output)
 

@@ -55,6 +55,7 @@ from crowdlens.sim.observe import (
     observation_shape,
     v_pref,
 )
+from crowdlens.sim.scenarios import check_layout
 
 ENV_ID = "crowdlens/CrowdNav-v0"
 ENTRY_POINT = "crowdlens.gym:CrowdNavEnv"
@@ -102,11 +103,13 @@ class CrowdNavEnv(gymnasium.Env[np.ndarray, np.int64]):
         self.observation = observation
         self.render_mode = render_mode
         self.metadata = {**self.metadata, "render_fps": round(1.0 / self.cfg.dt)}
+        check_layout(self.cfg)  # a crowd that cannot be placed fails here, not at some seed of reset()
         self._env = CrowdEnv(self.cfg)
         self.observation_space = observation_space(self.cfg.n_humans, observation)
         self.action_space = spaces.Discrete(N_ACTIONS)
         self._next_seed: int | None = None
         self._obs: JointObservation | None = None
+        self._ended = False
         self._renderer: Any = None
         self._window: Any = None
 
@@ -119,6 +122,7 @@ class CrowdNavEnv(gymnasium.Env[np.ndarray, np.int64]):
         episode_seed = self._next_seed
         self._next_seed += 1
         self._obs = self._env.reset([episode_seed])
+        self._ended = False
         if self.render_mode == "human":
             self.render()
         return self._observation(), {"episode_seed": episode_seed}
@@ -126,6 +130,8 @@ class CrowdNavEnv(gymnasium.Env[np.ndarray, np.int64]):
     def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         if self._obs is None:
             raise RuntimeError("call reset() before step()")
+        if self._ended:
+            raise RuntimeError("the episode has ended (terminated or truncated); call reset() before step()")
         if not self.action_space.contains(action):
             raise ValueError(f"action must be an integer in [0, {N_ACTIONS}), got {action!r}")
         velocity = action_velocities(np.array([int(action)]), v_pref(self._obs.robot))
@@ -135,9 +141,11 @@ class CrowdNavEnv(gymnasium.Env[np.ndarray, np.int64]):
             "event": Event(int(result.event[0])).name.lower(),
             "d_min": float(result.d_min[0]),
         }
+        terminated, truncated = bool(result.terminated[0]), bool(result.truncated[0])
+        self._ended = terminated or truncated
         if self.render_mode == "human":
             self.render()
-        return self._observation(), float(result.reward[0]), bool(result.terminated[0]), bool(result.truncated[0]), info
+        return self._observation(), float(result.reward[0]), terminated, truncated, info
 
     def _observation(self) -> np.ndarray:
         assert self._obs is not None

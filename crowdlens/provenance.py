@@ -10,6 +10,7 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import os
+import re
 import sys
 import tempfile
 from collections.abc import Iterator, Mapping
@@ -68,6 +69,53 @@ def build_manifest(
     return manifest
 
 
+_STAGING = re.compile(r"^\.(?P<name>.+)\.(?P<pid>\d+)\.[^.]+\.(?:part|old)$")
+"""A staging name ``.<final name>.<owner pid>.<random>.part`` (or ``.old`` for a replaced report)."""
+
+
+def staging_prefix(final_name: str) -> str:
+    """The prefix of this process's temporary names for ``final_name`` (see :func:`remove_stale_staging`)."""
+    return f".{final_name}.{os.getpid()}."
+
+
+def pid_alive(pid: int) -> bool:
+    """Whether process ``pid`` exists on this host."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def remove_stale_staging(directory: str | os.PathLike[str], final_name: str | None = None) -> list[Path]:
+    """Delete the temporary files and directories that dead processes left in ``directory``.
+
+    Only names made by :func:`staging_prefix` (for ``final_name``, or any) whose owner pid is no
+    longer running are removed: a run still writing beside this one keeps its staging. Returns
+    what was removed.
+    """
+    import shutil
+
+    root = Path(directory)
+    removed: list[Path] = []
+    if not root.is_dir():
+        return removed
+    for path in root.iterdir():
+        match = _STAGING.match(path.name)
+        if match is None or (final_name is not None and match.group("name") != final_name):
+            continue
+        if int(match.group("pid")) == os.getpid() or pid_alive(int(match.group("pid"))):
+            continue
+        if path.is_dir() and not path.is_symlink():
+            shutil.rmtree(path, ignore_errors=True)
+        else:
+            path.unlink(missing_ok=True)
+        removed.append(path)
+    return removed
+
+
 @contextlib.contextmanager
 def atomic_path(final_path: str | os.PathLike[str]) -> Iterator[Path]:
     """Yield a temporary path beside ``final_path``; rename it into place only on success.
@@ -77,7 +125,8 @@ def atomic_path(final_path: str | os.PathLike[str]) -> Iterator[Path]:
     """
     final = Path(final_path)
     final.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp_name = tempfile.mkstemp(prefix=f".{final.name}.", suffix=".part", dir=final.parent)
+    remove_stale_staging(final.parent, final.name)  # what a killed earlier writer of this file left
+    fd, tmp_name = tempfile.mkstemp(prefix=staging_prefix(final.name), suffix=".part", dir=final.parent)
     os.close(fd)
     tmp = Path(tmp_name)
     try:

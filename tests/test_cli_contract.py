@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import ast
 import json
+import os
 import re
 import subprocess
 import sys
@@ -30,6 +31,10 @@ def files(tmp_path_factory) -> dict[str, Path]:
     (root / "garbage.mcap").write_bytes(b"not an mcap file")
     (root / "bad").mkdir()
     (root / "bad" / "episodes.parquet").write_bytes(b"not parquet")
+    (root / "user.txt").write_text("a user's notes\n")
+    (root / "notes").mkdir()
+    (root / "notes" / "plan.md").write_text("a user's plan\n")
+    os.mkfifo(root / "fifo.mcap")  # a reader that opened it would block forever
     return {"root": root, "dataset": dataset}
 
 
@@ -54,18 +59,38 @@ def _bad_inputs(root: Path, dataset: Path) -> list[tuple[list[str], str]]:
         (["report", str(root), "--out", str(root / "r"), "--discussion", str(root / "missing.md")], "missing.md"),
         (["render", str(root), "--episode", "0", "--out", str(root / "v.gif")], "not an evaluation run directory"),
         (["generate", "--episodes", "1", "--out", "/proc/crowdlens.mcap"], "cannot write"),
+        (["generate", "--episodes", "1", "--out", str(root / "user.txt")], "not a crowdlens dataset"),
+        (["data", "info", str(root / "fifo.mcap")], "not a regular file"),
+        (["train", "policy", "--dataset", str(root / "fifo.mcap"), "--out", str(root / "t")], "not a regular file"),
+        (["evaluate", "--method", "force", "--seed", str(2**64 - 1), "--out", str(root / "e")], "largest seed"),
+        (["evaluate", "--method", "cql-ldm", "--k", "nan", "--out", str(root / "e")], "finite"),
+        (["sweep", "--out", str(root / "s"), "--methods", "cql-ldm", "--k", "-0.5,inf"], "finite"),
+        (["sweep", "--out", str(root / "s"), "--methods", "cql-esm-ne", "--novelty", "nan"], "finite"),
+        (["train", "ensemble", "--dataset", str(dataset), "--out", str(root / "t"), "--seed", str(2**63 - 2)], "largest seed"),
+        (["train", "policy", "--dataset", str(dataset), "--out", str(root / "notes")], "not empty"),
+        (["train", "flow", "--policy", "p.safetensors", "--dataset", str(dataset), "--out", str(root / "user.txt")], "not a directory"),
+        (
+            ["train", "ldm", "--policy", "p", "--flow", "f", "--dataset", str(dataset), "--out", str(root / "user.txt" / "x")],
+            "cannot write",
+        ),
+        (["data", "export", str(dataset), "--format", "minari", "--out", str(root / "m"), "--dataset-id", "../../x-v0"], "dataset id"),
         (["simulate", "--episodes", "0"], "--episodes"),
         (["generte"], "No such command"),
     ]
 
 
 def test_every_user_error_exits_2_with_one_line(files):
+    before = sorted(p.relative_to(files["root"]) for p in files["root"].rglob("*"))
     for args, needle in _bad_inputs(files["root"], files["dataset"]):
         result = runner.invoke(app, args)
         assert result.exit_code == 2, (args, result.output, result.exception)
         # CliRunner runs the app without main(), so usage errors show as Typer's box here; main()
         # turns them into one line (the subprocess test below).
         assert needle in result.stderr, (args, result.stderr)
+    # nothing created, deleted or rewritten: the user's files are as they were
+    assert sorted(p.relative_to(files["root"]) for p in files["root"].rglob("*")) == before
+    assert (files["root"] / "user.txt").read_text() == "a user's notes\n"
+    assert (files["root"] / "notes" / "plan.md").read_text() == "a user's plan\n"
 
 
 @pytest.mark.parametrize("index", [0, 4, 12, 18])
@@ -139,3 +164,85 @@ def test_messages_name_only_commands_that_exist():
     assert named  # the pattern finds them
     unknown = [(name, where) for name, where in named if name not in commands]
     assert not unknown, unknown
+
+
+def test_a_sweep_reuses_only_cells_of_the_same_configuration(tmp_path):
+    out = tmp_path / "grid"
+    base = ["sweep", "--out", str(out), "--methods", "force", "--humans", "2", "--record", "none", "--json"]
+    assert runner.invoke(app, [*base, "--episodes", "2"]).exit_code == 0
+    episodes = out / "force_circle2" / "episodes.parquet"
+    stamp = episodes.stat().st_mtime_ns
+    assert runner.invoke(app, [*base, "--episodes", "2"]).exit_code == 0
+    assert episodes.stat().st_mtime_ns == stamp  # same configuration: skipped
+    for changed in (["--episodes", "3"], ["--episodes", "2", "--seed", "200000"], ["--episodes", "2", "--robot-invisible"]):
+        refused = runner.invoke(app, [*base, *changed])
+        assert refused.exit_code == 2 and "another configuration" in refused.stderr and "--overwrite" in refused.stderr, changed
+        assert episodes.stat().st_mtime_ns == stamp  # nothing touched
+    redone = runner.invoke(app, [*base, "--episodes", "3", "--overwrite"])
+    assert redone.exit_code == 0
+    assert json.loads(redone.stdout)[0]["episodes"] == 3
+
+
+def test_train_overwrite_replaces_only_training_files(files, tmp_path):
+    out = tmp_path / "run"
+    out.mkdir()
+    (out / "notes.md").write_text("keep me\n")
+    args = ["train", "policy", "--dataset", str(files["dataset"]), "--out", str(out), "--threads", "1"]
+    args += ["--set", "n_steps=4", "--set", "log_every=2", "--set", "checkpoint_every=2", "--set", "batch_size=8"]
+    assert runner.invoke(app, args).exit_code == 2  # not empty
+    assert runner.invoke(app, [*args, "--overwrite"]).exit_code == 0
+    first = (out / "policy.safetensors").read_bytes()
+    stale = out / "policy.safetensors"
+    assert runner.invoke(app, [*args, "--overwrite", "--seed", "1"]).exit_code == 0
+    assert stale.read_bytes() != first and (out / "notes.md").read_text() == "keep me\n"
+
+
+def test_the_losing_one_of_two_concurrent_evaluations_says_so_and_keeps_the_winner(tmp_path):
+    from crowdlens.config import EvalConfig
+    from crowdlens.errors import CrowdlensError
+    from crowdlens.eval.methods import CheckpointPaths, method_spec
+    from crowdlens.experiments.evaluate import evaluate
+
+    out = tmp_path / "cell"
+
+    def the_other_run_finishes_first(_finished: int) -> None:
+        if not out.exists():
+            out.mkdir()
+            (out / "episodes.parquet").write_bytes(b"the winner's table")
+
+    with pytest.raises(CrowdlensError, match="written by another run"):
+        evaluate(
+            method_spec("force"), EvalConfig(episodes=2, record="none"), CheckpointPaths(), out, on_episode_end=the_other_run_finishes_first
+        )
+    assert (out / "episodes.parquet").read_bytes() == b"the winner's table"
+    assert [p.name for p in tmp_path.iterdir()] == ["cell"]  # no staging left behind
+
+
+def test_ctrl_c_in_train_says_how_to_resume_and_the_resumed_run_equals_an_uninterrupted_one(files, tmp_path):
+    import signal
+    import time
+
+    import torch
+
+    from crowdlens.train.checkpoint import read_checkpoint
+    from crowdlens.train.loop import RESUME_DIR
+
+    sets = ["--set", "n_steps=400", "--set", "log_every=10", "--set", "checkpoint_every=20", "--set", "batch_size=8"]
+    base = [sys.executable, str(ROOT / "cli.py"), "train", "policy", "--dataset", str(files["dataset"]), "--threads", "1", *sets]
+    cut = tmp_path / "cut"
+    proc = subprocess.Popen([*base, "--out", str(cut)], stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True, cwd=ROOT)
+    deadline = time.monotonic() + 120
+    while not (cut / RESUME_DIR / "state.safetensors").exists() and time.monotonic() < deadline:
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=60)
+    lines = [line for line in err.splitlines() if line.startswith("crowdlens:")]  # besides the progress bar's last state
+    assert proc.returncode == 130 and len(lines) == 1 and "--resume" in lines[0] and "Traceback" not in err, err
+    assert not (cut / "policy.safetensors").exists() and (cut / RESUME_DIR / "state.safetensors").is_file()
+    resumed = subprocess.run([*base, "--out", str(cut), "--resume"], capture_output=True, text=True, cwd=ROOT, timeout=300)
+    assert resumed.returncode == 0, resumed.stderr
+    whole = subprocess.run([*base, "--out", str(tmp_path / "whole")], capture_output=True, text=True, cwd=ROOT, timeout=300)
+    assert whole.returncode == 0, whole.stderr
+    a, b = read_checkpoint(cut / "policy.safetensors").tensors, read_checkpoint(tmp_path / "whole" / "policy.safetensors").tensors
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    assert not (cut / RESUME_DIR).exists()

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import signal
 import subprocess
 import sys
@@ -17,7 +18,7 @@ from typer.testing import CliRunner
 from crowdlens.cli import app
 from crowdlens.data.generate import dataset_metadata, expert_controller, generate_dataset, simulate
 from crowdlens.data.loader import load_transitions, read_info
-from crowdlens.data.mcap_io import DatasetWriter, dt_ns, encode_episode, encode_transitions
+from crowdlens.data.mcap_io import METADATA_HASH_KEY, DatasetWriter, dt_ns, encode_episode, encode_transitions, metadata_digest
 from crowdlens.data.schema import (
     DATASET_SCHEMA_VERSION,
     EPISODE_SCHEMA,
@@ -147,6 +148,10 @@ def bad_files(tmp_path_factory, records):
     _foreign(root / "foreign.mcap", "acme.Trajectory", schema_version=DATASET_SCHEMA_VERSION)
     _write(root / "bare_meta.mcap", records, metadata={})
     _foreign(root / "no_meta.mcap", TRANSITION_SCHEMA, schema_version=None)
+    # dt 0.25 → 0.75 in the config JSON and in its copy (same length: every offset stays valid)
+    edited = data.replace(b'"dt":0.25', b'"dt":0.75').replace(b"dt\x04\x00\x00\x000.25", b"dt\x04\x00\x00\x000.75")
+    assert edited.count(b"0.75") >= 2 and len(edited) == len(data)
+    (root / "edited_dt.mcap").write_bytes(edited)
     return root
 
 
@@ -171,7 +176,27 @@ CASES = {
     "not_mcap.mcap": "not an MCAP file",
     "newer.mcap": "newer than this crowdlens reads",
     "foreign.mcap": "expected protobuf crowdlens.v1.Transition",
+    "edited_dt.mcap": "does not match its metadata_sha256",
 }
+
+
+def test_a_killed_generate_leaves_a_temporary_the_next_run_removes(tmp_path):
+    out = tmp_path / "big.mcap"
+    cmd = [sys.executable, str(ROOT / "cli.py"), "generate", "--episodes", "5000", "--batch-size", "250", "--out", str(out)]
+    proc = subprocess.Popen(cmd, stderr=subprocess.DEVNULL, cwd=ROOT)
+    deadline = time.monotonic() + 60
+    while not list(tmp_path.glob(".big.mcap.*.part")) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    proc.kill()  # SIGKILL: no handler runs, the temporary stays
+    proc.wait(timeout=30)
+    leftovers = list(tmp_path.glob(".big.mcap.*.part"))
+    assert len(leftovers) == 1 and f".{proc.pid}." in leftovers[0].name  # named after its owner
+    # a live writer's temporary (this test's process) is not touched by the next run
+    live = tmp_path / f".big.mcap.{os.getpid()}.live.part"
+    live.write_bytes(b"in progress")
+    result = runner.invoke(app, ["generate", "--episodes", "2", "--out", str(out)])
+    assert result.exit_code == 0, result.output
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(["big.mcap", live.name])
 
 
 @pytest.mark.parametrize("name", sorted(CASES))
@@ -233,14 +258,28 @@ def test_validate_catches_a_content_hash_mismatch(tmp_path, records):
     _write(path, records, metadata=metadata)
     with open(path, "rb") as f:
         data = f.read()
-    # flip the hash in the metadata record (same length, so the file stays well formed)
+    # flip the hash in the metadata record (same length, so the file stays well formed), and
+    # rewrite the metadata hash to match, as a careful editor would: the content check still fails
     info = read_info(path)
     digest = info.content_sha256.encode()
-    flipped = data.replace(digest, digest[::-1])
+    edited = {**info.metadata, "content_sha256": digest[::-1].decode()}
+    flipped = data.replace(digest, digest[::-1]).replace(info.metadata[METADATA_HASH_KEY].encode(), metadata_digest(edited).encode())
     assert flipped != data
-    path.write_bytes(flipped)
+    path.write_bytes(_with_data_crc(flipped))  # and the data section's CRC
     result = runner.invoke(app, ["data", "validate", str(path)])
     assert result.exit_code == 2 and "content hash mismatch" in result.output
+
+
+def _with_data_crc(data: bytes) -> bytes:
+    """``data`` (an MCAP file) with its DataEnd record's CRC recomputed over its data section."""
+    import struct
+    import zlib
+
+    footer = len(data) - 8 - 29
+    (summary_start,) = struct.unpack_from("<Q", data, footer + 9)
+    data_end = summary_start - 13
+    assert data[data_end] == 0x0F
+    return data[: data_end + 9] + struct.pack("<I", zlib.crc32(data[:data_end])) + data[data_end + 13 :]
 
 
 def test_counts_in_metadata_match_what_was_written(tmp_path, records):
@@ -249,3 +288,34 @@ def test_counts_in_metadata_match_what_was_written(tmp_path, records):
     info = read_info(path)
     assert info.episodes == 3 and info.transitions == sum(r.length for r in records)
     assert np.isclose(info.dt, 0.25)
+
+
+def test_every_flipped_bit_is_caught_or_harmless(tmp_path, records):
+    """Seeded single-bit flips anywhere in a file: validation always refuses with a one-line
+    CrowdlensError, and whatever ``data info`` and the loader still accept is the whole file."""
+    from crowdlens.data.inspect import dataset_summary, validate_dataset
+
+    good = tmp_path / "good.mcap"
+    _write(good, records)
+    data = good.read_bytes()
+    reference = load_transitions(good)
+    rng = np.random.default_rng(14)
+    for position in rng.integers(0, len(data), size=60):
+        flipped = bytearray(data)
+        flipped[position] ^= 1 << int(rng.integers(8))
+        path = tmp_path / "flipped.mcap"
+        path.write_bytes(bytes(flipped))
+        with pytest.raises(CrowdlensError):
+            validate_dataset(path)
+        try:
+            info = dataset_summary(path)
+        except CrowdlensError:
+            pass
+        else:
+            assert info["episodes"] == len(records), position
+        try:
+            loaded = load_transitions(path)
+        except CrowdlensError:
+            continue
+        for name in ("robot", "humans", "action", "reward", "terminal", "episode"):
+            np.testing.assert_array_equal(getattr(loaded, name), getattr(reference, name), err_msg=f"{name} at byte {position}")

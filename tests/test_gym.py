@@ -76,3 +76,33 @@ def test_invalid_action_is_refused():
     env.reset(seed=0)
     with pytest.raises(ValueError, match="action must be"):
         env.step(81)
+
+
+def test_step_after_the_end_raises_until_reset():
+    env = CrowdNavEnv(n_humans=2)
+    env.reset(seed=0)
+    for _ in range(200):
+        *_, terminated, truncated, _info = env.step(21)
+        if terminated or truncated:
+            break
+    assert terminated or truncated
+    with pytest.raises(RuntimeError, match="call reset"):
+        env.step(21)
+    env.reset()
+    env.step(21)  # a new episode steps again
+
+
+def test_a_dense_street_resets_for_every_seed_and_a_too_dense_one_fails_at_construction():
+    from crowdlens.errors import CrowdlensError
+
+    # Street with 10 humans: sequential placement jammed at seeds 14, 17 and 30 (reset raised) before
+    # jammed episodes were placed again from their own Generator.
+    env = CrowdNavEnv(scenario="street", n_humans=10)
+    for seed in (14, 17, 30):
+        obs, info = env.reset(seed=seed)
+        assert info["episode_seed"] == seed and np.isfinite(obs).all()
+    first, _ = env.reset(seed=14)
+    again, _ = CrowdNavEnv(scenario="street", n_humans=10).reset(seed=14)
+    np.testing.assert_array_equal(first, again)  # still a function of the seed alone
+    with pytest.raises(CrowdlensError, match="could not place 12 humans"):
+        CrowdNavEnv(scenario="street", n_humans=12)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -149,13 +150,19 @@ def test_sweep_is_resumable_and_summary_reads_every_cell(quick, tmp_path):
     assert first.exit_code == 0, first.output
     cells = sorted(p.name for p in out.iterdir())
     assert cells == ["cql-ldm_circle3_k+1.00", "cql-ldm_circle3_k-1.00", "force_circle3"]
-    # interrupt one cell: remove it and leave a staging leftover; the rerun redoes only that one
+    # interrupt one cell: remove it and leave the staging leftover of a dead process, beside the
+    # staging of a live one (a concurrent run's, kept); the rerun redoes only the missing cell
     stamp = (out / "force_circle3" / "episodes.parquet").stat().st_mtime_ns
     shutil.rmtree(out / "cql-ldm_circle3_k+1.00")
-    (out / ".cql-ldm_circle3_k+1.00.x.part").mkdir()
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True).stdout.strip()
+    (out / f".cql-ldm_circle3_k+1.00.{dead}.x.part").mkdir()
+    live = out / f".force_circle3.{os.getppid()}.y.part"
+    live.mkdir()
     again = runner.invoke(app, args)
     assert again.exit_code == 0, again.output
     assert (out / "force_circle3" / "episodes.parquet").stat().st_mtime_ns == stamp
+    assert live.is_dir()
+    live.rmdir()
     assert sorted(p.name for p in out.iterdir()) == cells
     table = json.loads(runner.invoke(app, ["summary", str(out), "--json"]).stdout)
     assert sorted(row["run_id"] for row in table) == cells

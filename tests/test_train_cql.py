@@ -15,7 +15,7 @@ from fakes import synthetic_transitions
 from crowdlens.config import CQLConfig
 from crowdlens.data.transitions import TransitionArrays
 from crowdlens.train.artifacts import load_ensemble, load_policy
-from crowdlens.train.checkpoint import read_checkpoint
+from crowdlens.train.checkpoint import METADATA_KEY, read_checkpoint
 from crowdlens.train.cql import cql_loss, train_ensemble, train_policy
 from crowdlens.train.features import dataset_q_values, transition_tensors
 from crowdlens.train.loop import RESUME_DIR
@@ -152,6 +152,36 @@ def test_resume_refuses_state_of_another_run(tmp_path: Path) -> None:
         train_policy(
             data, dataclasses.replace(TINY, alpha=1.0), encoder="sarl", seed=4, out_dir=tmp_path, dataset_hashes={}, **QUIET, resume=True
         )
+
+
+def test_resume_never_follows_a_path_or_unpickles(tmp_path: Path) -> None:
+    import json
+    import pickle
+
+    from safetensors import safe_open
+    from safetensors.torch import save_file
+
+    from crowdlens.errors import CrowdlensError
+
+    data = synthetic_transitions(10, max_steps=20, seed=3)
+    with pytest.raises(Interrupt):
+        train_policy(data, TINY, encoder="sarl", seed=4, out_dir=tmp_path, dataset_hashes={}, **QUIET, sinks=[InterruptAt(50)])
+    state = tmp_path / RESUME_DIR / "state.safetensors"
+    with safe_open(str(state), framework="pt") as handle:
+        meta = dict(handle.metadata())
+        tensors = {name: handle.get_tensor(name) for name in handle.keys()}  # noqa: SIM118
+    header = json.loads(meta[METADATA_KEY])
+    outside = tmp_path / "elsewhere.pt"
+    torch.save({}, outside)
+    for name in (str(outside), "../elsewhere.pt"):
+        save_file(tensors, str(state), metadata={**meta, METADATA_KEY: json.dumps({**header, "optimizer_file": name})})
+        with pytest.raises(CrowdlensError, match="outside"):
+            train_policy(data, TINY, encoder="sarl", seed=4, out_dir=tmp_path, dataset_hashes={}, **QUIET, resume=True)
+    # A pickle planted as the optimizer file is refused by weights_only, as a one-line error.
+    save_file(tensors, str(state), metadata=meta)
+    (tmp_path / RESUME_DIR / header["optimizer_file"]).write_bytes(pickle.dumps(Interrupt()))
+    with pytest.raises(CrowdlensError, match="unreadable"):
+        train_policy(data, TINY, encoder="sarl", seed=4, out_dir=tmp_path, dataset_hashes={}, **QUIET, resume=True)
 
 
 def test_ensemble_members_are_the_policies_of_their_seeds(tmp_path: Path) -> None:

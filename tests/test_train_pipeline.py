@@ -164,6 +164,13 @@ def test_wrong_kind_schema_and_non_checkpoints_are_refused(run: dict[str, object
     )
     with pytest.raises(CrowdlensError, match="do not fit"):
         load_policy(wrong)
+    # Absurd sizes in an edited JSON are refused before any allocation (was: trying to allocate TBs).
+    ldm = read_checkpoint(run["ldm"].checkpoint)
+    huge = tmp_path / "huge.safetensors"
+    config = dict(ldm.meta["config"], hidden_dims=[10_000_000, 10_000_000])
+    save_file(ldm.tensors, str(huge), metadata={METADATA_KEY: json.dumps(dict(ldm.meta, config=config))})
+    with pytest.raises(CrowdlensError, match="cannot be rebuilt.*widths"):
+        load_ldm(huge, policy=policy.checkpoint)
 
 
 class Stop(Exception):

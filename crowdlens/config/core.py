@@ -22,6 +22,21 @@ CONFIG_SCHEMA_VERSION = 1
 
 T = TypeVar("T")
 
+MAX_SEED = 2**63 - 1
+"""The largest episode or training seed: seeds are stored as Int64 (episode_seed columns)."""
+
+
+def check_seeds(first: int, count: int, name: str = "seed") -> None:
+    """Refuse seeds ``first`` … ``first + count − 1`` outside 0 … :data:`MAX_SEED`.
+
+    Raises:
+        ValueError: a negative seed, or one past :data:`MAX_SEED`.
+    """
+    if first < 0:
+        raise ValueError(f"{name} must be non-negative")
+    if first + max(count, 1) - 1 > MAX_SEED:
+        raise ValueError(f"{name} {first} with {count} episode(s) or member(s) passes the largest seed 2^63 − 1")
+
 
 def to_dict(cfg: Any) -> dict[str, Any]:
     """A config dataclass (or a mapping of them) as a plain nested dict."""

@@ -6,6 +6,7 @@ import typing
 from dataclasses import dataclass, field
 from typing import Literal
 
+from crowdlens.config.core import check_seeds
 from crowdlens.config.sim import SimConfig, SocialForceParams
 
 Expert = Literal["orca", "force"]
@@ -41,7 +42,6 @@ class GenerateConfig:
             raise ValueError(f"unknown expert {self.expert!r}; choose one of {', '.join(EXPERTS)}")
         if self.episodes < 1:
             raise ValueError("episodes must be at least 1")
-        if self.seed < 0:
-            raise ValueError("seed must be non-negative")
+        check_seeds(self.seed, self.episodes)
         if self.expert_safety_space < 0:
             raise ValueError("expert_safety_space must be non-negative")

@@ -10,6 +10,7 @@ import typing
 from dataclasses import dataclass, field
 from typing import Literal
 
+from crowdlens.config.core import check_seeds
 from crowdlens.config.sim import SimConfig
 
 RecordMode = Literal["all", "failures", "none"]
@@ -47,8 +48,7 @@ class EvalConfig:
     def __post_init__(self) -> None:
         if self.episodes < 1:
             raise ValueError("episodes must be at least 1")
-        if self.seed < 0:
-            raise ValueError("seed must be non-negative")
+        check_seeds(self.seed, self.episodes)
         if self.record not in RECORD_MODES:
             raise ValueError(f"record must be one of {', '.join(RECORD_MODES)}")
         if self.batch_size < 1 or self.ct_samples < 0 or self.threads < 1:
@@ -71,8 +71,7 @@ class SimulateConfig:
     def __post_init__(self) -> None:
         if self.episodes < 1 or self.batch_size < 1:
             raise ValueError("episodes and batch_size must be at least 1")
-        if self.seed < 0:
-            raise ValueError("seed must be non-negative")
+        check_seeds(self.seed, self.episodes)
 
 
 CALIBRATION_SEED = 200_000
@@ -105,8 +104,7 @@ class DetectorConfig:
     def __post_init__(self) -> None:
         if self.episodes < 2 or self.bootstrap < 1 or self.batch_size < 1:
             raise ValueError("episodes must be at least 2, bootstrap and batch_size positive")
-        if self.seed < 0:
-            raise ValueError("seed must be non-negative")
+        check_seeds(self.seed, self.episodes)
         if not self.horizons or min(self.horizons) < 1:
             raise ValueError("horizons must be positive step counts")
         if not 0.0 < self.recall <= 1.0:

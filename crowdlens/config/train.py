@@ -12,8 +12,27 @@ import typing
 from dataclasses import dataclass
 from typing import Literal
 
+from crowdlens.config.core import check_seeds
+
 EncoderKind = Literal["sarl", "gcn"]
 ENCODER_KINDS: tuple[str, ...] = typing.get_args(EncoderKind)
+
+
+MAX_WIDTH = 4096
+"""Largest layer width (units, features, bins) a config may ask for: a checkpoint whose JSON was
+edited to absurd sizes is refused before any memory is allocated for it."""
+MAX_DEPTH = 32
+"""Largest number of layers or blocks."""
+
+
+def _check_sizes(widths: dict[str, tuple[int, ...] | int], depths: dict[str, int]) -> None:
+    for name, value in widths.items():
+        values = value if isinstance(value, tuple) else (value,)
+        if len(values) > MAX_DEPTH or any(not 1 <= v <= MAX_WIDTH for v in values):
+            raise ValueError(f"{name} = {value!r}: widths must be in [1, {MAX_WIDTH}], at most {MAX_DEPTH} layers")
+    for name, depth in depths.items():
+        if not 1 <= depth <= MAX_DEPTH:
+            raise ValueError(f"{name} = {depth!r} must be in [1, {MAX_DEPTH}]")
 
 
 def _check_cadence(log_every: int, checkpoint_every: int) -> None:
@@ -82,6 +101,10 @@ class CQLConfig:
             raise ValueError("gamma must be in (0, 1]")
         if self.lr <= 0 or self.batch_size < 1 or self.n_steps < 1 or self.target_update_interval < 1:
             raise ValueError("lr, batch_size, n_steps and target_update_interval must be positive")
+        _check_sizes(
+            {"head_dims": self.head_dims, "sarl_attention_dims": self.sarl_attention_dims, "gcn_embed_dims": self.gcn_embed_dims},
+            {"gcn_layers": self.gcn_layers},
+        )
         _check_cadence(self.log_every, self.checkpoint_every)
 
 
@@ -133,6 +156,10 @@ class FlowConfig:
             raise ValueError("min_std must be positive and jitter non-negative")
         if self.num_layers < 1 or self.hidden_features < 1 or self.num_bins < 2:
             raise ValueError("num_layers, hidden_features must be positive and num_bins at least 2")
+        _check_sizes(
+            {"hidden_features": self.hidden_features, "num_bins": self.num_bins, "context_dim": self.context_dim},
+            {"num_layers": self.num_layers, "num_blocks": self.num_blocks},
+        )
         if self.tail_bound <= 0 or self.lr <= 0 or self.lr_final <= 0:
             raise ValueError("tail_bound, lr and lr_final must be positive")
         if not 0.0 < self.heldout_fraction < 1.0:
@@ -188,6 +215,7 @@ class LDMConfig:
             raise ValueError("the LDM needs at least one step")
         if self.label_clip_sigmas <= 0:
             raise ValueError("label_clip_sigmas must be positive")
+        _check_sizes({"hidden_dims": self.hidden_dims}, {})
         _check_cadence(self.log_every, self.checkpoint_every)
 
     @property
@@ -215,8 +243,8 @@ class TrainSettings:
     def __post_init__(self) -> None:
         if self.encoder not in ENCODER_KINDS:
             raise ValueError(f"unknown encoder {self.encoder!r}; choose one of {', '.join(ENCODER_KINDS)}")
-        if self.seed < 0 or self.ensemble_seed < 0:
-            raise ValueError("seeds must be non-negative")
+        check_seeds(self.seed, 1)
+        check_seeds(self.ensemble_seed, self.ensemble_members, "ensemble_seed")
         if self.ensemble_members < 1:
             raise ValueError("an ensemble needs at least one member")
         if self.threads is not None and self.threads < 1:

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import re
 import shutil
 import sys
 import tempfile
@@ -130,6 +131,22 @@ class ExportReport:
         }
 
 
+DATASET_ID = re.compile(r"(?:[A-Za-z0-9][A-Za-z0-9_.-]*/)*[A-Za-z0-9][A-Za-z0-9_.-]*-v\d+")
+"""Minari's ``[namespace/]name-v<version>``, each part a plain name (no ``..``, no absolute path)."""
+
+
+def check_dataset_id(dataset_id: str) -> None:
+    """Refuse an id that is not Minari's form or would leave the output directory when joined to it.
+
+    Raises:
+        CrowdlensError: the id is malformed.
+    """
+    if DATASET_ID.fullmatch(dataset_id) is None or any(part in (".", "..") for part in dataset_id.split("/")):
+        raise CrowdlensError(
+            f"dataset id {dataset_id!r} is not of the form [namespace/]name-v<version> (letters, digits, _ . -); e.g. crowdlens/circle4-v0"
+        )
+
+
 def default_dataset_id(loaded: LoadedDataset) -> str:
     """``crowdlens/<first file's stem>-v0`` (Minari's ``namespace/name-vN`` syntax)."""
     stem = "".join(c if c.isalnum() or c in "_" else "_" for c in loaded.files[0].path.stem)
@@ -174,6 +191,7 @@ def export_minari(
     sim = common_sim_config(loaded)
     episodes = split_episodes(loaded.transitions, observation)
     dataset_id = dataset_id or default_dataset_id(loaded)
+    check_dataset_id(dataset_id)
     root = Path(out_dir)
     final = root / dataset_id
     if final.exists():

@@ -25,6 +25,7 @@ from numpy.typing import NDArray
 
 from crowdlens.config import GenerateConfig, config_hash, to_dict, to_json
 from crowdlens.data.mcap_io import DatasetWriter
+from crowdlens.errors import CrowdlensError
 from crowdlens.provenance import atomic_path, build_manifest, file_sha256
 from crowdlens.seeding import episode_seeds
 from crowdlens.sim.actions import unit_action_table
@@ -148,6 +149,24 @@ class GenerateReport:
         }
 
 
+def refuse_foreign_target(path: Path) -> None:
+    """Refuse to replace anything at ``path`` but a crowdlens dataset (a user's file is never overwritten).
+
+    Raises:
+        CrowdlensError: ``path`` is a directory, a special file or a file that is not a crowdlens dataset.
+    """
+    from crowdlens.data.loader import read_info
+
+    if not os.path.lexists(path):
+        return
+    if not path.is_file() or path.is_symlink():
+        raise CrowdlensError(f"{path} exists and is not a regular file; choose another --out")
+    try:
+        read_info(path)
+    except CrowdlensError:
+        raise CrowdlensError(f"{path} exists and is not a crowdlens dataset; refusing to replace it (choose another --out)") from None
+
+
 def generate_dataset(
     path: str | os.PathLike[str],
     cfg: GenerateConfig,
@@ -160,7 +179,8 @@ def generate_dataset(
     """Simulate ``cfg.episodes`` demonstrations and write them to ``path`` (MCAP), atomically.
 
     Args:
-        path: output file; its directory is created. Replaced only when the new file is complete.
+        path: output file; its directory is created. Replaced only when the new file is complete,
+            and only if it is a crowdlens dataset (:func:`refuse_foreign_target`).
         cfg: what to generate.
         workers: processes per batch (1: this process).
         batch_size: episodes stepped together; each batch is written before the next starts.
@@ -171,6 +191,7 @@ def generate_dataset(
     Returns:
         Counts, hashes and timings.
     """
+    refuse_foreign_target(Path(path))
     seeds = episode_seeds(cfg.seed, cfg.episodes)
     outcomes = dict.fromkeys(OUTCOMES, 0)
     total_steps = 0

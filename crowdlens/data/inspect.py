@@ -12,7 +12,7 @@ from typing import Any
 import numpy as np
 
 from crowdlens.data.loader import DatasetInfo, StepColumns, decode_steps
-from crowdlens.data.mcap_io import OpenDataset, content_digest, open_dataset, read_topic
+from crowdlens.data.mcap_io import OpenDataset, check_data_crc, content_digest, open_dataset, read_topic
 from crowdlens.data.schema import (
     ENDING_EVENTS,
     EPISODE_TOPIC,
@@ -164,7 +164,9 @@ class ValidationReport:
 def validate_dataset(path: str | os.PathLike[str]) -> ValidationReport:
     """Check a dataset end to end; the first problem found is raised as a one-line ``CrowdlensError``.
 
-    Checks, in order: the file opens as a crowdlens dataset of this schema version; every
+    Checks, in order: the file opens as a crowdlens dataset of this schema version (its summary
+    CRC and metadata hash hold); the data section's CRC holds (every chunk, also the viewer
+    topics'); every
     message decodes; the metadata has its required keys and a generation config; within
     each episode the steps run 0, 1, … with no gap or repeat, every step but the last
     carries an action in [0, 81), the last is a final observation
@@ -173,6 +175,7 @@ def validate_dataset(path: str | os.PathLike[str]) -> ValidationReport:
     counts and the content hash match the messages.
     """
     with open_dataset(path) as dataset:
+        check_data_crc(dataset)
         steps = decode_steps(dataset)
         episodes = decode_episodes(dataset)
         digest = _content_hash(dataset)

@@ -59,6 +59,16 @@ def content_digest(*topic_digests: Any) -> str:
     return hashlib.sha256(b"".join(d.digest() for d in topic_digests)).hexdigest()
 
 
+METADATA_HASH_KEY = "metadata_sha256"
+
+
+def metadata_digest(record: Mapping[str, str]) -> str:
+    """sha256 of every other entry of the ``crowdlens.dataset`` record: the UTF-8 JSON of the
+    entries sorted by key, without whitespace (datasets/README.md, "Metadata hash")."""
+    body = {key: value for key, value in record.items() if key != METADATA_HASH_KEY}
+    return hashlib.sha256(json.dumps(body, sort_keys=True, separators=(",", ":"), ensure_ascii=False).encode()).hexdigest()
+
+
 def dt_ns(dt: float) -> int:
     """A simulation step (s) in integer nanoseconds, the unit of MCAP log times."""
     return int(round(dt * 1e9))
@@ -182,7 +192,9 @@ class DatasetWriter:
         from mcap.writer import LIBRARY_IDENTIFIER, Writer
         from mcap_protobuf.schema import register_schema
 
-        self._writer = Writer(stream)  # defaults on purpose: zstd chunks, all indexes, statistics, CRCs
+        # Defaults on purpose (zstd chunks, all indexes, statistics, chunk and summary CRCs), plus the
+        # data-section CRC, so `data validate` checks every byte, also of topics a reader skips.
+        self._writer = Writer(stream, enable_data_crcs=True)
         self._writer.start(profile="", library=f"crowdlens {__version__}; {LIBRARY_IDENTIFIER}")
         classes = message_classes()
         self._channels: dict[str, int] = {}
@@ -262,7 +274,7 @@ class DatasetWriter:
         """Write the ``crowdlens.dataset`` record (``metadata`` + counts + hash) and the summary.
 
         ``metadata`` must not set the keys the writer owns: ``schema_version``, ``episodes``,
-        ``transitions``, ``content_sha256``.
+        ``transitions``, ``content_sha256``, ``metadata_sha256``.
         """
         if self._finished:
             raise RuntimeError("finish() called twice")
@@ -274,10 +286,11 @@ class DatasetWriter:
             "transitions": str(transitions),
             "content_sha256": content_digest(*self._digests.values()),
         }
-        clash = set(owned) & set(metadata)
+        clash = (set(owned) | {METADATA_HASH_KEY}) & set(metadata)
         if clash:
             raise ValueError(f"metadata keys owned by the writer: {sorted(clash)}")
         record = {**owned, **metadata}
+        record[METADATA_HASH_KEY] = metadata_digest(record)
         self._writer.add_metadata(METADATA_NAME, dict(sorted(record.items())))
         self._writer.finish()  # type: ignore[no-untyped-call]  # mcap's Writer.finish is unannotated
         self._finished = True
@@ -323,6 +336,8 @@ def open_dataset(path: str | os.PathLike[str]) -> Iterator[OpenDataset]:
         raise CrowdlensError(f"{file}: no such file")
     if file.is_dir():
         raise CrowdlensError(f"{file}: is a directory, not an MCAP file")
+    if not file.is_file():  # a FIFO or device would block the first read forever
+        raise CrowdlensError(f"{file}: not a regular file (a pipe or device?); give an MCAP file")
     size = file.stat().st_size
     with open(file, "rb") as stream:
         if stream.read(len(MCAP_MAGIC)) != MCAP_MAGIC:
@@ -330,6 +345,7 @@ def open_dataset(path: str | os.PathLike[str]) -> Iterator[OpenDataset]:
         stream.seek(max(0, size - len(MCAP_MAGIC)))
         if size < 2 * len(MCAP_MAGIC) or stream.read(len(MCAP_MAGIC)) != MCAP_MAGIC:
             raise CrowdlensError(f"{file}: truncated MCAP file (no end magic); was the write interrupted?")
+        _check_summary_crc(file, stream, size)
         stream.seek(0)
         try:
             reader = make_reader(stream)
@@ -368,7 +384,76 @@ def open_dataset(path: str | os.PathLike[str]) -> Iterator[OpenDataset]:
             if schema is None or schema.name != schema_name or schema.encoding != "protobuf":
                 found = "none" if schema is None else f"{schema.encoding} {schema.name}"
                 raise CrowdlensError(f"{file}: {topic} has schema {found}, expected protobuf {schema_name}")
+        if metadata.get(METADATA_HASH_KEY) != metadata_digest(metadata):
+            raise CrowdlensError(
+                f"{file}: the '{METADATA_NAME}' record does not match its {METADATA_HASH_KEY} (edited, corrupt, or written by "
+                "an older crowdlens); regenerate the dataset"
+            )
         yield OpenDataset(path=file, stream=stream, reader=reader, metadata=metadata, schema_version=version, channels=channels)
+
+
+_FOOTER = 1 + 8 + 8 + 8 + 4  # opcode, length, summary_start, summary_offset_start, summary_crc
+_DATA_END = 1 + 8 + 4  # opcode, length, data_section_crc
+
+
+def _check_summary_crc(file: Path, stream: Any, size: int) -> None:
+    """Verify the footer's CRC of the summary section (chunk indexes, statistics, metadata index).
+
+    A flipped byte there would otherwise send the reader to wrong offsets or make it skip
+    chunks. A CRC of 0 means "not computed" (MCAP spec); crowdlens writers always compute it.
+
+    Raises:
+        CrowdlensError: a malformed footer or a summary that fails its CRC.
+    """
+    footer_at = size - len(MCAP_MAGIC) - _FOOTER
+    if footer_at < len(MCAP_MAGIC):
+        raise CrowdlensError(f"{file}: truncated MCAP file (no footer)")
+    stream.seek(footer_at)
+    footer = stream.read(_FOOTER)
+    if footer[0] != 0x02:
+        raise CrowdlensError(f"{file}: corrupt MCAP footer")
+    summary_start, _summary_offsets, crc = struct.unpack_from("<QQI", footer, 9)
+    if summary_start == 0 or crc == 0:
+        return
+    if not len(MCAP_MAGIC) <= summary_start <= footer_at:
+        raise CrowdlensError(f"{file}: corrupt MCAP footer (summary offset {summary_start} outside the file)")
+    stream.seek(summary_start)
+    body = stream.read(footer_at + _FOOTER - 4 - summary_start)
+    if zlib.crc32(body) != crc:
+        raise CrowdlensError(f"{file}: the MCAP summary fails its CRC check; the file is corrupt")
+
+
+def check_data_crc(dataset: OpenDataset) -> None:
+    """Verify the DataEnd record's CRC of the whole data section (every chunk and record, also
+    those of topics a reader skips). A CRC of 0 means "not computed".
+
+    Raises:
+        CrowdlensError: the data section fails its CRC.
+    """
+    file, stream = dataset.path, dataset.stream
+    size = file.stat().st_size
+    stream.seek(size - len(MCAP_MAGIC) - _FOOTER + 9)
+    (summary_start,) = struct.unpack("<Q", stream.read(8))
+    data_end_at = (summary_start or size - len(MCAP_MAGIC) - _FOOTER) - _DATA_END
+    if data_end_at < len(MCAP_MAGIC):
+        raise CrowdlensError(f"{file}: corrupt MCAP layout (no DataEnd record)")
+    stream.seek(data_end_at)
+    record = stream.read(_DATA_END)
+    if record[0] != 0x0F:
+        raise CrowdlensError(f"{file}: corrupt MCAP layout (no DataEnd record before the summary)")
+    (crc,) = struct.unpack_from("<I", record, 9)
+    if crc == 0:
+        return
+    stream.seek(0)
+    running, left = 0, data_end_at
+    while left:
+        block = stream.read(min(left, 1 << 24))
+        if not block:
+            raise CrowdlensError(f"{file}: truncated MCAP data section")
+        running = zlib.crc32(block, running)
+        left -= len(block)
+    if running != crc:
+        raise CrowdlensError(f"{file}: the MCAP data section fails its CRC check; the file is corrupt")
 
 
 def _reason(exc: BaseException) -> str:
@@ -384,6 +469,8 @@ def metadata_json(metadata: Mapping[str, str], key: str) -> Any:
         raise CrowdlensError(f"'{METADATA_NAME}' has no valid JSON under {key!r}") from None
 
 
+MAX_CHUNK_BYTES = 1 << 30
+"""Largest decompressed chunk a reader accepts (crowdlens writes chunks of a few MB)."""
 _MESSAGE_OPCODE = 0x05
 _MESSAGE_INDEX_OPCODE = 0x07
 _RECORD_HEADER = 9  # opcode u8 + content length u64
@@ -439,8 +526,8 @@ def read_topic(dataset: OpenDataset, topic: str) -> MessageBlock:
             offsets = _scan_offsets(dataset, data, channel_id)
         chunk = np.frombuffer(data, dtype=np.uint8)
         if len(offsets):
-            if int(offsets.max()) + _RECORD_HEADER + _MESSAGE_HEADER > len(data):
-                raise CrowdlensError(f"{dataset.path}: message index points past its chunk")
+            if int(offsets.min()) < 0 or int(offsets.max()) + _RECORD_HEADER + _MESSAGE_HEADER > len(data):
+                raise CrowdlensError(f"{dataset.path}: message index points outside its chunk")
             header = chunk[offsets[:, None] + np.arange(_RECORD_HEADER + 2)]  # opcode, length, channel id
             lengths = np.ascontiguousarray(header[:, 1:9]).view("<u8").ravel().astype(np.int64)
             channels = np.ascontiguousarray(header[:, 9:11]).view("<u2").ravel()
@@ -458,16 +545,29 @@ def read_topic(dataset: OpenDataset, topic: str) -> MessageBlock:
         stops = np.cumsum(np.asarray(lengths_list, dtype=np.int64))
         pieces, starts, ends = payloads, [stops - np.asarray(lengths_list, dtype=np.int64)], [stops]
     empty = np.zeros(0, dtype=np.int64)
-    return MessageBlock(
+    block = MessageBlock(
         data=b"".join(pieces),
         starts=np.concatenate(starts) if starts else empty,
         ends=np.concatenate(ends) if ends else empty,
     )
+    # An index that skips a chunk (a flipped byte in a ChunkIndex) would silently drop messages:
+    # the statistics record says how many there are.
+    stats = summary.statistics
+    expected = None if stats is None else stats.channel_message_counts.get(channel_id)
+    if expected is None:
+        raise CrowdlensError(f"{dataset.path}: no message count for {topic} in the summary; not written by crowdlens, or corrupt")
+    if len(block) != expected:
+        raise CrowdlensError(
+            f"{dataset.path}: read {len(block)} of the {expected} {topic} messages its summary counts; the file's index is corrupt"
+        )
+    return block
 
 
 def _message_index(dataset: OpenDataset, offset: int, channel_id: int) -> NDArray[np.int64]:
     """Offsets of one channel's messages in a decompressed chunk, from its MessageIndex record."""
     stream = dataset.stream
+    if not 0 <= offset < dataset.path.stat().st_size:
+        raise CrowdlensError(f"{dataset.path}: message index offset {offset} outside the file")
     stream.seek(offset)
     head = stream.read(_RECORD_HEADER + 6)
     if len(head) < _RECORD_HEADER + 6 or head[0] != _MESSAGE_INDEX_OPCODE:
@@ -499,9 +599,16 @@ def _chunk_bytes(dataset: OpenDataset, index: Any) -> bytes:
     from mcap.data_stream import ReadDataStream
     from mcap.records import Chunk
 
+    size = dataset.path.stat().st_size
+    if not 0 <= index.chunk_start_offset < size or not 0 <= index.chunk_length <= size:
+        raise CrowdlensError(f"{dataset.path}: chunk index points outside the file")
     try:
         dataset.stream.seek(index.chunk_start_offset + _RECORD_HEADER)
         chunk = Chunk.read(ReadDataStream(dataset.stream))
+        if chunk.uncompressed_size > MAX_CHUNK_BYTES:
+            raise CrowdlensError(
+                f"{dataset.path}: chunk at byte {index.chunk_start_offset} claims {chunk.uncompressed_size} bytes (corrupt)"
+            )
         if chunk.compression == "zstd":
             import zstandard
 

@@ -20,6 +20,7 @@ The CLI, sweeps, the pipeline and the report all go through these specs.
 from __future__ import annotations
 
 import dataclasses
+import math
 import typing
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -146,6 +147,11 @@ class CQLLDM(MethodSpec):
     fallback: SocialForceParams = field(default_factory=SocialForceParams)
     """Gains of the social-force fallback."""
 
+    def __post_init__(self) -> None:
+        # A NaN k makes every comparison with δ false: the gate would silently never act.
+        if not math.isfinite(self.k):
+            raise ValueError(f"k must be a finite number, got {self.k}")
+
     def thresholds(self, models: Models) -> Thresholds:
         assert models.ldm is not None
         return Thresholds(k=self.k, delta=models.ldm.stats.threshold(self.k))
@@ -194,6 +200,8 @@ class CQLESMNE(MethodSpec):
     def __post_init__(self) -> None:
         if not 0.0 <= self.novelty_quantile <= 1.0:
             raise ValueError("novelty_quantile must be in [0, 1]")
+        if self.novelty_threshold is not None and not (math.isfinite(self.novelty_threshold) and self.novelty_threshold >= 0):
+            raise ValueError(f"the novelty threshold must be a finite number ≥ 0, got {self.novelty_threshold}")
 
     def threshold(self, ensemble: LoadedEnsemble) -> float:
         """The absolute novelty threshold."""

@@ -27,7 +27,7 @@ from crowdlens.eval.detectors import auroc, average_precision, bootstrap, collis
 from crowdlens.eval.metrics import MANIFEST_KEY, write_parquet_atomic
 from crowdlens.eval.probe import DetectorProbe
 from crowdlens.experiments.evaluate import check_seed_overlap
-from crowdlens.provenance import build_manifest
+from crowdlens.provenance import build_manifest, staging_prefix
 from crowdlens.seeding import episode_seeds, named_rng
 from crowdlens.sim.dynamics import Event
 from crowdlens.sim.rollout import run_batch_traced
@@ -198,7 +198,7 @@ def benchmark_detectors(
     manifest = build_manifest(kind="detectors", config=identity, config_hash=config_hash(identity), seed=cfg.seed, inputs=inputs)
     metadata = {MANIFEST_KEY: json.dumps(manifest, sort_keys=True)}
     final.parent.mkdir(parents=True, exist_ok=True)
-    staging = Path(tempfile.mkdtemp(prefix=f".{final.name}.", suffix=".part", dir=final.parent))
+    staging = Path(tempfile.mkdtemp(prefix=staging_prefix(final.name), suffix=".part", dir=final.parent))
     try:
         write_parquet_atomic(scores, staging / "scores.parquet", metadata)
         write_parquet_atomic(results, staging / "detectors.parquet", metadata)

@@ -37,7 +37,7 @@ from crowdlens.eval.metrics import (
 )
 from crowdlens.eval.records import EvalEpisode
 from crowdlens.eval.runner import RunResult, run_method
-from crowdlens.provenance import build_manifest
+from crowdlens.provenance import build_manifest, staging_prefix
 from crowdlens.seeding import episode_seeds
 from crowdlens.sim.observe import position, radius
 from crowdlens.train.checkpoint import Checkpoint
@@ -195,7 +195,7 @@ def evaluate(
     metadata = {MANIFEST_KEY: json.dumps(manifest, sort_keys=True)}
 
     final.parent.mkdir(parents=True, exist_ok=True)
-    staging = Path(tempfile.mkdtemp(prefix=f".{final.name}.", suffix=".part", dir=final.parent))
+    staging = Path(tempfile.mkdtemp(prefix=staging_prefix(final.name), suffix=".part", dir=final.parent))
     try:
         start = time.perf_counter()
         recorded = _recorded(result.episodes, cfg.record)
@@ -248,7 +248,15 @@ def evaluate(
         manifest["timings"] = timings
         manifest["crowdlens_version"] = __version__
         (staging / "manifest.json").write_text(json.dumps(manifest, indent=2, sort_keys=True) + "\n")
-        staging.rename(final)
+        try:
+            staging.rename(final)
+        except OSError:
+            if not final.exists():
+                raise
+            # Another run finished the same directory while this one ran: keep its complete result.
+            raise CrowdlensError(
+                f"{final} was written by another run while this one ran; that run's results are kept and this one's discarded"
+            ) from None
     except BaseException:
         shutil.rmtree(staging, ignore_errors=True)
         raise

@@ -2,21 +2,27 @@
 
 A cell's directory appears only when the cell is complete (``evaluate`` renames a staging
 directory into place), so a rerun skips finished cells and redoes an interrupted one after
-removing its leftover staging directory.
+removing its leftover staging directory. A finished cell is reused only when its manifest
+names the same configuration (config hash) and the same checkpoints (sha256) as the cell
+requested; a sweep rerun with other episodes, seeds, thresholds or models refuses before any
+work, naming the cells that differ, or recomputes them with ``overwrite``.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import json
 import shutil
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from crowdlens.config import SCENARIOS, EvalConfig, is_scenario
+from crowdlens.config import SCENARIOS, EvalConfig, config_hash, is_scenario
+from crowdlens.errors import CrowdlensError
 from crowdlens.eval.methods import CQLESMNE, CQLLDM, CheckpointPaths, MethodSpec, method_spec
-from crowdlens.experiments.evaluate import evaluate
+from crowdlens.experiments.evaluate import evaluate, run_config
+from crowdlens.provenance import file_sha256, remove_stale_staging
 
 
 @dataclass(frozen=True, slots=True)
@@ -76,11 +82,9 @@ def grid(base: EvalConfig, *, methods: Sequence[MethodSpec], scenarios: Sequence
 
 
 def remove_interrupted(out_dir: Path) -> list[Path]:
-    """Delete staging directories left by interrupted cells; returns what was removed."""
-    leftovers = sorted(p for p in out_dir.glob(".*.part") if p.is_dir())
-    for path in leftovers:
-        shutil.rmtree(path)
-    return leftovers
+    """Delete staging directories that interrupted cells left (their process is gone; a run
+    still writing beside this one keeps its own); returns what was removed."""
+    return remove_stale_staging(out_dir)
 
 
 def needed_paths(method: MethodSpec, paths: CheckpointPaths) -> CheckpointPaths:
@@ -88,23 +92,56 @@ def needed_paths(method: MethodSpec, paths: CheckpointPaths) -> CheckpointPaths:
     return CheckpointPaths(**{role: getattr(paths, role) if role in method.needs else None for role in ("policy", "ldm", "ensemble")})
 
 
+def stale_reason(cell: SweepCell, paths: CheckpointPaths, directory: Path) -> str | None:
+    """Why the finished cell in ``directory`` is not ``cell`` with ``paths`` (None: it is)."""
+    try:
+        manifest = json.loads((directory / "manifest.json").read_text())
+    except (OSError, ValueError):
+        return "no readable manifest.json"
+    if manifest.get("config_hash") != config_hash(run_config(cell.method, cell.cfg)):
+        return "another configuration (episodes, seed, environment or method parameters)"
+    given = needed_paths(cell.method, paths)
+    wanted = {p.name: file_sha256(p) for role in cell.method.needs if (p := getattr(given, role)) is not None}
+    if manifest.get("inputs", {}) != wanted:
+        return "other checkpoints"
+    return None
+
+
 def run_sweep(
     cells: Sequence[SweepCell],
     paths: CheckpointPaths,
     out_dir: str | Path,
     *,
+    overwrite: bool = False,
     on_cell: Callable[[SweepCell, bool], None] | None = None,
 ) -> list[Path]:
     """Evaluate every cell not already finished under ``out_dir``; returns the cell directories.
 
     ``on_cell(cell, skipped)`` is called after each cell.
+
+    Raises:
+        CrowdlensError: a finished cell was made with another configuration or other
+            checkpoints (checked for every cell before any work) and ``overwrite`` is False.
     """
     root = Path(out_dir)
+    stale = {}
+    for cell in cells:
+        target = root / cell.name
+        if target.exists() and (reason := stale_reason(cell, paths, target)) is not None:
+            stale[cell.name] = reason
+    if stale and not overwrite:
+        first, reason = next(iter(stale.items()))
+        more = f" and {len(stale) - 1} more" if len(stale) > 1 else ""
+        raise CrowdlensError(
+            f"{root} holds cell {first}{more} made with {reason}; choose another --out, or pass --overwrite to recompute them"
+        )
     root.mkdir(parents=True, exist_ok=True)
     remove_interrupted(root)
     done = []
     for cell in cells:
         target = root / cell.name
+        if cell.name in stale:
+            shutil.rmtree(target)
         skipped = target.exists()
         if not skipped:
             evaluate(cell.method, cell.cfg, needed_paths(cell.method, paths), target)

@@ -35,6 +35,7 @@ from matplotlib.figure import Figure
 from crowdlens.errors import CrowdlensError
 from crowdlens.protocol import paper
 from crowdlens.protocol.cells import Cell
+from crowdlens.provenance import staging_prefix
 from crowdlens.report.detectors import detectors_section
 from crowdlens.report.fig3 import FIG3_PNG, SettingResult, fig3_findings, fig3_panels, fig3_results, fig3_speedups, fig3_table
 from crowdlens.report.load import Metrics, infer_cells, load_run, novelty_thresholds_of, results_by_cell
@@ -77,7 +78,7 @@ def _replace_dir(staging: Path, final: Path) -> None:
     """Move the finished ``staging`` directory to ``final``, replacing a previous report."""
     old = None
     if final.exists():
-        old = Path(tempfile.mkdtemp(prefix=f".{final.name}.", suffix=".old", dir=final.parent))
+        old = Path(tempfile.mkdtemp(prefix=staging_prefix(final.name), suffix=".old", dir=final.parent))
         os.replace(final, old / final.name)
     os.replace(staging, final)
     if old is not None:
@@ -125,7 +126,7 @@ def build_report(
     results = results_by_cell(data.summary, data.per_seed)
 
     final.parent.mkdir(parents=True, exist_ok=True)
-    staging = Path(tempfile.mkdtemp(prefix=f".{final.name}.", suffix=".part", dir=final.parent))
+    staging = Path(tempfile.mkdtemp(prefix=staging_prefix(final.name), suffix=".part", dir=final.parent))
     try:
         table1 = compare(paper.TABLE_I, layout, results)
         table2 = compare(paper.TABLE_II, layout, results)

@@ -15,7 +15,11 @@ Choices the paper leaves open (documented in the README as well):
   the human never moves.
 * Rejection: a new agent whose start or goal is closer than r_i + r_j + margin to any placed
   agent's start or goal is redrawn (at most ``MAX_ATTEMPTS`` candidates per agent). The robot
-  is placed first and never redrawn.
+  is placed first and never redrawn. Sequential placement can jam in a crowded layout (street
+  with 10+ humans: the agents placed first leave no gap for the next one); then the episode's
+  humans are placed again from scratch, from further draws of the same Generator, up to
+  ``RESTARTS`` times, so the episode is still a function of its seed alone. Only a layout that
+  jams every time is an error.
 """
 
 from __future__ import annotations
@@ -31,6 +35,14 @@ from crowdlens.errors import CrowdlensError
 
 MAX_ATTEMPTS = 10_000
 BLOCK = 16
+RESTARTS = 200
+"""Fresh placements of a jammed episode's humans before the layout is declared too crowded."""
+RESTART_ATTEMPTS = 256
+"""Candidates per agent within one restart (a jam is cheaper to restart than to wait out)."""
+
+
+class _Jammed(Exception):
+    """No candidate of the budget fits: the agents placed so far leave no room."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -108,6 +120,7 @@ def sample_episodes(cfg: SimConfig, rngs: Sequence[np.random.Generator]) -> list
         static[:, 1:] = attrs[:, 1, 1:] < cfg.static_probability
     starts = np.zeros((n_eps, n_agents, 2))
     goals = np.zeros((n_eps, n_agents, 2))
+    jammed: set[int] = set()
     if cfg.robot_start == "fixed":
         starts[:, 0] = (0.0, -cfg.circle_radius)
         goals[:, 0] = (0.0, cfg.circle_radius)
@@ -123,7 +136,14 @@ def sample_episodes(cfg: SimConfig, rngs: Sequence[np.random.Generator]) -> list
         rows = np.arange(n_eps)
         starts[:, agent], goals[:, agent] = cand_starts[rows, first], cand_goals[rows, first]
         for e in np.flatnonzero(~valid.any(axis=1)):
-            starts[e, agent], goals[e, agent] = _redraw(cfg, agent, static[e, agent], rngs[int(e)], placed[e], min_gap[e])
+            if e in jammed:
+                continue
+            try:
+                starts[e, agent], goals[e, agent] = _redraw(cfg, agent, static[e, agent], rngs[int(e)], placed[e], min_gap[e], MAX_ATTEMPTS)
+            except _Jammed:
+                jammed.add(int(e))
+    for index in sorted(jammed):  # only episodes that would otherwise fail: every other episode is unchanged
+        starts[index, 1:], goals[index, 1:] = _restart(cfg, rngs[index], static[index], radii[index], starts[index, 0], goals[index, 0])
     return [EpisodeInit(starts=starts[e], goals=goals[e], radii=radii[e], v_pref=v_pref[e], static=static[e]) for e in range(n_eps)]
 
 
@@ -144,18 +164,76 @@ def _redraw(
     rng: np.random.Generator,
     placed: NDArray[np.float64],
     min_gap: NDArray[np.float64],
+    attempts: int,
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """Further candidate blocks for one agent of one episode until one fits."""
-    for _ in range(MAX_ATTEMPTS // BLOCK):
+    """Further candidate blocks for one agent of one episode until one fits.
+
+    Raises:
+        _Jammed: none of ``attempts`` candidates fits.
+    """
+    for _ in range(max(attempts // BLOCK, 1)):
         uniforms = rng.random((1, BLOCK, N_UNIFORMS))
         starts, goals = _candidates(cfg, agent, np.array([static]), uniforms)
         valid = _valid(starts, goals, placed[None], min_gap[None])[0]
         if valid.any():
             first = int(np.argmax(valid))
             return starts[0, first], goals[0, first]
-    raise CrowdlensError(f"could not place {cfg.n_humans} humans in scenario {cfg.scenario!r} without overlap; use fewer humans")
+    raise _Jammed
+
+
+def _restart(
+    cfg: SimConfig,
+    rng: np.random.Generator,
+    static: NDArray[np.bool_],
+    radii: NDArray[np.float64],
+    robot_start: NDArray[np.float64],
+    robot_goal: NDArray[np.float64],
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Place every human of one jammed episode again, from scratch (the robot stays).
+
+    Returns:
+        (N, 2) starts and goals of the humans.
+
+    Raises:
+        CrowdlensError: every one of ``RESTARTS`` placements jammed: the layout is too crowded.
+    """
+    n_agents = 1 + cfg.n_humans
+    for _ in range(RESTARTS):
+        starts, goals = np.zeros((n_agents, 2)), np.zeros((n_agents, 2))
+        starts[0], goals[0] = robot_start, robot_goal
+        try:
+            for agent in range(1, n_agents):
+                placed = np.concatenate([starts[:agent], goals[:agent]])
+                min_gap = np.concatenate([radii[:agent], radii[:agent]]) + radii[agent] + cfg.spawn_margin
+                starts[agent], goals[agent] = _redraw(cfg, agent, bool(static[agent]), rng, placed, min_gap, RESTART_ATTEMPTS)
+        except _Jammed:
+            continue
+        return starts[1:], goals[1:]
+    raise CrowdlensError(
+        f"could not place {cfg.n_humans} humans in scenario {cfg.scenario!r} without overlap in {RESTARTS} tries; "
+        "use fewer humans, a smaller spawn_margin or a larger scenario"
+    )
 
 
 def sample_episode(cfg: SimConfig, rng: np.random.Generator) -> EpisodeInit:
     """The initial conditions of one episode (same as its row in ``sample_episodes``)."""
     return sample_episodes(cfg, [rng])[0]
+
+
+LAYOUT_PROBES = 16
+"""Episodes :func:`check_layout` places to tell a feasible crowd from one that jams."""
+
+
+def check_layout(cfg: SimConfig) -> None:
+    """Refuse, before any episode, a crowd too dense for the scenario to place.
+
+    Places the humans of ``LAYOUT_PROBES`` episodes (seeds of a stream of their own, never an
+    episode's); a layout that jams in every restart of any of them is refused here, so that a
+    Gymnasium env fails at construction rather than at some later seed. Measured: street
+    with 11 humans places all of 300 episode seeds; with 12 most of them jam.
+
+    Raises:
+        CrowdlensError: the crowd does not fit.
+    """
+    rngs = [np.random.default_rng([0x1A70, index]) for index in range(LAYOUT_PROBES)]
+    sample_episodes(cfg, rngs)

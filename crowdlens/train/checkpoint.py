@@ -17,6 +17,8 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
+import pickle
+import re
 import shutil
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -180,6 +182,10 @@ class ResumeState:
     extra: dict[str, Any]
 
 
+OPTIMIZER_FILE = re.compile(r"optimizer-\d+\.pt")
+"""The only names a resume header may give its optimizer file."""
+
+
 def save_resume_state(
     directory: str | Path,
     *,
@@ -222,17 +228,25 @@ def load_resume_state(directory: str | Path, *, fingerprint: str) -> ResumeState
     state_file = root / STATE_FILE
     if not state_file.is_file():
         return None
+    unreadable = f"the resume state in {root} is unreadable; delete it or run without --resume"
     try:
         with safe_open(str(state_file), framework="pt") as handle:
             header = json.loads((handle.metadata() or {})[METADATA_KEY])
             tensors = {name: handle.get_tensor(name) for name in handle.keys()}  # noqa: SIM118
-        optimizer = torch.load(root / header["optimizer_file"], weights_only=True)
     except (SafetensorError, OSError, KeyError, ValueError, RuntimeError) as error:
-        raise CrowdlensError(f"the resume state in {root} is unreadable; delete it or run without --resume") from error
+        raise CrowdlensError(unreadable) from error
     if header.get("fingerprint") != fingerprint or header.get("schema_version") != CHECKPOINT_SCHEMA_VERSION:
         raise CrowdlensError(
             f"the resume state in {root} belongs to another run (config, seed, data or parents differ); delete it or run without --resume"
         )
+    # The header names a file of this directory only: never a path (absolute or ../) read from a file.
+    optimizer_file = header.get("optimizer_file")
+    if not isinstance(optimizer_file, str) or OPTIMIZER_FILE.fullmatch(optimizer_file) is None:
+        raise CrowdlensError(f"the resume state in {root} names an optimizer file outside it; delete it or run without --resume")
+    try:
+        optimizer = torch.load(root / optimizer_file, weights_only=True)
+    except (OSError, ValueError, RuntimeError, pickle.UnpicklingError) as error:  # weights_only refuses any pickled object
+        raise CrowdlensError(unreadable) from error
     rows = [(int(s), str(n), float(v)) for s, n, v in header["rows"]]
     return ResumeState(step=int(header["step"]), tensors=tensors, optimizer=optimizer, rows=rows, extra=header["extra"])
 

@@ -22,6 +22,8 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import os
+import shutil
 import time
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -32,6 +34,7 @@ import torch
 from torch import Tensor
 
 from crowdlens.config import config_hash, to_dict
+from crowdlens.errors import CrowdlensError
 from crowdlens.provenance import build_manifest
 from crowdlens.train.artifacts import CheckpointMeta, Parent
 from crowdlens.train.checkpoint import (
@@ -150,6 +153,46 @@ class TrainResult:
         out["wall_time_s"] = round(self.wall_time_s, 1)
         out["checkpoint"] = str(self.checkpoint)
         return out
+
+
+TRAINING_OUTPUTS = ("*.safetensors", "metrics.parquet", "train.rrd", RESUME_DIR)
+"""What a training writes into its run directory (glob patterns): all ``overwrite`` may remove."""
+
+
+def claim_out_dir(out_dir: str | Path, *, resume: bool, overwrite: bool) -> Path:
+    """Make ``out_dir`` ready for a training, before any work, without touching what it did not write.
+
+    An existing non-empty directory is refused unless ``resume`` (continue the training in it)
+    or ``overwrite`` (remove the files a training writes, :data:`TRAINING_OUTPUTS`, and keep
+    everything else). The nearest existing directory on the path is checked for writing (nothing
+    is created here), so an unwritable path fails now rather than at the final save.
+
+    Raises:
+        CrowdlensError: the path is a file, the directory holds files and neither flag is
+            given, or it cannot be written.
+    """
+    out = Path(out_dir)
+    if out.exists() and not out.is_dir():
+        raise CrowdlensError(f"{out} exists and is not a directory; choose another --out")
+    if out.is_dir() and any(out.iterdir()) and not resume:
+        if not overwrite:
+            raise CrowdlensError(
+                f"{out} is not empty; pass --resume to continue the training in it, --overwrite to replace its "
+                "training files, or choose another --out"
+            )
+        for pattern in TRAINING_OUTPUTS:
+            for path in out.glob(pattern):
+                shutil.rmtree(path) if path.is_dir() else path.unlink()
+    # Probe without creating anything: a command that fails later leaves no empty directory behind.
+    ancestor = out
+    while not ancestor.exists() and ancestor != ancestor.parent:
+        ancestor = ancestor.parent
+    if not ancestor.is_dir():
+        raise CrowdlensError(f"cannot write to {out}: {ancestor} is not a directory")
+    read_only = bool(os.statvfs(ancestor).f_flag & os.ST_RDONLY)
+    if read_only or not os.access(ancestor, os.W_OK | os.X_OK):
+        raise CrowdlensError(f"cannot write to {out}: {ancestor} is not writable")
+    return out
 
 
 class TrainingRun:

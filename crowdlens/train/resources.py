@@ -20,6 +20,8 @@ from pathlib import Path
 
 import torch
 
+from crowdlens.provenance import pid_alive
+
 LEASE_DIR_NAME = f"crowdlens-cores-{os.getuid()}"
 
 
@@ -29,16 +31,6 @@ def usable_cores() -> int:
         return len(os.sched_getaffinity(0))
     except AttributeError:  # not on Linux
         return os.cpu_count() or 1
-
-
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
 
 
 def _lease_dir() -> Path:
@@ -57,7 +49,7 @@ def leased_elsewhere(lease_dir: Path | None = None) -> int:
             continue
         if pid == os.getpid():
             continue
-        if _alive(pid):
+        if pid_alive(pid):
             total += threads
         else:
             path.unlink(missing_ok=True)

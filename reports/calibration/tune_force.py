@@ -26,7 +26,7 @@ from typing import Any
 
 from crowdlens.config import CALIBRATION_SEED, SimConfig, SocialForceParams
 from crowdlens.eval.methods import Force, Models
-from crowdlens.eval.metrics import episodes_frame, summarize
+from crowdlens.eval.metrics import RunKeys, episodes_frame, summarize
 from crowdlens.eval.runner import run_method
 from crowdlens.seeding import episode_seeds
 
@@ -41,7 +41,7 @@ def measure(params: SocialForceParams, episodes: int) -> dict[str, Any]:
         sim = SimConfig(n_humans=n)
         method = Force(social_force=params)
         result = run_method(sim, method.name, method.controller(Models(), sim), episode_seeds(CALIBRATION_SEED, episodes), ct_samples=0)
-        frame = episodes_frame(result.episodes, run_id="tune", encoder=None, scenario="circle", humans=n, k=None, novelty_threshold=None)
+        frame = episodes_frame(result.episodes, RunKeys(run_id="tune", method=method.name, encoder=None, scenario="circle", humans=n))
         s = summarize(frame).row(0, named=True)
         row[f"sr{n}"], row[f"cr{n}"], row[f"rt{n}"] = s["success_rate"], s["collision_rate"], s["nav_time_s"]
     row["qualifies"] = (
