@@ -218,7 +218,11 @@ def generate_dataset(
             t1 = time.perf_counter()
             totals = writer.finish(dataset_metadata(cfg))
             write_s += time.perf_counter() - t1
+        sha256, inode = file_sha256(tmp), os.stat(tmp).st_ino
     final = Path(path)
+    if os.stat(final).st_ino != inode:
+        # Another generate renamed its file into place after ours: report nothing that is not on disk.
+        raise CrowdlensError(f"another run replaced {final} while this one finished; its file is kept, this one's is gone")
     return GenerateReport(
         path=final,
         episodes=totals.episodes,
@@ -226,7 +230,7 @@ def generate_dataset(
         outcomes=outcomes,
         mean_length=total_steps / max(1, totals.episodes),
         content_sha256=totals.content_sha256,
-        file_sha256=file_sha256(final),
+        file_sha256=sha256,
         size_bytes=final.stat().st_size,
         config_hash=config_hash(cfg),
         simulate_s=simulate_s,
