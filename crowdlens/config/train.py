@@ -53,8 +53,13 @@ class CQLConfig:
     y = r + γ^(dt·v_pref) · Q_targ(s', argmax_a' Q(s', a')) · (1 − terminal)  (Double DQN).
     """
 
-    alpha: float = 0.1
-    """Weight of the conservative term [P §IV.F]. The reward scale fixes its effective strength."""
+    alpha: float = 0.3
+    """Weight of the conservative term; the paper's is 0.1 [P §IV.F] (``--set alpha=0.1``). The
+    reward scale fixes its effective strength: at 0.1, Q on the data's actions reached 1.77, above
+    the largest return (1). Chosen on calibration seeds (reports/calibration/cql_grid.md: SARL,
+    training seeds 10–12, 500 calibration episodes from 200000): SR 0.845 ± 0.023 / CR 0.152 at
+    0.3 against 0.724 ± 0.089 / 0.255 at 0.1, 0.783 / 0.216 at 1.0, 0.777 / 0.220 at 0.3 with
+    20,000 steps [MEAS]."""
     gamma: float = 0.9
     """Discount per second of travel at v_pref: the step discount is gamma^(dt·v_pref) [P eq. 1, CN]."""
     lr: float = 3e-4

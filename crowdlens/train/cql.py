@@ -9,7 +9,7 @@ For a batch of transitions (s, a, r, s', terminal) with per-step discount γ_s =
     y      = r + γ_s · Q_θ̄(s', a*) · (1 − terminal)                 (target net θ̄; timeouts bootstrap)
     L_td   = mean Huber_δ(Q_θ(s, a) − y)
     gap    = mean[logsumexp_a Q_θ(s, a) − Q_θ(s, a_data)]           (≥ 0)
-    loss   = L_td + α · gap                                          (α = 0.1 [P])
+    loss   = L_td + α · gap                                          (α = 0.3; the paper: 0.1)
 
 The paper writes E_{a∼π} inside the conservative term; CQL(H) and every reference
 implementation use the dataset action, and so does this module. The target net is a hard copy
