@@ -26,13 +26,17 @@ from pathlib import Path
 
 import polars as pl
 
-from crowdlens.config import SimConfig
-from crowdlens.experiments.evaluate import Checkpoints, EvalConfig, evaluate
-from crowdlens.experiments.pipeline import Pipeline, quickstart_config
+from crowdlens.config import EvalConfig, SimConfig, quickstart_config
+from crowdlens.eval.methods import CheckpointPaths, method_spec
+from crowdlens.experiments.evaluate import evaluate
+from crowdlens.experiments.pipeline import Pipeline
+
+SEED_MODELS = Path("models") / "s0"
+"""The first training seed's models in a quickstart or reproduce run directory."""
 
 
 def models(run: Path | None, scratch: Path) -> Path:
-    if run is not None and (run / "models" / "sarl-ldm" / "ldm.safetensors").exists():
+    if run is not None and (run / SEED_MODELS / "sarl-ldm" / "ldm.safetensors").exists():
         return run
     root = scratch / "tiny"
     Pipeline(quickstart_config(tiny=True), root).run(report=False)
@@ -48,17 +52,17 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         scratch = Path(tmp)
         root = models(args.run, scratch)
-        policy = root / "models" / "sarl" / "policy.safetensors"
-        ldm = root / "models" / "sarl-ldm" / "ldm.safetensors"
+        policy = root / SEED_MODELS / "sarl" / "policy.safetensors"
+        ldm = root / SEED_MODELS / "sarl-ldm" / "ldm.safetensors"
         results = []
         for method, paths in (
-            ("cql-ldm", Checkpoints(policy=policy, ldm=ldm)),
-            ("cql", Checkpoints(policy=policy)),
-            ("force", Checkpoints()),
+            ("cql-ldm", CheckpointPaths(policy=policy, ldm=ldm)),
+            ("cql", CheckpointPaths(policy=policy)),
+            ("force", CheckpointPaths()),
         ):
-            cfg = EvalConfig(method=method, sim=SimConfig(n_humans=4), episodes=args.episodes, record="all")
+            cfg = EvalConfig(sim=SimConfig(n_humans=4), episodes=args.episodes, record="all")
             start = time.perf_counter()
-            outcome = evaluate(cfg, paths, scratch / f"eval-{method}")
+            outcome = evaluate(method_spec(method), cfg, paths, scratch / f"eval-{method}")
             wall = time.perf_counter() - start
             summary = outcome.summary.row(0, named=True)
             episodes = pl.read_parquet(scratch / f"eval-{method}" / "episodes.parquet")

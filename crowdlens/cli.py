@@ -520,11 +520,13 @@ def sweep(
     overwrite: Annotated[
         bool, typer.Option("--overwrite", help="Recompute finished cells made with another configuration or other checkpoints.")
     ] = False,
+    workers: Annotated[int, typer.Option(min=1, help="Processes that evaluate cells side by side (one torch thread each).")] = 1,
     json_output: Annotated[bool, typer.Option("--json", help="Print the summary as a JSON list of rows.")] = False,
 ) -> None:
     """Evaluate a grid of cells (resumable: finished cells of the same configuration are skipped), then print the summary."""
     from crowdlens.config import SCENARIOS
-    from crowdlens.eval.metrics import format_summary, summary_records, summary_table
+    from crowdlens.eval.metrics import format_summary, summary_records
+    from crowdlens.experiments.summary import summary_by_run
     from crowdlens.experiments.sweep import grid, method_grid, run_sweep
 
     scenario_list = _csv(scenarios, str, "--scenarios") if scenarios else [default(EvalConfig, "sim.scenario")]
@@ -546,8 +548,8 @@ def sweep(
         _resumable(f"the finished cells in {out} are kept: rerun the same command to continue"),
         progress_bar("sweep", len(cells)) as advance,
     ):
-        run_sweep(cells, _paths(policy, ldm, ensemble), out, overwrite=overwrite, on_cell=lambda cell, skipped: advance(1))
-    table = summary_table(out)
+        run_sweep(cells, _paths(policy, ldm, ensemble), out, overwrite=overwrite, workers=workers, on_cell=lambda cell, skipped: advance(1))
+    table, _ = summary_by_run(out)
     typer.echo(json.dumps(summary_records(table)) if json_output else format_summary(table))
 
 
@@ -608,10 +610,13 @@ def summary(
     directory: Annotated[str, typer.Argument(help="A run directory, a sweep directory or a reproduce directory.")],
     json_output: Annotated[bool, typer.Option("--json", help="Print a JSON list of rows.")] = False,
 ) -> None:
-    """One table over every evaluation run under DIRECTORY (Polars lazy scan of the Parquet files)."""
-    from crowdlens.eval.metrics import format_summary, summary_records, summary_table
+    """One table over every evaluation run under DIRECTORY, a row per run directory (runs are never merged)."""
+    from crowdlens.eval.metrics import format_summary, summary_records
+    from crowdlens.experiments.summary import summary_by_run
 
-    table = summary_table(directory)
+    table, notes = summary_by_run(directory)
+    for note in notes:
+        typer.echo(f"crowdlens: note: {note}", err=True)
     typer.echo(json.dumps(summary_records(table)) if json_output else format_summary(table))
 
 

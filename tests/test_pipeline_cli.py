@@ -148,7 +148,7 @@ def test_sweep_is_resumable_and_summary_reads_every_cell(quick, tmp_path):
     ]
     first = runner.invoke(app, args)
     assert first.exit_code == 0, first.output
-    cells = sorted(p.name for p in out.iterdir())
+    cells = sorted(p.name for p in out.iterdir() if p.is_dir())
     assert cells == ["cql-ldm_circle3_k+1.00", "cql-ldm_circle3_k-1.00", "force_circle3"]
     # interrupt one cell: remove it and leave the staging leftover of a dead process, beside the
     # staging of a live one (a concurrent run's, kept); the rerun redoes only the missing cell
@@ -163,7 +163,7 @@ def test_sweep_is_resumable_and_summary_reads_every_cell(quick, tmp_path):
     assert (out / "force_circle3" / "episodes.parquet").stat().st_mtime_ns == stamp
     assert live.is_dir()
     live.rmdir()
-    assert sorted(p.name for p in out.iterdir()) == cells
+    assert sorted(p.name for p in out.iterdir() if p.is_dir()) == cells
     table = json.loads(runner.invoke(app, ["summary", str(out), "--json"]).stdout)
     assert sorted(row["run_id"] for row in table) == cells
     assert {row["k"] for row in table if row["method"] == "cql-ldm"} == {-1.0, 1.0}

@@ -261,3 +261,16 @@ def evaluate(
         shutil.rmtree(staging, ignore_errors=True)
         raise
     return EvalOutcome(out_dir=final, summary=summary, timings=timings)
+
+
+@dataclass(frozen=True, slots=True)
+class EvaluateJob:
+    """``crowdlens evaluate`` of one cell, as a picklable task (sweep and reproduce workers)."""
+
+    method: MethodSpec
+    cfg: EvalConfig
+    paths: CheckpointPaths
+    out: Path
+
+    def __call__(self) -> None:
+        evaluate(self.method, self.cfg, self.paths, self.out)

@@ -40,7 +40,6 @@ from crowdlens import __version__
 from crowdlens.config import (
     CQLConfig,
     DetectorConfig,
-    EvalConfig,
     FlowConfig,
     GenerateConfig,
     LDMConfig,
@@ -52,10 +51,11 @@ from crowdlens.config import (
 from crowdlens.data.generate import generate_dataset
 from crowdlens.data.loader import LoadedDataset, load_dataset
 from crowdlens.errors import CrowdlensError
-from crowdlens.eval.methods import CQLESMNE, CQLLDM, CheckpointPaths, MethodSpec
+from crowdlens.eval.methods import CQLESMNE, CQLLDM, CheckpointPaths
 from crowdlens.eval.metrics import write_parquet_atomic
 from crowdlens.experiments.detectors import DetectorModels, benchmark_detectors
-from crowdlens.experiments.evaluate import evaluate
+from crowdlens.experiments.evaluate import EvaluateJob
+from crowdlens.experiments.locks import owned_directory
 from crowdlens.experiments.sweep import remove_interrupted
 from crowdlens.experiments.tasks import Task, TaskEvent, run_tasks
 from crowdlens.protocol.cells import NOVELTY_QUANTILES, Cell, protocol_cells, table3_cells
@@ -167,19 +167,6 @@ class DetectorJob:
 
     def __call__(self) -> None:
         benchmark_detectors(self.cfg, self.models, self.out, threads=self.threads)
-
-
-@dataclass(frozen=True, slots=True)
-class EvaluateJob:
-    """``crowdlens evaluate``: one cell."""
-
-    method: MethodSpec
-    cfg: EvalConfig
-    paths: CheckpointPaths
-    out: Path
-
-    def __call__(self) -> None:
-        evaluate(self.method, self.cfg, self.paths, self.out)
 
 
 # --------------------------------------------------------------------------- the ledger
@@ -419,7 +406,19 @@ class Pipeline:
         workers: int | None = None,
     ) -> Path:
         """Run every task not yet done on ``workers`` cores (None: all usable); returns the report (or the run directory)."""
-        self.root.mkdir(parents=True, exist_ok=True)
+        with owned_directory(self.root):
+            return self._run(on_event=on_event, report=report, discussion=discussion, workers=workers)
+
+    def _run(
+        self,
+        *,
+        on_event: Callable[[TaskEvent], None] | None,
+        report: bool,
+        discussion: str | None,
+        workers: int | None,
+    ) -> Path:
+        # The code and machine at the start: the commit a run was made from, not one checked out while it ran.
+        environment = {**environment_facts(), "training_threads": self.cfg.train.threads or 1}
         (self.root / "eval").mkdir(exist_ok=True)
         remove_interrupted(self.root / "eval")
         ledger = Ledger.open(self.root / "reproduce.json", self.cfg)
@@ -439,12 +438,12 @@ class Pipeline:
             ledger.extra["novelty_thresholds_by_seed"] = by_seed
             ledger.extra["novelty_thresholds"] = by_seed[f"s{self.seeds[0]}"]
         ledger.extra["dataset"] = {"path": str(self.data_path), "sha256": self.dataset().inputs}
+        ledger.extra["environment"] = environment
         models = self.root / "models"
         ledger.extra["models"] = {
             str(path.parent.relative_to(models)): {"path": str(path), "sha256": file_sha256(path)}
             for path in sorted(models.glob("s*/*/*.safetensors"))
         }
-        ledger.extra["environment"] = {**environment_facts(), "training_threads": self.cfg.train.threads or 1}
         ledger.save()
         if not report:
             return self.root

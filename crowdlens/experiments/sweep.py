@@ -6,6 +6,11 @@ removing its leftover staging directory. A finished cell is reused only when its
 names the same configuration (config hash) and the same checkpoints (sha256) as the cell
 requested; a sweep rerun with other episodes, seeds, thresholds or models refuses before any
 work, naming the cells that differ, or recomputes them with ``overwrite``.
+
+The cells run in ``workers`` processes (one torch thread each, ``crowdlens.experiments.tasks``);
+a cell's tables and recordings do not depend on the number of workers or the order. The
+directory is held by one sweep at a time (``crowdlens.experiments.locks``); ``sweep.json``
+records the run id of every sweep that wrote into it, the grid's config hash and its cells.
 """
 
 from __future__ import annotations
@@ -13,16 +18,22 @@ from __future__ import annotations
 import dataclasses
 import json
 import shutil
+import uuid
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from crowdlens import __version__
 from crowdlens.config import SCENARIOS, EvalConfig, config_hash, is_scenario
 from crowdlens.errors import CrowdlensError
 from crowdlens.eval.methods import CQLESMNE, CQLLDM, CheckpointPaths, MethodSpec, method_spec
-from crowdlens.experiments.evaluate import evaluate, run_config
-from crowdlens.provenance import file_sha256, remove_stale_staging
+from crowdlens.experiments.evaluate import EvaluateJob, run_config
+from crowdlens.experiments.locks import owned_directory
+from crowdlens.experiments.tasks import Task, TaskEvent, run_tasks
+from crowdlens.provenance import atomic_write_bytes, bytes_sha256, file_sha256, remove_stale_staging
+
+SWEEP_RECORD = "sweep.json"
 
 
 @dataclass(frozen=True, slots=True)
@@ -113,39 +124,68 @@ def run_sweep(
     out_dir: str | Path,
     *,
     overwrite: bool = False,
+    workers: int = 1,
     on_cell: Callable[[SweepCell, bool], None] | None = None,
 ) -> list[Path]:
     """Evaluate every cell not already finished under ``out_dir``; returns the cell directories.
 
-    ``on_cell(cell, skipped)`` is called after each cell.
+    Args:
+        cells: the grid.
+        paths: every checkpoint given (each cell takes those its method needs).
+        out_dir: the sweep directory (one subdirectory per cell).
+        overwrite: recompute finished cells made with another configuration or checkpoints.
+        workers: processes that evaluate cells side by side (1: this process).
+        on_cell: called after each cell with ``skipped`` (it was already done).
 
     Raises:
-        CrowdlensError: a finished cell was made with another configuration or other
-            checkpoints (checked for every cell before any work) and ``overwrite`` is False.
+        CrowdlensError: another run holds ``out_dir``, or a finished cell was made with another
+            configuration or other checkpoints (checked for every cell before any work) and
+            ``overwrite`` is False.
     """
     root = Path(out_dir)
-    stale = {}
-    for cell in cells:
-        target = root / cell.name
-        if target.exists() and (reason := stale_reason(cell, paths, target)) is not None:
-            stale[cell.name] = reason
-    if stale and not overwrite:
-        first, reason = next(iter(stale.items()))
-        more = f" and {len(stale) - 1} more" if len(stale) > 1 else ""
-        raise CrowdlensError(
-            f"{root} holds cell {first}{more} made with {reason}; choose another --out, or pass --overwrite to recompute them"
-        )
-    root.mkdir(parents=True, exist_ok=True)
-    remove_interrupted(root)
-    done = []
-    for cell in cells:
-        target = root / cell.name
-        if cell.name in stale:
-            shutil.rmtree(target)
-        skipped = target.exists()
-        if not skipped:
-            evaluate(cell.method, cell.cfg, needed_paths(cell.method, paths), target)
-        done.append(target)
-        if on_cell is not None:
-            on_cell(cell, skipped)
-    return done
+    with owned_directory(root):
+        stale = {}
+        for cell in cells:
+            target = root / cell.name
+            if target.exists() and (reason := stale_reason(cell, paths, target)) is not None:
+                stale[cell.name] = reason
+        if stale and not overwrite:
+            first, reason = next(iter(stale.items()))
+            more = f" and {len(stale) - 1} more" if len(stale) > 1 else ""
+            raise CrowdlensError(
+                f"{root} holds cell {first}{more} made with {reason}; choose another --out, or pass --overwrite to recompute them"
+            )
+        remove_interrupted(root)
+        for name in stale:
+            shutil.rmtree(root / name)
+        _record_run(root, cells)
+        by_name = {cell.name: cell for cell in cells}
+        tasks = [
+            Task(
+                f"evaluate {cell.name}",
+                root / cell.name,
+                "",
+                EvaluateJob(cell.method, cell.cfg, needed_paths(cell.method, paths), root / cell.name),
+            )
+            for cell in cells
+        ]
+
+        def report(event: TaskEvent) -> None:
+            if on_cell is not None and event.kind in ("skipped", "finished"):
+                on_cell(by_name[event.task.name.removeprefix("evaluate ")], event.kind == "skipped")
+
+        run_tasks(tasks, workers=workers, on_event=report, in_process=workers <= 1)
+    return [root / cell.name for cell in cells]
+
+
+def _record_run(root: Path, cells: Sequence[SweepCell]) -> None:
+    """Append this sweep's run id, grid hash and cells to ``sweep.json`` (one entry per sweep run)."""
+    record_path = root / SWEEP_RECORD
+    try:
+        runs = json.loads(record_path.read_text()).get("runs", []) if record_path.exists() else []
+    except (OSError, ValueError, AttributeError):
+        runs = []
+    grid = [{"cell": cell.name, "config_hash": config_hash(run_config(cell.method, cell.cfg))} for cell in cells]
+    grid_hash = bytes_sha256(json.dumps(grid, sort_keys=True).encode())[:12]
+    runs.append({"run_id": uuid.uuid4().hex[:12], "crowdlens_version": __version__, "grid_hash": grid_hash, "cells": grid})
+    atomic_write_bytes(record_path, (json.dumps({"runs": runs}, indent=2, sort_keys=True) + "\n").encode())

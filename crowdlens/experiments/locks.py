@@ -1,0 +1,86 @@
+"""One writer per output directory: a lock file with the owner's pid and host.
+
+``crowdlens sweep`` and ``reproduce`` / ``quickstart`` take :func:`owned_directory` on their
+``--out`` for the whole run. A second run on the same directory is refused with one line naming
+the owner; a lock whose owner died on this host (a crash, a SIGKILL) is taken over. A lock of
+another host cannot be checked from here: it is refused, and the message says which file to
+remove once that run is known to be gone.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import logging
+import os
+import socket
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+from crowdlens.errors import CrowdlensError
+from crowdlens.provenance import pid_alive
+
+logger = logging.getLogger(__name__)
+
+LOCK_NAME = ".crowdlens-lock"
+
+
+def _owner() -> dict[str, Any]:
+    return {"pid": os.getpid(), "host": socket.gethostname(), "started_unix_s": round(time.time(), 1)}
+
+
+def _read(lock: Path) -> dict[str, Any] | None:
+    try:
+        data = json.loads(lock.read_text())
+    except (OSError, ValueError):
+        return None
+    return data if isinstance(data, dict) else None
+
+
+def _try_create(lock: Path, owner: dict[str, Any]) -> bool:
+    try:
+        fd = os.open(lock, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
+    except FileExistsError:
+        return False
+    with os.fdopen(fd, "w") as handle:
+        json.dump(owner, handle)
+    return True
+
+
+@contextlib.contextmanager
+def owned_directory(directory: str | os.PathLike[str]) -> Iterator[Path]:
+    """Hold ``directory`` (created) for this process until the block ends.
+
+    Raises:
+        CrowdlensError: another live run holds it (or a run of another host, or an unreadable lock).
+    """
+    root = Path(directory)
+    root.mkdir(parents=True, exist_ok=True)
+    lock = root / LOCK_NAME
+    owner = _owner()
+    for _ in range(3):  # a stale lock is removed, then creation retried
+        if _try_create(lock, owner):
+            break
+        held = _read(lock)
+        if held is None:
+            time.sleep(0.05)  # a writer between create and dump
+            held = _read(lock)
+        if held is None:
+            raise CrowdlensError(f"{root} has an unreadable lock {lock}; remove it if no crowdlens run uses the directory")
+        pid, host = held.get("pid"), held.get("host")
+        if host == owner["host"] and isinstance(pid, int) and not pid_alive(pid):
+            logger.warning("taking over %s: its owner (pid %s) is gone", lock, pid)
+            lock.unlink(missing_ok=True)
+            continue
+        where = f"pid {pid} on {host}" if host != owner["host"] else f"pid {pid}"
+        hint = f"; remove {lock} if that run is gone" if host != owner["host"] else ""
+        raise CrowdlensError(f"{root} is in use by another crowdlens run ({where}); wait for it or choose another --out{hint}")
+    else:
+        raise CrowdlensError(f"could not take {lock}; another run keeps replacing it")
+    try:
+        yield root
+    finally:
+        if (_read(lock) or {}).get("pid") == owner["pid"]:
+            lock.unlink(missing_ok=True)

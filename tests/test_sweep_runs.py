@@ -1,0 +1,65 @@
+"""Sweeps side by side: one writer per directory, parallel workers with the same tables, runs never merged."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import polars as pl
+from typer.testing import CliRunner
+
+from crowdlens.cli import app
+from crowdlens.experiments.locks import LOCK_NAME, owned_directory
+
+ROOT = Path(__file__).resolve().parents[1]
+runner = CliRunner()
+GRID = ["--methods", "force,orca", "--humans", "2,3", "--episodes", "6", "--record", "failures", "--json"]
+TIMING = ("decision_ms_mean", "decision_ms_p95")
+
+
+def _tables(sweep: Path) -> dict[str, pl.DataFrame]:
+    return {d.name: pl.read_parquet(d / "episodes.parquet").drop(TIMING) for d in sorted(sweep.iterdir()) if d.is_dir()}
+
+
+def test_two_workers_give_the_tables_of_one(tmp_path):
+    one, two = tmp_path / "one", tmp_path / "two"
+    assert runner.invoke(app, ["sweep", "--out", str(one), *GRID]).exit_code == 0
+    result = runner.invoke(app, ["sweep", "--out", str(two), "--workers", "2", *GRID])
+    assert result.exit_code == 0, result.output
+    a, b = _tables(one), _tables(two)
+    assert list(a) == list(b) == ["force_circle2", "force_circle3", "orca_circle2", "orca_circle3"]
+    for name in a:
+        assert a[name].equals(b[name]), name
+    record = json.loads((two / "sweep.json").read_text())
+    assert len(record["runs"]) == 1 and len(record["runs"][0]["cells"]) == 4 and not (two / LOCK_NAME).exists()
+
+
+def test_a_second_writer_is_refused_in_one_line_and_a_dead_owner_is_taken_over(tmp_path):
+    out = tmp_path / "grid"
+    with owned_directory(out):  # a live run (this process) holds the directory
+        proc = subprocess.run(
+            [sys.executable, str(ROOT / "cli.py"), "sweep", "--out", str(out), *GRID], capture_output=True, text=True, cwd=ROOT
+        )
+        lines = [line for line in proc.stderr.splitlines() if line.strip()]
+        assert (
+            proc.returncode == 2 and len(lines) == 1 and "in use by another crowdlens run" in lines[0] and f"pid {os.getpid()}" in lines[0]
+        )
+        assert sorted(p.name for p in out.iterdir()) == [LOCK_NAME]  # nothing written
+    dead = int(subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True).stdout)
+    (out / LOCK_NAME).write_text(json.dumps({"pid": dead, "host": os.uname().nodename}))  # a crashed owner's lock
+    assert runner.invoke(app, ["sweep", "--out", str(out), *GRID]).exit_code == 0
+    assert not (out / LOCK_NAME).exists() and (out / "force_circle2" / "episodes.parquet").is_file()
+
+
+def test_summary_keeps_two_sweeps_with_the_same_cell_names_apart(tmp_path):
+    for name, episodes in (("a", "6"), ("b", "4")):
+        args = ["sweep", "--out", str(tmp_path / name), "--methods", "force", "--humans", "2", "--episodes", episodes, "--record", "none"]
+        assert runner.invoke(app, args).exit_code == 0
+    result = runner.invoke(app, ["summary", str(tmp_path), "--json"])
+    assert result.exit_code == 0, result.output
+    rows = {row["run_id"]: row["episodes"] for row in json.loads(result.stdout)}
+    assert rows == {"a/force_circle2": 6, "b/force_circle2": 4}  # not one cell of 10 episodes
+    assert "2 runs of cell force_circle2" in result.stderr
