@@ -197,6 +197,9 @@ def test_a_killed_generate_leaves_a_temporary_the_next_run_removes(tmp_path):
     result = runner.invoke(app, ["generate", "--episodes", "2", "--out", str(out)])
     assert result.exit_code == 0, result.output
     assert sorted(p.name for p in tmp_path.iterdir()) == sorted(["big.mcap", live.name])
+    fresh = tmp_path / "fresh" / "big.mcap"
+    assert runner.invoke(app, ["generate", "--episodes", "2", "--out", str(fresh)]).exit_code == 0
+    assert out.read_bytes() == fresh.read_bytes()  # the run after the kill wrote what an undisturbed one writes
 
 
 @pytest.mark.parametrize("name", sorted(CASES))

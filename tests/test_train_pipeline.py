@@ -164,6 +164,14 @@ def test_wrong_kind_schema_and_non_checkpoints_are_refused(run: dict[str, object
     )
     with pytest.raises(CrowdlensError, match="do not fit"):
         load_policy(wrong)
+    # A checkpoint whose weights hold a NaN (a diverged training) is refused, not evaluated.
+    poisoned = tmp_path / "nan.safetensors"
+    tensors = dict(ckpt.tensors)
+    first = next(name for name, tensor in tensors.items() if tensor.is_floating_point())
+    tensors[first] = tensors[first].clone().fill_(float("nan"))
+    save_file(tensors, str(poisoned), metadata={METADATA_KEY: json.dumps(ckpt.meta)})
+    with pytest.raises(CrowdlensError, match="non-finite weights"):
+        load_policy(poisoned)
     # Absurd sizes in an edited JSON are refused before any allocation (was: trying to allocate TBs).
     ldm = read_checkpoint(run["ldm"].checkpoint)
     huge = tmp_path / "huge.safetensors"
