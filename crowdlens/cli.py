@@ -9,6 +9,7 @@ libraries (numba, torch, rerun, nflows) are imported inside the commands that ne
 
 from __future__ import annotations
 
+import contextlib
 import enum
 import functools
 import json
@@ -16,7 +17,7 @@ import sys
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Annotated, Any, TypeVar
+from typing import Annotated, Any, NoReturn, TypeVar
 
 import typer
 
@@ -230,42 +231,44 @@ def _is_interrupt(exc: BaseException | None) -> bool:
 
 
 @contextmanager
-def _resumable(kept: str) -> Iterator[None]:
-    """Ctrl-C or SIGTERM in a long resumable run: one line saying what was kept and how to go on, exit 130."""
+def _on_interrupt(handle: Callable[[], NoReturn]) -> Iterator[None]:
+    """Run a block with SIGTERM raised as KeyboardInterrupt; on either, ``handle()`` ends the command."""
     import signal
 
     def terminate(signum: int, frame: Any) -> None:
         raise KeyboardInterrupt
 
     previous = signal.signal(signal.SIGTERM, terminate)
+    interrupted = False
     try:
         yield
     except BaseException as exc:
         if not _is_interrupt(exc):
             raise
+        interrupted = True
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+    if interrupted:
+        handle()  # outside the except block: the interrupt is not chained to what it raises
+
+
+def _resumable(kept: str) -> contextlib.AbstractContextManager[None]:
+    """Ctrl-C or SIGTERM in a long resumable run: one line saying what was kept and how to go on, exit 130."""
+
+    def stop() -> NoReturn:
         typer.echo(f"crowdlens: interrupted; {kept}", err=True)
-        raise typer.Exit(130) from None
-    finally:
-        signal.signal(signal.SIGTERM, previous)
+        raise typer.Exit(130)
+
+    return _on_interrupt(stop)
 
 
-@contextmanager
-def _interrupts_as_errors(path: Any) -> Iterator[None]:
+def _interrupts_as_errors(path: Any) -> contextlib.AbstractContextManager[None]:
     """Ctrl-C or SIGTERM while writing: the atomic writer drops its temporary; report it in one line."""
-    import signal
 
-    def terminate(signum: int, frame: Any) -> None:
-        raise KeyboardInterrupt
+    def stop() -> NoReturn:
+        raise CrowdlensError(f"interrupted; nothing written to {path}")
 
-    previous = signal.signal(signal.SIGTERM, terminate)
-    try:
-        yield
-    except BaseException as exc:
-        if _is_interrupt(exc):
-            raise CrowdlensError(f"interrupted; nothing written to {path}") from None
-        raise
-    finally:
-        signal.signal(signal.SIGTERM, previous)
+    return _on_interrupt(stop)
 
 
 @app.command()
