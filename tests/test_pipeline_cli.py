@@ -174,3 +174,15 @@ def test_report_command_rebuilds_a_report(quick, tmp_path):
     assert result.exit_code == 0, result.output
     text = (tmp_path / "rep" / "README.md").read_text()
     assert "Table I" in text and "Provenance" in text
+
+
+def test_a_sweep_refuses_cells_made_with_other_checkpoints(quick, tmp_path):
+    out = tmp_path / "grid"
+    base = ["sweep", "--methods", "cql", "--humans", "3", "--episodes", "2", "--record", "none", "--out", str(out)]
+    first = quick / "models" / "s0" / "sarl" / "policy.safetensors"
+    second = quick / "models" / "s1" / "sarl" / "policy.safetensors"
+    assert runner.invoke(app, [*base, "--policy", str(first)]).exit_code == 0
+    assert runner.invoke(app, [*base, "--policy", str(first)]).exit_code == 0  # same checkpoint: reused
+    refused = runner.invoke(app, [*base, "--policy", str(second)])
+    assert refused.exit_code == 2 and "other checkpoints" in refused.stderr
+    assert runner.invoke(app, [*base, "--policy", str(second), "--overwrite"]).exit_code == 0

@@ -56,10 +56,9 @@ from crowdlens.eval.metrics import write_parquet_atomic
 from crowdlens.experiments.detectors import DetectorModels, benchmark_detectors
 from crowdlens.experiments.evaluate import EvaluateJob
 from crowdlens.experiments.locks import owned_directory
-from crowdlens.experiments.sweep import remove_interrupted
 from crowdlens.experiments.tasks import Task, TaskEvent, run_tasks
 from crowdlens.protocol.cells import NOVELTY_QUANTILES, Cell, protocol_cells, table3_cells
-from crowdlens.provenance import atomic_write_bytes, environment_facts, file_sha256
+from crowdlens.provenance import atomic_write_bytes, environment_facts, file_sha256, remove_stale_staging
 from crowdlens.report.build import build_report
 from crowdlens.seeding import named_rng
 from crowdlens.train.artifacts import load_ensemble, load_policy
@@ -420,7 +419,7 @@ class Pipeline:
         # The code and machine at the start: the commit a run was made from, not one checked out while it ran.
         environment = {**environment_facts(), "training_threads": self.cfg.train.threads or 1}
         (self.root / "eval").mkdir(exist_ok=True)
-        remove_interrupted(self.root / "eval")
+        remove_stale_staging(self.root / "eval")
         ledger = Ledger.open(self.root / "reproduce.json", self.cfg)
         tasks = self.tasks()
         by_name = {t.name: t for t in tasks}

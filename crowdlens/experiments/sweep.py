@@ -92,27 +92,24 @@ def grid(base: EvalConfig, *, methods: Sequence[MethodSpec], scenarios: Sequence
     return cells
 
 
-def remove_interrupted(out_dir: Path) -> list[Path]:
-    """Delete staging directories that interrupted cells left (their process is gone; a run
-    still writing beside this one keeps its own); returns what was removed."""
-    return remove_stale_staging(out_dir)
-
-
 def needed_paths(method: MethodSpec, paths: CheckpointPaths) -> CheckpointPaths:
     """The given checkpoints the method needs (a sweep passes every model to every cell)."""
     return CheckpointPaths(**{role: getattr(paths, role) if role in method.needs else None for role in ("policy", "ldm", "ensemble")})
 
 
-def stale_reason(cell: SweepCell, paths: CheckpointPaths, directory: Path) -> str | None:
-    """Why the finished cell in ``directory`` is not ``cell`` with ``paths`` (None: it is)."""
+def stale_reason(cell: SweepCell, checkpoints: Mapping[str, tuple[str, str]], directory: Path) -> str | None:
+    """Why the finished cell in ``directory`` is not ``cell`` with ``checkpoints`` (None: it is).
+
+    Args:
+        checkpoints: role → (file name, sha256) of every checkpoint the sweep was given.
+    """
     try:
         manifest = json.loads((directory / "manifest.json").read_text())
     except (OSError, ValueError):
         return "no readable manifest.json"
     if manifest.get("config_hash") != config_hash(run_config(cell.method, cell.cfg)):
         return "another configuration (episodes, seed, environment or method parameters)"
-    given = needed_paths(cell.method, paths)
-    wanted = {p.name: file_sha256(p) for role in cell.method.needs if (p := getattr(given, role)) is not None}
+    wanted = dict(checkpoints[role] for role in cell.method.needs if role in checkpoints)
     if manifest.get("inputs", {}) != wanted:
         return "other checkpoints"
     return None
@@ -144,10 +141,13 @@ def run_sweep(
     """
     root = Path(out_dir)
     with owned_directory(root):
+        finished = [cell for cell in cells if (root / cell.name).exists()]
+        # Each given checkpoint is hashed once, not once per finished cell.
+        roles = ("policy", "ldm", "ensemble")
+        checkpoints = {r: (p.name, file_sha256(p)) for r in roles if finished and (p := getattr(paths, r)) is not None}
         stale = {}
-        for cell in cells:
-            target = root / cell.name
-            if target.exists() and (reason := stale_reason(cell, paths, target)) is not None:
+        for cell in finished:
+            if (reason := stale_reason(cell, checkpoints, root / cell.name)) is not None:
                 stale[cell.name] = reason
         if stale and not overwrite:
             first, reason = next(iter(stale.items()))
@@ -155,7 +155,7 @@ def run_sweep(
             raise CrowdlensError(
                 f"{root} holds cell {first}{more} made with {reason}; choose another --out, or pass --overwrite to recompute them"
             )
-        remove_interrupted(root)
+        remove_stale_staging(root)  # what killed cells left (a live run's staging is kept)
         for name in stale:
             shutil.rmtree(root / name)
         _record_run(root, cells)
