@@ -97,6 +97,7 @@ def test_ldm_update_contract() -> None:
         energy=torch.randn(64, generator=gen),
         next_latent=torch.randn(64, 6, generator=gen),
         terminal=torch.rand(64, generator=gen) > 0.8,
+        next_action=torch.randint(-1, 81, (64,), generator=gen),
     )
     assert net(batch.latent).shape == (64, 81)
     target_before = copy.deepcopy(target.state_dict())

@@ -4,11 +4,12 @@ from __future__ import annotations
 
 import dataclasses
 
+import pytest
 import torch
 
 from crowdlens.config import LDMConfig
 from crowdlens.models.ldm import LDMNetwork
-from crowdlens.train.ldm import LDMBatch, LDMTraining, ldm_loss, ldm_targets
+from crowdlens.train.ldm import LDMBatch, LDMTraining, energy_labels, ldm_loss, ldm_targets, next_data_actions
 from crowdlens.train.resources import torch_threads
 from crowdlens.train.sinks import PhaseTimer
 
@@ -22,6 +23,25 @@ def test_ldm_targets_by_hand() -> None:
     torch.testing.assert_close(b, torch.tensor([4.0, 5.0, 2.0, 6.0]))
     discounted = ldm_targets(energy, terminal, online, target, gamma=0.5)
     torch.testing.assert_close(discounted, torch.tensor([2.5, 5.0, 2.0, 4.5]))
+    # SARSA-style: the data's next action (−1: none in the data, the argmin instead)
+    sarsa = ldm_targets(energy, terminal, online, target, gamma=1.0, next_action=torch.tensor([1, 0, 0, -1]))
+    torch.testing.assert_close(sarsa, torch.tensor([1.0, 7.0, 2.0, 6.0]))
+
+
+def test_next_data_actions_follow_each_episode() -> None:
+    episode = torch.tensor([3, 1, 3, 1, 3])
+    step = torch.tensor([1, 0, 0, 1, 2])
+    action = torch.tensor([10, 20, 30, 40, 50])
+    # episode 3: steps 0, 1, 2 take 30, 10, 50; episode 1: 20, 40
+    torch.testing.assert_close(next_data_actions(episode, step, action), torch.tensor([50, 40, 10, -1, -1]))
+
+
+def test_conditional_energy_drops_the_action_prior() -> None:
+    log_prior = torch.log(torch.tensor([0.5, 0.25, 0.25]))
+    energy = torch.tensor([3.0, 4.0])
+    action = torch.tensor([0, 2])
+    torch.testing.assert_close(energy_labels(energy, action, log_prior, "joint"), energy)
+    torch.testing.assert_close(energy_labels(energy, action, log_prior, "conditional"), energy + log_prior[action])
 
 
 def test_conservative_term_lowers_data_action_and_raises_the_rest() -> None:
@@ -34,10 +54,13 @@ def test_conservative_term_lowers_data_action_and_raises_the_rest() -> None:
     assert float(terms.cql_term.detach()) >= 0.0
 
 
-def chain_mdp(n_states: int, seed: int) -> tuple[LDMBatch, torch.Tensor]:
+def chain_mdp(n_states: int, seed: int, *, backup: str = "min", gamma: float = 1.0) -> tuple[LDMBatch, torch.Tensor]:
     """States 0…S−1 (one-hot latents), action a moves s → min(s + 1 + a, S − 1); reaching S − 1 ends.
 
-    Returns the data (every state-action pair of states 0…S−2) and the exact G* by value iteration.
+    The dataset's next action at state s is a fixed random choice per state (what a behaviour
+    policy took). Returns the data (every state-action pair of states 0…S−2) and the exact G* of
+    the variant's operator by value iteration: a' = argmin (``min``) or the data's (``data``),
+    and Fisac's discount (1 − γ)E + γ·max{E, G'}.
     """
     gen = torch.Generator().manual_seed(seed)
     states = torch.arange(n_states - 1).repeat_interleave(2)
@@ -45,13 +68,17 @@ def chain_mdp(n_states: int, seed: int) -> tuple[LDMBatch, torch.Tensor]:
     nxt = torch.clamp(states + 1 + actions, max=n_states - 1)
     terminal = nxt == n_states - 1
     energy_table = torch.rand(n_states - 1, 2, generator=gen) * 5.0
+    behaviour = torch.cat([torch.randint(0, 2, (n_states - 1,), generator=gen), torch.zeros(1, dtype=torch.int64)])
     energy = energy_table[states, actions]
+    next_action = torch.where(terminal, -1, behaviour[nxt])
     g = energy_table.clone()
-    for _ in range(2 * n_states):  # G ← max{E, min_a' G(s', a')}, terminal: G = E
-        best_next = torch.cat([g.min(dim=1).values, torch.zeros(1)])[nxt]
-        g = torch.where(terminal, energy, torch.maximum(energy, best_next)).reshape(n_states - 1, 2)
+    for _ in range(200 * n_states):  # G ← (1 − γ)E + γ·max{E, G(s', a')}, terminal: G = E
+        padded = torch.cat([g, torch.zeros(1, 2)])
+        g_next = padded.min(dim=1).values[nxt] if backup == "min" else padded[nxt, behaviour[nxt]]
+        backed = (1 - gamma) * energy + gamma * torch.maximum(energy, g_next)
+        g = torch.where(terminal, energy, backed).reshape(n_states - 1, 2)
     eye = torch.eye(n_states)
-    return LDMBatch(eye[states], actions, energy, eye[nxt], terminal), g.reshape(-1)
+    return LDMBatch(eye[states], actions, energy, eye[nxt], terminal, next_action), g.reshape(-1)
 
 
 def fit_ldm(data: LDMBatch, cfg: LDMConfig, *, n_actions: int, seed: int) -> LDMNetwork:
@@ -62,10 +89,13 @@ def fit_ldm(data: LDMBatch, cfg: LDMConfig, *, n_actions: int, seed: int) -> LDM
     return algo.net.eval()
 
 
-def test_learned_g_matches_value_iteration_on_a_chain() -> None:
-    data, g_star = chain_mdp(7, seed=0)
+@pytest.mark.parametrize(("backup", "gamma"), [("min", 1.0), ("data", 1.0), ("min", 0.8), ("min", 0.95), ("data", 0.9)])
+def test_learned_g_matches_value_iteration_on_a_chain(backup: str, gamma: float) -> None:
+    data, g_star = chain_mdp(7, seed=0, backup=backup, gamma=gamma)
     assert torch.any(g_star > data.energy + 0.5), "the chain must have pairs the backup raises"
     cfg = LDMConfig(
+        backup=backup,  # type: ignore[arg-type]
+        gamma=gamma,
         hidden_dims=(64, 64),
         beta=0.0,
         lr=3e-3,

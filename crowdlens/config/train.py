@@ -16,6 +16,8 @@ from crowdlens.config.core import check_seeds
 
 EncoderKind = Literal["sarl", "gcn"]
 ENCODER_KINDS: tuple[str, ...] = typing.get_args(EncoderKind)
+LDMBackup = Literal["min", "data"]
+LDMEnergy = Literal["joint", "conditional"]
 
 
 MAX_WIDTH = 4096
@@ -178,7 +180,9 @@ class LDMConfig:
     """Lyapunov density model G(h, a) on the frozen latent (paper §IV.D, eqs. 10–11; Kang et al. 2022).
 
     loss = mean (G(h, a) − B)² + beta · mean[G(h, a_data) + logsumexp_a(−G(h, a))],
-    B = E at terminal steps, else max{E, G_targ(h', argmin_a' G(h', a'))}, E = clip(−log p(h, a)).
+    B = E at terminal steps, else max{E, G_targ(h', a')}, E = clip(−log p(h, a)), where a' is
+    argmin_a' G(h', a') (``backup="min"``, the paper's) or the dataset's next action
+    (``backup="data"``, SARSA-style).
     """
 
     hidden_dims: tuple[int, ...] = (256, 256)
@@ -188,6 +192,13 @@ class LDMConfig:
     gamma: float = 1.0
     """Discount in Fisac's form B = (1 − γ)E + γ·max{E, G'}; 1.0 is the paper's undiscounted
     backup [P eq. 11, LDM2]."""
+    backup: LDMBackup = "min"
+    """Next action of the backup: ``min`` over a' (the paper's eq. 11) or ``data``, the action the
+    dataset took next (SARSA-style, as in the first author's later code [WU]); rows whose next
+    action is not in the data (the last step of a timed-out episode) use the min."""
+    energy: LDMEnergy = "joint"
+    """The label: ``joint`` is the paper's E = −log p(h | a) − log p̂(a); ``conditional`` drops
+    the action prior, E = −log p(h | a) (m, σ of δ = m + kσ are then those of this E)."""
     lr: float = 3e-4
     """Adam learning rate; [LDM2] uses 1e-4 for 150k steps, the budget here is 10k [MEAS]."""
     batch_size: int = 256
@@ -220,6 +231,8 @@ class LDMConfig:
             raise ValueError("the LDM needs at least one step")
         if self.label_clip_sigmas <= 0:
             raise ValueError("label_clip_sigmas must be positive")
+        if self.backup not in typing.get_args(LDMBackup) or self.energy not in typing.get_args(LDMEnergy):
+            raise ValueError(f"backup must be one of {typing.get_args(LDMBackup)}, energy one of {typing.get_args(LDMEnergy)}")
         _check_sizes({"hidden_dims": self.hidden_dims}, {})
         _check_cadence(self.log_every, self.checkpoint_every)
 

@@ -7,7 +7,8 @@ Labels E = clip(−log p(h, a), E_lo, E_hi) come from the flow once, for every d
 (E_lo/E_hi = min/max of E over the flow's training pairs ∓ ``label_clip_sigmas``·σ). With the
 online net G, the Polyak-averaged target net Ḡ and a transition (h, a, h', terminal):
 
-    a*   = argmin_a' G(h', a')                                       (double-Q style)
+    a*   = argmin_a' G(h', a')                 (double-Q style; ``backup="min"``, the paper's)
+           the dataset's next action            (``backup="data"``, SARSA-style)
     B    = E                                  if terminal (collision or goal)
            max{E, Ḡ(h', a*)}                  otherwise (timeouts bootstrap)
            (with gamma < 1, Fisac's form (1 − γ)E + γ·max{E, Ḡ(h', a*)})
@@ -33,6 +34,7 @@ import torch
 from torch import Tensor
 
 from crowdlens.config import LDMConfig
+from crowdlens.config.train import LDMEnergy
 from crowdlens.data.transitions import TransitionArrays
 from crowdlens.models.build import build_ldm
 from crowdlens.models.ldm import LDMNetwork
@@ -55,7 +57,14 @@ from crowdlens.train.sinks import MetricSink, PhaseTimer
 # --------------------------------------------------------------------------- functional core
 
 
-def ldm_targets(energy: Tensor, terminal: Tensor, next_g_online: Tensor, next_g_target: Tensor, gamma: float) -> Tensor:
+def ldm_targets(
+    energy: Tensor,
+    terminal: Tensor,
+    next_g_online: Tensor,
+    next_g_target: Tensor,
+    gamma: float,
+    next_action: Tensor | None = None,
+) -> Tensor:
     """Backup targets B (B,) of the LDM.
 
     Args:
@@ -64,9 +73,13 @@ def ldm_targets(energy: Tensor, terminal: Tensor, next_g_online: Tensor, next_g_
         next_g_online: (B, A) online G at h' (selects a* = argmin).
         next_g_target: (B, A) target G at h' (evaluates a*).
         gamma: 1 for the paper's undiscounted backup; < 1 for Fisac's discounted form.
+        next_action: (B,) int64 the dataset's next action (SARSA-style backup), −1 where the
+            data has none (those rows take the argmin); None: the argmin everywhere (eq. 11).
     """
-    best = next_g_online.argmin(dim=1, keepdim=True)  # (B, 1)
-    backup = torch.maximum(energy, next_g_target.gather(1, best).squeeze(1))  # (B,)
+    best = next_g_online.argmin(dim=1)  # (B,)
+    if next_action is not None:
+        best = torch.where(next_action >= 0, next_action, best)
+    backup = torch.maximum(energy, next_g_target.gather(1, best.unsqueeze(1)).squeeze(1))  # (B,)
     if gamma < 1.0:
         backup = (1.0 - gamma) * energy + gamma * backup
     return torch.where(terminal, energy, backup)
@@ -132,13 +145,38 @@ class LDMStepMetrics:
 
 
 class LDMBatch(NamedTuple):
-    """B transitions in latent space: h (B, D), a (B,), E (B,), h' (B, D), terminal (B,)."""
+    """B transitions in latent space: h (B, D), a (B,), E (B,), h' (B, D), terminal (B,), and the
+    dataset's next action a' (B,) int64 (−1 where the data has none)."""
 
     latent: Tensor
     action: Tensor
     energy: Tensor
     next_latent: Tensor
     terminal: Tensor
+    next_action: Tensor
+
+
+def next_data_actions(episode: Tensor, step: Tensor, action: Tensor) -> Tensor:
+    """The action each transition's episode took at the next step, (M,) int64; −1 where there is none.
+
+    Args:
+        episode: (M,) episode ids.
+        step: (M,) step index within the episode.
+        action: (M,) action indices.
+    """
+    key = episode.to(torch.int64) * (int(step.max()) + 2) + step.to(torch.int64)
+    order = torch.argsort(key)
+    sorted_key = key[order]
+    position = torch.searchsorted(sorted_key, key + 1).clamp(max=key.numel() - 1)
+    found = sorted_key[position] == key + 1
+    return torch.where(found, action[order[position]], torch.full_like(action, -1))
+
+
+def energy_labels(flow_energy: Tensor, action: Tensor, log_prior: Tensor, kind: LDMEnergy) -> Tensor:
+    """The LDM's label before clipping, (M,) nats: the flow's E, or E + log p̂(a) = −log p(h | a)."""
+    if kind == "conditional":
+        return flow_energy + log_prior[action]
+    return flow_energy
 
 
 def ldm_update(
@@ -158,7 +196,14 @@ def ldm_update(
             target = batch.energy
         else:
             with torch.no_grad():
-                target = ldm_targets(batch.energy, batch.terminal, net(batch.next_latent), target_net(batch.next_latent), cfg.gamma)
+                target = ldm_targets(
+                    batch.energy,
+                    batch.terminal,
+                    net(batch.next_latent),
+                    target_net(batch.next_latent),
+                    cfg.gamma,
+                    batch.next_action if cfg.backup == "data" else None,
+                )
         g = net(batch.latent)
         terms = ldm_loss(g, batch.action, target, beta=cfg.beta)
     with timer("backward"):
@@ -294,12 +339,17 @@ def train_ldm(
             latents = dataset_latents(policy.net, data.obs, data.mask)
             next_latents = dataset_latents(policy.net, data.next_obs, data.next_mask)
         with run.phase("labels"):
-            raw = dataset_energies(flow.flow, latents, data.action)
+            raw = energy_labels(dataset_energies(flow.flow, latents, data.action), data.action, flow.flow.log_prior, cfg.energy)
+        if cfg.energy != "joint":
+            # δ = m + kσ must be in the units of the label G is trained on: the statistics of this E
+            # (over every dataset pair; the flow's are over its training split).
+            stats = EnergyStats.of(raw)
         lo = stats.e_min - cfg.label_clip_sigmas * stats.sigma
         hi = stats.e_max + cfg.label_clip_sigmas * stats.sigma
         energy = raw.clamp(lo, hi)
         clipped_share = float(((raw < lo) | (raw > hi)).float().mean())
-        batch = LDMBatch(latents, data.action, energy, next_latents, data.terminal)
+        next_action = next_data_actions(torch.from_numpy(transitions.episode), torch.from_numpy(transitions.step), data.action)
+        batch = LDMBatch(latents, data.action, energy, next_latents, data.terminal, next_action)
         algo = LDMTraining(batch, cfg, n_actions=N_ACTIONS, seed=seed, timer=run.timer)
         steps = run.fit(algo, Schedule(cfg.total_steps, cfg.log_every, cfg.checkpoint_every))
         net = algo.net.eval()
@@ -309,7 +359,7 @@ def train_ldm(
             g_all = in_chunks(lambda idx: net(latents[idx]), index, CHUNK_SIZE)
             g_next = in_chunks(lambda idx: net(next_latents[idx]), index, CHUNK_SIZE)
             g_data = g_all.gather(1, data.action.unsqueeze(1)).squeeze(1)
-            target = ldm_targets(energy, data.terminal, g_next, g_next, cfg.gamma)
+            target = ldm_targets(energy, data.terminal, g_next, g_next, cfg.gamma, next_action if cfg.backup == "data" else None)
             shares = fallback_shares(g_data, stats, cfg.threshold_ks)
             e_shares = {float(k): float((energy >= stats.threshold(k)).float().mean()) for k in cfg.threshold_ks}
         final: dict[str, float] = {
