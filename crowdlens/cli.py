@@ -23,6 +23,7 @@ import typer
 
 from crowdlens import __version__
 from crowdlens.config import (
+    CalibrateConfig,
     DetectorConfig,
     EvalConfig,
     GenerateConfig,
@@ -399,6 +400,7 @@ def data_export(
 class MethodName(str, enum.Enum):
     cql = "cql"
     cql_ldm = "cql-ldm"
+    cql_ldm_filter = "cql-ldm-filter"
     cql_esm = "cql-esm"
     cql_esm_ne = "cql-esm-ne"
     force = "force"
@@ -411,7 +413,7 @@ class RecordChoice(str, enum.Enum):
     none = "none"
 
 
-OPTION_NAMES = {"k": "--k", "novelty_threshold": "--novelty", "novelty_quantile": "--novelty-quantile"}
+OPTION_NAMES = {"k": "--k", "delta": "--delta", "novelty_threshold": "--novelty", "novelty_quantile": "--novelty-quantile"}
 """How the CLI spells the method parameters it sets."""
 
 
@@ -442,8 +444,8 @@ def _paths(policy: str | None, ldm: str | None, ensemble: str | None) -> Any:
     )
 
 
-PolicyOpt = Annotated[str | None, typer.Option(help="Policy checkpoint (cql, cql-ldm).")]
-LdmOpt = Annotated[str | None, typer.Option(help="LDM checkpoint built on --policy (cql-ldm).")]
+PolicyOpt = Annotated[str | None, typer.Option(help="Policy checkpoint (cql, cql-ldm, cql-ldm-filter).")]
+LdmOpt = Annotated[str | None, typer.Option(help="LDM checkpoint built on --policy (cql-ldm, cql-ldm-filter).")]
 EnsembleOpt = Annotated[str | None, typer.Option(help="Ensemble checkpoint (cql-esm, cql-esm-ne).")]
 EpisodesOpt = Annotated[int | None, typer.Option(min=1, help="Test episodes per run" + _default(EvalConfig, "episodes"))]
 EvalSeedOpt = Annotated[int | None, typer.Option(min=0, help="Root seed of the test episodes" + _default(EvalConfig, "seed"))]
@@ -452,6 +454,21 @@ RecordOpt = Annotated[
 ]
 StepsOpt = Annotated[bool, typer.Option("--steps", help="Also write steps.parquet (G, δ, novelty, controller per step).")]
 LatentsOpt = Annotated[bool, typer.Option("--latents", help="Also write the latents and trajectories of recorded episodes.")]
+
+
+CalibrationOpt = Annotated[
+    str | None, typer.Option(help="A crowdlens calibrate file: the method's threshold comes from it (the checkpoints must match).")
+]
+
+
+def _calibrated(path: str, method: str, paths: Any, thresholds: dict[str, float | None]) -> Any:
+    """The spec a calibration file gives ``method``, refusing thresholds given beside it."""
+    from crowdlens.experiments.calibrate import apply_calibration, read_calibration
+
+    given = [OPTION_NAMES[name] for name, value in thresholds.items() if value is not None]
+    if given:
+        raise typer.BadParameter(f"the threshold comes from the calibration file; drop {', '.join(given)}", param_hint="--calibration")
+    return apply_calibration(read_calibration(path), method, paths)
 
 
 @app.command()
@@ -466,12 +483,14 @@ def evaluate(
     policy: PolicyOpt = None,
     ldm: LdmOpt = None,
     ensemble: EnsembleOpt = None,
-    k: Annotated[float | None, typer.Option(help="cql-ldm: δ = m + kσ" + _default(CQLLDM, "k"))] = None,
+    k: Annotated[float | None, typer.Option(help="cql-ldm(-filter): δ = m + kσ" + _default(CQLLDM, "k"))] = None,
+    delta: Annotated[float | None, typer.Option(help="cql-ldm(-filter): an absolute δ in nats instead of m + kσ.")] = None,
     novelty: Annotated[float | None, typer.Option(help="cql-esm-ne: absolute novelty threshold.")] = None,
     novelty_quantile: Annotated[
         float | None,
         typer.Option(help="cql-esm-ne: threshold as a quantile of the training novelty" + _default(CQLESMNE, "novelty_quantile")),
     ] = None,
+    calibration: CalibrationOpt = None,
     record: RecordOpt = None,
     steps: StepsOpt = False,
     latents: LatentsOpt = False,
@@ -485,12 +504,17 @@ def evaluate(
     from crowdlens.eval.metrics import format_summary, summary_records
     from crowdlens.experiments.evaluate import evaluate as run_evaluation
 
-    spec = method_spec(
-        method.value, {"k": k, "novelty_threshold": novelty, "novelty_quantile": novelty_quantile}, option_names=OPTION_NAMES
-    )
+    thresholds = {"k": k, "delta": delta, "novelty_threshold": novelty, "novelty_quantile": novelty_quantile}
+    paths = _paths(policy, ldm, ensemble)
+    if calibration is not None:
+        spec = _calibrated(calibration, method.value, paths, thresholds)
+    else:
+        spec = method_spec(method.value, thresholds, option_names=OPTION_NAMES)
     cfg = _eval_config(_sim(preset, scenario, humans, robot_visible, human_quantization), episodes, seed, record, steps, latents)
     with progress_bar(f"evaluate {spec.name} on {cfg.sim.scenario} × {cfg.sim.n_humans}", cfg.episodes) as advance:
-        outcome = run_evaluation(spec, cfg, _paths(policy, ldm, ensemble), out, on_episode_end=advance)
+        outcome = run_evaluation(
+            spec, cfg, paths, out, on_episode_end=advance, calibration=Path(calibration) if calibration is not None else None
+        )
     if json_output:
         typer.echo(json.dumps(summary_records(outcome.summary)[0]))
         return
@@ -506,9 +530,13 @@ def sweep(
     scenarios: Annotated[str | None, typer.Option(help="Comma-separated scenarios" + _default(EvalConfig, "sim.scenario"))] = None,
     humans: Annotated[str | None, typer.Option(help="Comma-separated crowd sizes" + _default(EvalConfig, "sim.n_humans"))] = None,
     k: Annotated[str | None, typer.Option(help="Comma-separated LDM k values of the cql-ldm cells \\[default: the method's].")] = None,
+    delta: Annotated[str | None, typer.Option(help="Comma-separated absolute LDM thresholds δ (nats) of the cql-ldm cells.")] = None,
     novelty: Annotated[str | None, typer.Option(help="Comma-separated absolute novelty thresholds of the cql-esm-ne cells.")] = None,
     novelty_quantile: Annotated[
         str | None, typer.Option(help="Comma-separated novelty quantiles of the cql-esm-ne cells \\[default: the method's].")
+    ] = None,
+    calibration: Annotated[
+        list[str] | None, typer.Option(help="A crowdlens calibrate file: adds its calibrated method's cells (repeatable).")
     ] = None,
     episodes: EpisodesOpt = None,
     seed: EvalSeedOpt = None,
@@ -541,17 +569,27 @@ def sweep(
         raise typer.BadParameter("crowd sizes must be at least 1", param_hint="--humans")
     params = {
         "k": _csv(k, float, "--k") if k else [],
+        "delta": _csv(delta, float, "--delta") if delta else [],
         "novelty_threshold": _csv(novelty, float, "--novelty") if novelty else [],
         "novelty_quantile": _csv(novelty_quantile, float, "--novelty-quantile") if novelty_quantile else [],
     }
     specs = method_grid(_csv(methods, str, "--methods"), params, OPTION_NAMES)
+    paths = _paths(policy, ldm, ensemble)
+    calibrated = {}
+    for file in calibration or []:
+        from crowdlens.experiments.calibrate import apply_calibration, read_calibration
+
+        found = read_calibration(file)
+        spec = apply_calibration(found, found.method.name, paths)
+        specs.append(spec)
+        calibrated[spec] = Path(file)
     base = _eval_config(_sim(preset, None, None, robot_visible, human_quantization), episodes, seed, record, steps, False)
-    cells = grid(base, methods=specs, scenarios=scenario_list, humans=human_list)
+    cells = grid(base, methods=specs, scenarios=scenario_list, humans=human_list, calibrations=calibrated)
     with (
         _resumable(f"the finished cells in {out} are kept: rerun the same command to continue"),
         progress_bar("sweep", len(cells)) as advance,
     ):
-        run_sweep(cells, _paths(policy, ldm, ensemble), out, overwrite=overwrite, workers=workers, on_cell=lambda cell, skipped: advance(1))
+        run_sweep(cells, paths, out, overwrite=overwrite, workers=workers, on_cell=lambda cell, skipped: advance(1))
     table, _ = summary_by_run(out)
     typer.echo(json.dumps(summary_records(table)) if json_output else format_summary(table))
 
@@ -605,6 +643,69 @@ def detectors(
         return
     typer.echo(format_results(outcome.results))
     typer.echo(f"wrote {outcome.out_dir} in {outcome.seconds:.1f} s", err=True)
+
+
+class CalibratedMethod(str, enum.Enum):
+    cql_ldm = "cql-ldm"
+    cql_ldm_filter = "cql-ldm-filter"
+    cql_esm_ne = "cql-esm-ne"
+
+
+@app.command()
+@user_errors
+def calibrate(
+    method: Annotated[CalibratedMethod, typer.Option(case_sensitive=False, help="The gated method whose threshold is chosen.")],
+    out: Annotated[str, typer.Option(help="Calibration file to write (JSON), e.g. runs/cal/ldm-filter.json.")],
+    target_cr: Annotated[float | None, typer.Option(min=0, max=1, help="Highest threshold with collision rate ≤ this.")] = None,
+    target_rt: Annotated[float | None, typer.Option(min=0, help="Lowest threshold with mean success time ≤ this (s).")] = None,
+    fallback_share: Annotated[
+        float | None, typer.Option(min=0, max=1, help="Threshold firing on this share of held-out ORCA demonstration states.")
+    ] = None,
+    policy: PolicyOpt = None,
+    ldm: LdmOpt = None,
+    ensemble: EnsembleOpt = None,
+    episodes: Annotated[
+        int | None, typer.Option(min=1, help="Calibration episodes per measured threshold" + _default(CalibrateConfig, "episodes"))
+    ] = None,
+    seed: Annotated[
+        int | None, typer.Option(min=0, help="Root seed of the calibration episodes" + _default(CalibrateConfig, "seed"))
+    ] = None,
+    iterations: Annotated[int | None, typer.Option(min=0, help="Bisection steps" + _default(CalibrateConfig, "iterations"))] = None,
+    scenario: ScenarioOpt = None,
+    humans: HumansOpt = None,
+    preset: PresetOpt = PresetName.paper,
+    robot_visible: VisibleOpt = None,
+    human_quantization: QuantizationOpt = None,
+    json_output: JsonOpt = False,
+) -> None:
+    """Choose a detector threshold on calibration episodes for a target CR, RT or fallback share; write it with its curve."""
+    from crowdlens.eval.calibration import CalibrationTarget
+    from crowdlens.eval.methods import method_spec
+    from crowdlens.experiments.calibrate import calibrate as run_calibration
+
+    targets = {"cr": target_cr, "rt": target_rt, "fallback_share": fallback_share}
+    given = [(kind, value) for kind, value in targets.items() if value is not None]
+    if len(given) != 1:
+        raise typer.BadParameter("give exactly one of --target-cr, --target-rt, --fallback-share", param_hint="--target-cr")
+    target = CalibrationTarget(kind=given[0][0], value=float(given[0][1]))  # type: ignore[arg-type]
+    cfg = override(
+        CalibrateConfig(sim=_sim(preset, scenario, humans, robot_visible, human_quantization)),
+        {"episodes": episodes, "seed": seed, "iterations": iterations},
+    )
+    spec = method_spec(method.value)
+    steps = 1 if target.kind == "fallback_share" else cfg.iterations + 2
+    with progress_bar(f"calibrate {spec.name} on {cfg.sim.scenario} × {cfg.sim.n_humans}", steps) as advance:
+        result = run_calibration(spec, _paths(policy, ldm, ensemble), target, cfg, out, on_point=lambda point: advance(1))
+    if json_output:
+        typer.echo(json.dumps({"out": out, "parameter": result.parameter, "threshold": result.threshold, "reached": result.reached}))
+        return
+    typer.echo(f"{'threshold':>12} {'SR':>6} {'CR':>6} {'RT (s)':>7} {'fallback':>8}")
+    for point in result.points:
+        mark = " <- chosen" if point.threshold == result.threshold else ""
+        typer.echo(f"{point.threshold:12.4f} {point.sr:6.3f} {point.cr:6.3f} {point.rt:7.2f} {point.fallback_share:8.3f}{mark}")
+    if not result.reached:
+        typer.echo(f"crowdlens: note: no measured threshold meets the target; the safest one is kept ({out})", err=True)
+    typer.echo(f"wrote {out}: {result.parameter} = {result.threshold:.4f}", err=True)
 
 
 @app.command()

@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from crowdlens.config import CQLConfig, SimConfig
-from crowdlens.eval.controllers import LDMGate, LearnedController, NoveltyGate, RuleController
+from crowdlens.eval.controllers import LDMFilter, LDMGate, LearnedController, NoveltyGate, RuleController, observation_tensors
 from crowdlens.eval.records import Controller
 from crowdlens.eval.runner import run_method
 from crowdlens.models.build import build_q_network
@@ -68,6 +68,36 @@ def test_a_finite_threshold_switches_and_the_trace_is_consistent(nets):
         np.testing.assert_array_equal(ep.controller == Controller.FALLBACK, ep.ldm_value >= ep.delta)
         policy_steps = ep.controller == Controller.POLICY
         np.testing.assert_array_equal(ep.record.actions[policy_steps], ep.policy_action[policy_steps])
+
+
+def test_the_filter_takes_the_best_admissible_action_and_falls_back_when_none_is(nets):
+    q, ldm, _ = nets
+    force = SocialForcePolicy(dt=SIM.dt)
+    from crowdlens.sim.env import CrowdEnv
+
+    obs = CrowdEnv(SIM).reset(SEEDS[:6])
+    ego, mask = observation_tensors(obs)
+    with torch.no_grad():
+        out = q(ego, mask)
+        g = ldm(out.latent)
+    # δ between the per-state minimum and median of G: some actions admitted in every state
+    delta = float(g.min(dim=1).values.max() + 1e-4)
+    command = LearnedController(policies=[q], fallback=force, gate=LDMFilter(network=ldm, delta=delta))(obs)
+    allowed = g < delta
+    expected = out.q.masked_fill(~allowed, -torch.inf).argmax(dim=1).numpy()
+    np.testing.assert_array_equal(command.action, expected)
+    np.testing.assert_array_equal(command.trace["admissible"], allowed.sum(dim=1).numpy())
+    np.testing.assert_array_equal(command.trace["policy_action"], out.q.argmax(dim=1).numpy())
+    assert (allowed.gather(1, torch.from_numpy(command.action)[:, None])).all()
+    assert (command.trace["controller"] == Controller.POLICY).all()
+    # no action admitted anywhere: the fallback's velocity, action −1
+    none = LearnedController(policies=[q], fallback=force, gate=LDMFilter(network=ldm, delta=-math.inf))(obs)
+    assert (none.trace["controller"] == Controller.FALLBACK).all() and (none.action == -1).all()
+    np.testing.assert_allclose(none.velocity, force(obs))
+    # δ = +∞ admits every action: vanilla CQL, 81 admissible at every step
+    everything = _run(LearnedController(policies=[q], fallback=force, gate=LDMFilter(network=ldm, delta=math.inf)))
+    _same(everything, _run(LearnedController(policies=[q])))
+    assert all((ep.admissible == 81).all() and not ep.filter_override.any() for ep in everything)
 
 
 def test_ensemble_picks_the_max_mean_advantage_and_gates_on_novelty(nets):

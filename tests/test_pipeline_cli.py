@@ -186,3 +186,92 @@ def test_a_sweep_refuses_cells_made_with_other_checkpoints(quick, tmp_path):
     refused = runner.invoke(app, [*base, "--policy", str(second)])
     assert refused.exit_code == 2 and "other checkpoints" in refused.stderr
     assert runner.invoke(app, [*base, "--policy", str(second), "--overwrite"]).exit_code == 0
+
+
+def test_calibrate_then_evaluate_and_sweep_the_filter_at_the_chosen_threshold(quick, tmp_path):
+    from crowdlens.viz.rerun_log import read_episode_steps
+
+    policy = quick / "models" / "s0" / "sarl" / "policy.safetensors"
+    ldm = quick / "models" / "s0" / "sarl-ldm" / "ldm.safetensors"
+    models = ["--policy", str(policy), "--ldm", str(ldm)]
+    small = ["--episodes", "4", "--humans", "3"]
+    cal = tmp_path / "cal.json"
+    made = runner.invoke(
+        app,
+        [
+            "calibrate",
+            "--method",
+            "cql-ldm-filter",
+            "--target-cr",
+            "0.3",
+            "--iterations",
+            "2",
+            *models,
+            *small,
+            "--out",
+            str(cal),
+            "--json",
+        ],
+    )
+    assert made.exit_code == 0, made.output
+    chosen = json.loads(made.stdout)
+    record = json.loads(cal.read_text())
+    assert record["kind"] == "calibration" and record["threshold"] == chosen["threshold"] and record["parameter"] == "delta"
+    assert record["crowdlens_version"] and set(record["checkpoints"]) == {"policy", "ldm"}
+    thresholds = [p["threshold"] for p in record["points"]]
+    assert thresholds == sorted(thresholds) and chosen["threshold"] in thresholds
+    if record["reached"]:
+        assert next(p for p in record["points"] if p["threshold"] == chosen["threshold"])["cr"] <= 0.3
+
+    out = tmp_path / "filtered"
+    evaluated = runner.invoke(
+        app, ["evaluate", "--method", "cql-ldm-filter", *models, *small, "--calibration", str(cal), "--steps", "--out", str(out)]
+    )
+    assert evaluated.exit_code == 0, evaluated.output
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["calibration"] == str(cal) and "cal.json" in manifest["inputs"]
+    assert manifest["delta"] == pytest.approx(chosen["threshold"]) and manifest["config"]["method"]["delta"] == pytest.approx(
+        chosen["threshold"]
+    )
+    steps = pl.read_parquet(out / "steps.parquet")
+    assert steps["admissible_actions"].null_count() == 0 and steps["admissible_actions"].max() <= 81
+    fallback = steps["controller"].cast(pl.String) == "fallback"
+    assert ((steps["admissible_actions"] == 0) == fallback).all()
+    override = steps.filter(~fallback)
+    assert (override["filter_override"] == (override["action"] != override["policy_action"])).all()
+    episodes = pl.read_parquet(out / "episodes.parquet")
+    row = episodes.row(0, named=True)
+    recorded = read_episode_steps(out / row["recording"])
+    table = steps.filter(pl.col("episode_seed") == row["episode_seed"]).sort("step")
+    assert recorded["admissible_actions"].to_list() == table["admissible_actions"].cast(pl.Int64).to_list()
+    assert recorded["filter_override"].to_list() == table["filter_override"].to_list()
+
+    grid = tmp_path / "grid"
+    swept = runner.invoke(app, ["sweep", "--methods", "cql-ldm", *models, *small, "--calibration", str(cal), "--out", str(grid), "--json"])
+    assert swept.exit_code == 0, swept.output
+    assert sorted(p.name for p in grid.iterdir() if p.is_dir()) == sorted(
+        ["cql-ldm_circle3_k-0.50", f"cql-ldm-filter_circle3_d{chosen['threshold']:.4g}"]
+    )
+
+    # a threshold given beside the file, and a file made for other checkpoints, are refused in one line
+    for args, needle in (
+        (["--method", "cql-ldm-filter", *models, "--calibration", str(cal), "--k", "0"], "drop --k"),
+        (["--method", "cql-ldm", *models, "--calibration", str(cal)], "is for cql-ldm-filter"),
+        (
+            [
+                "--method",
+                "cql-ldm-filter",
+                "--policy",
+                str(quick / "models" / "s1" / "sarl" / "policy.safetensors"),
+                "--ldm",
+                str(quick / "models" / "s1" / "sarl-ldm" / "ldm.safetensors"),
+                "--calibration",
+                str(cal),
+            ],
+            "another",
+        ),
+    ):
+        proc = _cli("evaluate", *args, "--episodes", "2", "--out", str(tmp_path / "refused"))
+        lines = [line for line in proc.stderr.splitlines() if line.strip()]
+        assert proc.returncode == 2 and len(lines) == 1 and needle in lines[0], (args, proc.stderr)
+        assert not (tmp_path / "refused").exists()

@@ -109,3 +109,34 @@ class DetectorConfig:
             raise ValueError("horizons must be positive step counts")
         if not 0.0 < self.recall <= 1.0:
             raise ValueError("recall must be in (0, 1]")
+
+
+@dataclass(frozen=True, kw_only=True, slots=True)
+class CalibrateConfig:
+    """``crowdlens calibrate``: choose a detector's threshold on calibration episodes.
+
+    The method drives ``episodes`` calibration episodes per measured threshold; the
+    fallback-share rule and the bisection range use the detector's scores on the states of
+    ``state_episodes`` ORCA demonstrations (held out: calibration seeds, the dataset's expert).
+    """
+
+    sim: SimConfig = field(default_factory=SimConfig)
+    """The environment (the paper's training scenario unless overridden)."""
+    episodes: int = 500
+    seed: int = CALIBRATION_SEED
+    """Episode i has seed ``seed + i``: calibration seeds, never the test or dataset seeds."""
+    iterations: int = 7
+    """Bisection steps after the two ends (the range shrinks 2⁷ = 128-fold)."""
+    state_episodes: int = 200
+    """ORCA demonstrations whose states give the in-distribution scores."""
+    batch_size: int = 500
+    """Episodes stepped together (results do not depend on it)."""
+    threads: int = 1
+    """torch threads."""
+
+    def __post_init__(self) -> None:
+        if self.episodes < 1 or self.state_episodes < 1 or self.batch_size < 1 or self.threads < 1:
+            raise ValueError("episodes, state_episodes, batch_size and threads must be at least 1")
+        if self.iterations < 0:
+            raise ValueError("iterations must be non-negative")
+        check_seeds(self.seed, max(self.episodes, self.state_episodes))

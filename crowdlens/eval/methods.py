@@ -4,7 +4,10 @@
 method         checkpoints          parameters (defaults on the dataclass)
 =============  ===================  ==================================================================
 ``cql``        policy               —
-``cql-ldm``    policy, ldm          ``k`` (δ = m + kσ, paper Table I: −0.5), ``fallback`` gains
+``cql-ldm``    policy, ldm          ``k`` (δ = m + kσ, paper Table I: −0.5) or an absolute
+                                    ``delta`` (``crowdlens calibrate``), ``fallback`` gains
+``cql-ldm-     policy, ldm          as ``cql-ldm``: the best-Q action with G(h, a) < δ, the
+filter``                            fallback only when no action qualifies
 ``cql-esm``    ensemble             —
 ``cql-esm-ne`` ensemble             ``novelty_quantile`` or an absolute ``novelty_threshold``,
                                     ``fallback`` gains
@@ -144,27 +147,54 @@ class CQLLDM(MethodSpec):
     needs: ClassVar[tuple[Role, ...]] = ("policy", "ldm")
     k: float = -0.5
     """δ = m + kσ with m, σ the mean and std of E over the flow's training pairs [P Table I: −0.5]."""
+    delta: float | None = None
+    """An absolute δ (nats) instead of m + kσ, e.g. the one ``crowdlens calibrate`` chose."""
     fallback: SocialForceParams = field(default_factory=SocialForceParams)
     """Gains of the social-force fallback."""
 
     def __post_init__(self) -> None:
-        # A NaN k makes every comparison with δ false: the gate would silently never act.
+        # A NaN threshold makes every comparison with δ false: the gate would silently never act.
         if not math.isfinite(self.k):
             raise ValueError(f"k must be a finite number, got {self.k}")
+        if self.delta is not None and not math.isfinite(self.delta):
+            raise ValueError(f"delta must be a finite number, got {self.delta}")
+
+    def threshold(self, ldm: LoadedLDM) -> float:
+        """δ in nats: the absolute ``delta`` if given, else m + kσ of the LDM's statistics."""
+        return self.delta if self.delta is not None else ldm.stats.threshold(self.k)
 
     def thresholds(self, models: Models) -> Thresholds:
         assert models.ldm is not None
-        return Thresholds(k=self.k, delta=models.ldm.stats.threshold(self.k))
+        return Thresholds(k=None if self.delta is not None else self.k, delta=self.threshold(models.ldm))
 
     def controller(self, models: Models, sim: SimConfig, *, keep_latents: bool = False) -> Controller:
         from crowdlens.eval.controllers import LDMGate, LearnedController
 
         assert models.policy is not None and models.ldm is not None
-        gate = LDMGate(network=models.ldm.net, delta=models.ldm.stats.threshold(self.k))
+        gate = LDMGate(network=models.ldm.net, delta=self.threshold(models.ldm))
         return LearnedController(
             policies=[models.policy.net],
             fallback=_rule_policy("force", sim, social_force=self.fallback),
             gate=gate,
+            keep_latents=keep_latents,
+        )
+
+
+@dataclass(frozen=True, kw_only=True, slots=True)
+class CQLLDMFilter(CQLLDM):
+    """CQL with the LDM action filter: the best-Q action among those with G(h, a) < δ; the
+    fallback acts only when no action qualifies (not in the paper; [LDM2]'s run-time use)."""
+
+    name: ClassVar[str] = "cql-ldm-filter"
+
+    def controller(self, models: Models, sim: SimConfig, *, keep_latents: bool = False) -> Controller:
+        from crowdlens.eval.controllers import LDMFilter, LearnedController
+
+        assert models.policy is not None and models.ldm is not None
+        return LearnedController(
+            policies=[models.policy.net],
+            fallback=_rule_policy("force", sim, social_force=self.fallback),
+            gate=LDMFilter(network=models.ldm.net, delta=self.threshold(models.ldm)),
             keep_latents=keep_latents,
         )
 
@@ -253,7 +283,7 @@ class Orca(MethodSpec):
         return RuleController(_rule_policy("orca", sim, safety_space=self.safety_space))
 
 
-METHODS: dict[str, type[MethodSpec]] = {cls.name: cls for cls in (CQL, CQLLDM, CQLESM, CQLESMNE, Force, Orca)}
+METHODS: dict[str, type[MethodSpec]] = {cls.name: cls for cls in (CQL, CQLLDM, CQLLDMFilter, CQLESM, CQLESMNE, Force, Orca)}
 """Every method by name."""
 LEARNED: frozenset[str] = frozenset(name for name, cls in METHODS.items() if cls.needs)
 

@@ -95,7 +95,9 @@ STEPS_SCHEMA = _schema(
         "novelty": pl.Float32,  # ensemble std of Q; null without ensemble
         "controller": CONTROLLER,
         "action": pl.Int16,  # executed action index, −1 for a continuous command
-        "policy_action": pl.Int16,  # the learned policy's proposal, −1 for rule-based methods
+        "policy_action": pl.Int16,  # the learned policy's proposal (its argmax), −1 for rule-based methods
+        "admissible_actions": pl.Int16,  # actions the LDM filter admitted (G < δ); null without filter
+        "filter_override": pl.Boolean,  # the filter executed another action than the argmax; null without filter
         "switch": pl.Boolean,  # controller differs from the previous step's (False at step 0)
         "event": EVENT,
         "d_min_m": pl.Float32,  # closest robot–human surface distance during the step
@@ -259,6 +261,11 @@ def episodes_frame(
     return pl.DataFrame(rows, schema=EPISODES_SCHEMA, orient="row").sort("episode_seed")
 
 
+def _admissible(ep: EvalEpisode) -> NDArray[np.int16]:
+    """The filter's admitted-action counts of an episode, −1 without the filter."""
+    return np.full(ep.record.length, -1, dtype=np.int16) if ep.admissible is None else ep.admissible
+
+
 def _nan_to_null(values: NDArray[np.floating]) -> pl.Series:
     return pl.Series(values=np.asarray(values, dtype=np.float64), dtype=pl.Float64, nan_to_null=True)
 
@@ -298,10 +305,15 @@ def steps_frame(episodes: Sequence[EvalEpisode], keys: RunKeys) -> pl.DataFrame:
                 "controller": controllers[cat(lambda ep: ep.controller).astype(np.int64)],
                 "action": cat(lambda ep: ep.record.actions),
                 "policy_action": cat(lambda ep: ep.policy_action),
+                "admissible_actions": cat(_admissible),
+                "filter_override": cat(lambda ep: np.zeros(ep.record.length, bool) if ep.filter_override is None else ep.filter_override),
                 "switch": switch,
                 "event": events[cat(lambda ep: ep.record.events).astype(np.int64)],
                 "d_min_m": cat(lambda ep: ep.record.d_min),
             }
+        )
+        .with_columns(  # −1 marks methods without the filter
+            pl.when(pl.col("admissible_actions") >= 0).then(pl.col(name)).alias(name) for name in ("admissible_actions", "filter_override")
         )
         .select(*(pl.lit(value).alias(name) for name, value in keys.row().items()), pl.all())
         .cast(STEPS_SCHEMA)

@@ -26,7 +26,7 @@ class EvalEpisode:
 
     Attributes:
         record: the simulator's record (trajectories, actions, rewards, events).
-        method: evaluation method (``cql``, ``cql-ldm``, ``cql-esm``, ``cql-esm-ne``, ``force``, ``orca``).
+        method: evaluation method (a name of ``crowdlens.eval.methods.METHODS``).
         ldm_value: (T,) G(h_t, π(s_t)) in nats; NaN when the method has no LDM.
         delta: (T,) the LDM threshold δ = m + kσ in nats; NaN without LDM.
         novelty: (T,) the ensemble's novelty (std of the members' Q at the chosen action); NaN without ensemble.
@@ -35,6 +35,8 @@ class EvalEpisode:
         policy_action: (T,) the action the learned policy proposed (−1 for rule-based methods).
         decision_ms: (K,) latencies (ms) of K single-state decisions timed at batch 1 on this episode's states.
         latents: (T, D) float32 latent h of the policy at each step, or None when not saved.
+        admissible: (T,) int16 how many actions the LDM filter admitted (G(h, a) < δ), or None
+            for methods without the filter.
     """
 
     record: EpisodeRecord
@@ -47,6 +49,15 @@ class EvalEpisode:
     policy_action: NDArray[np.int64]
     decision_ms: NDArray[np.float64]
     latents: NDArray[np.float32] | None = None
+    admissible: NDArray[np.int16] | None = None
+
+    @property
+    def filter_override(self) -> NDArray[np.bool_] | None:
+        """(T,) the filter executed another action than the policy's argmax (None without filter)."""
+        if self.admissible is None:
+            return None
+        override: NDArray[np.bool_] = (self.controller == Controller.POLICY) & (self.record.actions != self.policy_action)
+        return override
 
     @property
     def fallback_steps(self) -> int:

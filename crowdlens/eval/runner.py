@@ -93,6 +93,7 @@ def run_method(
     episodes = []
     for index, (record, trace) in enumerate(traced):
         latents = trace.get("latent")
+        admissible = trace.get("admissible")
         episodes.append(
             EvalEpisode(
                 record=record,
@@ -105,6 +106,7 @@ def run_method(
                 policy_action=trace["policy_action"],
                 decision_ms=latencies[owner == index],
                 latents=None if latents is None else latents.astype(np.float32),
+                admissible=None if admissible is None or not (admissible >= 0).any() else admissible.astype(np.int16),
             )
         )
     return RunResult(episodes=episodes, rollout_seconds=rollout_seconds, ct_seconds=ct_seconds)

@@ -37,7 +37,7 @@ from crowdlens.eval.metrics import (
 )
 from crowdlens.eval.records import EvalEpisode
 from crowdlens.eval.runner import RunResult, run_method
-from crowdlens.provenance import build_manifest, staging_prefix
+from crowdlens.provenance import build_manifest, file_sha256, staging_prefix
 from crowdlens.seeding import episode_seeds
 from crowdlens.sim.observe import position, radius
 from crowdlens.train.checkpoint import Checkpoint
@@ -135,6 +135,7 @@ def evaluate(
     *,
     on_episode_end: Callable[[int], None] | None = None,
     on_recording: Callable[[int], None] | None = None,
+    calibration: Path | None = None,
 ) -> EvalOutcome:
     """Run one evaluation and write its directory (see the module docstring).
 
@@ -144,6 +145,8 @@ def evaluate(
         paths: the checkpoints given (exactly those the method needs).
         out_dir: the run directory to create; its name is the run id.
         on_episode_end, on_recording: progress callbacks.
+        calibration: the ``crowdlens calibrate`` file the method's threshold comes from (named,
+            with its hash, in the manifest and the recordings).
 
     Raises:
         CrowdlensError: the out directory exists, a checkpoint is missing, superfluous or
@@ -182,9 +185,11 @@ def evaluate(
         config=to_dict(identity),
         config_hash=config_hash(identity),
         seed=cfg.seed,
-        inputs={ckpt.path.name: ckpt.sha256 for ckpt in models.checkpoints},
+        inputs={ckpt.path.name: ckpt.sha256 for ckpt in models.checkpoints}
+        | ({calibration.name: file_sha256(calibration)} if calibration is not None else {}),
         extra={
             "run_id": run_id,
+            "calibration": None if calibration is None else str(calibration),
             "method": method.name,
             "encoder": models.encoder,
             "k": thresholds.k,
@@ -217,6 +222,8 @@ def evaluate(
                     "encoder": models.encoder,
                     "k": thresholds.k,
                     "novelty_threshold": thresholds.novelty_threshold,
+                    "delta": thresholds.delta,
+                    "calibration": None if calibration is None else calibration.name,
                 },
             )
             recording_paths.append(relative)
@@ -271,6 +278,7 @@ class EvaluateJob:
     cfg: EvalConfig
     paths: CheckpointPaths
     out: Path
+    calibration: Path | None = None
 
     def __call__(self) -> None:
-        evaluate(self.method, self.cfg, self.paths, self.out)
+        evaluate(self.method, self.cfg, self.paths, self.out, calibration=self.calibration)

@@ -43,13 +43,15 @@ class SweepCell:
     name: str
     method: MethodSpec
     cfg: EvalConfig
+    calibration: Path | None = None
+    """The ``crowdlens calibrate`` file the method's threshold comes from."""
 
 
 def cell_name(method: MethodSpec, scenario: str, humans: int) -> str:
     """``<method>_<scenario><humans>[_k<k>][_n<threshold>|_q<quantile>]``, e.g. ``cql-ldm_circle4_k-0.50``."""
     name = f"{method.name}_{scenario}{humans}"
     if isinstance(method, CQLLDM):
-        name += f"_k{method.k:+.2f}"
+        name += f"_k{method.k:+.2f}" if method.delta is None else f"_d{method.delta:.4g}"
     if isinstance(method, CQLESMNE):
         name += f"_n{method.novelty_threshold:.4g}" if method.novelty_threshold is not None else f"_q{method.novelty_quantile:.2f}"
     return name
@@ -76,8 +78,17 @@ def method_grid(methods: Sequence[str], params: Mapping[str, Sequence[Any]], opt
     return specs
 
 
-def grid(base: EvalConfig, *, methods: Sequence[MethodSpec], scenarios: Sequence[str], humans: Sequence[int]) -> list[SweepCell]:
+def grid(
+    base: EvalConfig,
+    *,
+    methods: Sequence[MethodSpec],
+    scenarios: Sequence[str],
+    humans: Sequence[int],
+    calibrations: Mapping[MethodSpec, Path] | None = None,
+) -> list[SweepCell]:
     """Every (method, scenario, humans) cell, scenario-major.
+
+    ``calibrations`` names the calibration file of the methods whose threshold came from one.
 
     Raises:
         ValueError: an unknown scenario.
@@ -88,7 +99,7 @@ def grid(base: EvalConfig, *, methods: Sequence[MethodSpec], scenarios: Sequence
             raise ValueError(f"unknown scenario {scenario!r}; choose one of {', '.join(SCENARIOS)}")
         for n in humans:
             cfg = dataclasses.replace(base, sim=dataclasses.replace(base.sim, scenario=scenario, n_humans=n))
-            cells += [SweepCell(cell_name(method, scenario, n), method, cfg) for method in methods]
+            cells += [SweepCell(cell_name(method, scenario, n), method, cfg, (calibrations or {}).get(method)) for method in methods]
     return cells
 
 
@@ -110,6 +121,8 @@ def stale_reason(cell: SweepCell, checkpoints: Mapping[str, tuple[str, str]], di
     if manifest.get("config_hash") != config_hash(run_config(cell.method, cell.cfg)):
         return "another configuration (episodes, seed, environment or method parameters)"
     wanted = dict(checkpoints[role] for role in cell.method.needs if role in checkpoints)
+    if cell.calibration is not None:
+        wanted[cell.calibration.name] = file_sha256(cell.calibration)
     if manifest.get("inputs", {}) != wanted:
         return "other checkpoints"
     return None
@@ -165,7 +178,7 @@ def run_sweep(
                 f"evaluate {cell.name}",
                 root / cell.name,
                 "",
-                EvaluateJob(cell.method, cell.cfg, needed_paths(cell.method, paths), root / cell.name),
+                EvaluateJob(cell.method, cell.cfg, needed_paths(cell.method, paths), root / cell.name, cell.calibration),
             )
             for cell in cells
         ]

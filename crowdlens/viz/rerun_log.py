@@ -23,7 +23,8 @@ entity                      content
 ``/events``                 ``TextLog``: one line per switch (and at k = 0 if the episode starts in
                             fallback), one line at k = T with the outcome
 ``/step_info``              ``AnyValues`` per decision: controller (``policy`` / ``fallback``),
-                            action (−1: continuous command), policy_action, switch, event, d_min_m
+                            action (−1: continuous command), policy_action, switch, event, d_min_m;
+                            with the LDM filter also admissible_actions and filter_override
 ``/__properties``           the recording name and the ``episode`` properties (method, scenario, …)
 ==========================  =========================================================================
 
@@ -52,6 +53,7 @@ from numpy.typing import NDArray
 from crowdlens.eval.metrics import CONTROLLER, EVENT
 from crowdlens.eval.records import Controller, EvalEpisode
 from crowdlens.provenance import atomic_path
+from crowdlens.sim.actions import N_ACTIONS
 from crowdlens.sim.observe import HUMAN_FIELDS, goal, position
 from crowdlens.viz.blueprints import APPLICATION_ID
 
@@ -338,6 +340,8 @@ def _switch_text(ep: EvalEpisode, step: int) -> str:
         target = f"starts with {target}"
     prefix = f"t={step * ep.record.dt:.2f} s:"
     g, delta, novelty = ep.ldm_value[step], ep.delta[step], ep.novelty[step]
+    if ep.admissible is not None and math.isfinite(delta):
+        return f"{prefix} LDM filter: {ep.admissible[step]} of {N_ACTIONS} actions have G < δ={delta:.2f} → {target}"
     if math.isfinite(g) and math.isfinite(delta):
         return f"{prefix} LDM G={g:.2f} {'≥' if g >= delta else '<'} δ={delta:.2f} → {target}"
     if math.isfinite(novelty) and math.isfinite(ep.novelty_threshold):
@@ -378,6 +382,10 @@ def _log_step_info(rec: rr.RecordingStream, ep: EvalEpisode) -> None:
     steps = np.arange(record.length, dtype=np.int64)
     switch = np.zeros(record.length, dtype=bool)
     switch[ep.switches] = True
+    # The LDM filter's columns only where there is a filter (read back as nulls elsewhere).
+    filter_columns: dict[str, Any] = {}
+    if ep.admissible is not None and ep.filter_override is not None:
+        filter_columns = {"admissible_actions": ep.admissible.astype(np.int64), "filter_override": ep.filter_override}
     rec.send_columns(
         "/step_info",
         indexes=_times(steps, record.dt),
@@ -388,6 +396,7 @@ def _log_step_info(rec: rr.RecordingStream, ep: EvalEpisode) -> None:
             switch=switch,
             event=[_EVENT_NAMES[int(e)] for e in record.events],
             d_min_m=record.d_min.astype(np.float64),
+            **filter_columns,
         ),
     )
 
@@ -444,6 +453,8 @@ def read_episode_recording(path: str | Path) -> EpisodeRecording:
         _list_item(decisions, "/step_info:controller", 0, "controller", pl.String),
         _list_item(decisions, "/step_info:action", 0, "action", pl.Int64),
         _list_item(decisions, "/step_info:policy_action", 0, "policy_action", pl.Int64),
+        _list_item(decisions, "/step_info:admissible_actions", 0, "admissible_actions", pl.Int64),
+        _list_item(decisions, "/step_info:filter_override", 0, "filter_override", pl.Boolean),
         _list_item(decisions, "/step_info:switch", 0, "switch", pl.Boolean),
         _list_item(decisions, "/step_info:event", 0, "event", pl.String),
         _list_item(decisions, "/step_info:d_min_m", 0, "d_min_m", pl.Float64),
@@ -473,7 +484,8 @@ def read_episode_steps(path: str | Path) -> pl.DataFrame:
 
     Returns:
         One row per decision k = 0…T−1, sorted by step: step (Int64), ldm_value_nats and
-        delta_nats, novelty, controller (``policy`` / ``fallback``), action, policy_action, switch
+        delta_nats, novelty, controller (``policy`` / ``fallback``), action, policy_action,
+        admissible_actions and filter_override (the LDM filter's), switch
         (the controller differs from step k − 1), event (``none`` / ``discomfort`` / ``collision``
         / ``goal`` / ``timeout``) and d_min_m, named as in ``steps.parquet``. Values that were not
         logged (no LDM, no ensemble) are null.
