@@ -181,8 +181,8 @@ class LDMConfig:
 
     loss = mean (G(h, a) − B)² + beta · mean[G(h, a_data) + logsumexp_a(−G(h, a))],
     B = E at terminal steps, else max{E, G_targ(h', a')}, E = clip(−log p(h, a)), where a' is
-    argmin_a' G(h', a') (``backup="min"``, the paper's) or the dataset's next action
-    (``backup="data"``, SARSA-style).
+    the dataset's next action (``backup="data"``, SARSA-style, the default) or
+    argmin_a' G(h', a') (``backup="min"``, the paper's eq. 11).
     """
 
     hidden_dims: tuple[int, ...] = (256, 256)
@@ -192,10 +192,14 @@ class LDMConfig:
     gamma: float = 1.0
     """Discount in Fisac's form B = (1 − γ)E + γ·max{E, G'}; 1.0 is the paper's undiscounted
     backup [P eq. 11, LDM2]."""
-    backup: LDMBackup = "min"
-    """Next action of the backup: ``min`` over a' (the paper's eq. 11) or ``data``, the action the
-    dataset took next (SARSA-style, as in the first author's later code [WU]); rows whose next
-    action is not in the data (the last step of a timed-out episode) use the min."""
+    backup: LDMBackup = "data"
+    """Next action of the backup: ``data``, the action the dataset took next (SARSA-style, as in
+    the first author's later code [WU]), or ``min`` over a' (the paper's eq. 11: ``--set
+    backup=min``). Rows whose next action is not in the data (the last step of a timed-out
+    episode) use the min. ``data`` was chosen on calibration seeds
+    (``reports/calibration/ldm_variants.md``): over training seeds 0, 10 and 11 it ranks the
+    collisions that follow best of the variants (AUROC 0.82 vs the paper's 0.75 at H = 8) and,
+    calibrated to CR ≤ 5 % with ``cql-ldm``, navigates in 12.65 ± 0.15 s vs 13.84 ± 0.77 s [MEAS]."""
     energy: LDMEnergy = "joint"
     """The label: ``joint`` is the paper's E = −log p(h | a) − log p̂(a); ``conditional`` drops
     the action prior, E = −log p(h | a) (m, σ of δ = m + kσ are then those of this E)."""

@@ -14,9 +14,9 @@ from golden import GOLDEN, compute  # noqa: E402
 # Float tolerance: reassociated sums (a batched or reordered kernel) move the last bits only.
 RTOL, ATOL = 1e-4, 1e-6
 # Trained tensors also depend on the CPU's float kernels (README, "What reproduces bit for bit"):
-# the golden checkpoints, recorded on an earlier session's machine, differ on an AMD EPYC after
-# the same short trainings by up to 2.4 % (relative; 1.5e-3 absolute, an LDM bias) while every
-# evaluation table still matches at RTOL. Same-CPU changes are caught by the tables.
+# checkpoints recorded on another CPU differed on an AMD EPYC after the same short trainings by
+# up to 2.4 % (relative; 1.5e-3 absolute, an LDM bias) while every evaluation table still matched
+# at RTOL. Same-CPU changes are caught by the tables.
 CHECKPOINT_RTOL, CHECKPOINT_ATOL = 5e-2, 5e-3
 
 
