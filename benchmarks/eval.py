@@ -8,8 +8,9 @@ Measures, on 4-human circle crossing:
   recorded (bar: ≤ 30 s), split into model loading, batched rollout, CT timing, recordings
   and tables;
 * CT, the latency of one decision for one state at batch 1, mean and p95 over the run's
-  sampled states, for cql-ldm (bar ≤ 1.0 ms; paper 1.8 ms), cql (≤ 0.7 ms; paper 1.3 ms)
-  and force (≤ 0.1 ms; paper 0.2 ms).
+  sampled states, for cql-ldm (bar ≤ 1.0 ms; paper 1.8 ms; issue 11 asks ≤ 0.6 ms of the
+  default detector, filter included), cql-ldm-filter, cql (≤ 0.7 ms; paper 1.3 ms) and force
+  (≤ 0.1 ms; paper 0.2 ms).
 
 The models come from a quickstart or reproduce run directory (``--run``); without one, a
 seconds-long tiny pipeline is trained first (its near-random policy makes long episodes, a
@@ -57,6 +58,7 @@ def main() -> None:
         results = []
         for method, paths in (
             ("cql-ldm", CheckpointPaths(policy=policy, ldm=ldm)),
+            ("cql-ldm-filter", CheckpointPaths(policy=policy, ldm=ldm)),
             ("cql", CheckpointPaths(policy=policy)),
             ("force", CheckpointPaths()),
         ):
@@ -85,7 +87,7 @@ def main() -> None:
         return
     for r in results:
         print(
-            f"{r['method']:8s} {r['episodes']} episodes in {r['wall_s']:6.2f} s wall "
+            f"{r['method']:14s} {r['episodes']} episodes in {r['wall_s']:6.2f} s wall "
             f"(load {r['load_s']:.2f}, rollout {r['rollout_s']:.2f}, CT timing {r['ct_timing_s']:.2f}, "
             f"recordings {r['recordings_s']:.2f}, tables {r['tables_s']:.2f}); mean {r['mean_steps']} steps; "
             f"CT {r['ct_mean_ms']:.3f} ms (p95 {r['ct_p95_ms']:.3f}); {r['kib_per_recording']} KiB/recording"

@@ -436,12 +436,33 @@ def _eval_config(sim: Any, episodes: int | None, seed: int | None, record: Recor
     return override(EvalConfig(sim=sim), changes)
 
 
-def _paths(policy: str | None, ldm: str | None, ensemble: str | None) -> Any:
+def _paths(policy: str | None, ldm: str | None, ensemble: str | None, *, needs: Sequence[str] = ()) -> Any:
+    """The checkpoints given; none given while the methods ``needs`` some: the shipped models."""
     from crowdlens.eval.methods import CheckpointPaths
 
+    if policy is None and ldm is None and ensemble is None and needs:
+        from crowdlens.shipped import shipped_models
+
+        shipped = shipped_models()
+        typer.echo("crowdlens: note: no checkpoint given: using the shipped models (crowdlens models lists them)", err=True)
+        return CheckpointPaths(**{role: shipped.path(role) for role in ("policy", "ldm", "ensemble") if role in needs})
     return CheckpointPaths(
         policy=Path(policy) if policy else None, ldm=Path(ldm) if ldm else None, ensemble=Path(ensemble) if ensemble else None
     )
+
+
+def _calibration_path(text: str, method: str) -> Path:
+    """A calibration file, ``shipped`` standing for the shipped calibration of ``method``."""
+    if text != "shipped":
+        return Path(text)
+    from crowdlens.shipped import shipped_models
+
+    found = shipped_models().calibration(method)
+    if found is None:
+        raise typer.BadParameter(
+            f"no calibration of {method} ships with crowdlens (crowdlens models lists them)", param_hint="--calibration"
+        )
+    return found
 
 
 PolicyOpt = Annotated[str | None, typer.Option(help="Policy checkpoint (cql, cql-ldm, cql-ldm-filter).")]
@@ -457,11 +478,18 @@ LatentsOpt = Annotated[bool, typer.Option("--latents", help="Also write the late
 
 
 CalibrationOpt = Annotated[
-    str | None, typer.Option(help="A crowdlens calibrate file: the method's threshold comes from it (the checkpoints must match).")
+    str | None,
+    typer.Option(help="A crowdlens calibrate file (or `shipped`): the method's threshold comes from it (the checkpoints must match)."),
 ]
 
 
-def _calibrated(path: str, method: str, paths: Any, thresholds: dict[str, float | None]) -> Any:
+def _shipped_calibrations() -> list[Path]:
+    from crowdlens.shipped import shipped_models
+
+    return [f.path for f in shipped_models().files if f.role == "calibration"]
+
+
+def _calibrated(path: Path, method: str, paths: Any, thresholds: dict[str, float | None]) -> Any:
     """The spec a calibration file gives ``method``, refusing thresholds given beside it."""
     from crowdlens.experiments.calibrate import apply_calibration, read_calibration
 
@@ -500,21 +528,20 @@ def evaluate(
     json_output: Annotated[bool, typer.Option("--json", help="Print the summary as JSON.")] = False,
 ) -> None:
     """Evaluate one method: every episode to episodes.parquet and a Rerun recording; print SR/TR/CR/RT/CT."""
-    from crowdlens.eval.methods import method_spec
+    from crowdlens.eval.methods import method_class, method_spec
     from crowdlens.eval.metrics import format_summary, summary_records
     from crowdlens.experiments.evaluate import evaluate as run_evaluation
 
     thresholds = {"k": k, "delta": delta, "novelty_threshold": novelty, "novelty_quantile": novelty_quantile}
-    paths = _paths(policy, ldm, ensemble)
-    if calibration is not None:
-        spec = _calibrated(calibration, method.value, paths, thresholds)
-    else:
-        spec = method_spec(method.value, thresholds, option_names=OPTION_NAMES)
+    calibration_file = _calibration_path(calibration, method.value) if calibration is not None else None
+    if calibration_file is None:
+        spec = method_spec(method.value, thresholds, option_names=OPTION_NAMES)  # bad parameters fail before any note
+    paths = _paths(policy, ldm, ensemble, needs=method_class(method.value).needs)
+    if calibration_file is not None:
+        spec = _calibrated(calibration_file, method.value, paths, thresholds)
     cfg = _eval_config(_sim(preset, scenario, humans, robot_visible, human_quantization), episodes, seed, record, steps, latents)
     with progress_bar(f"evaluate {spec.name} on {cfg.sim.scenario} × {cfg.sim.n_humans}", cfg.episodes) as advance:
-        outcome = run_evaluation(
-            spec, cfg, paths, out, on_episode_end=advance, calibration=Path(calibration) if calibration is not None else None
-        )
+        outcome = run_evaluation(spec, cfg, paths, out, on_episode_end=advance, calibration=calibration_file)
     if json_output:
         typer.echo(json.dumps(summary_records(outcome.summary)[0]))
         return
@@ -536,7 +563,7 @@ def sweep(
         str | None, typer.Option(help="Comma-separated novelty quantiles of the cql-esm-ne cells \\[default: the method's].")
     ] = None,
     calibration: Annotated[
-        list[str] | None, typer.Option(help="A crowdlens calibrate file: adds its calibrated method's cells (repeatable).")
+        list[str] | None, typer.Option(help="A crowdlens calibrate file (or `shipped`): adds its calibrated method's cells (repeatable).")
     ] = None,
     episodes: EpisodesOpt = None,
     seed: EvalSeedOpt = None,
@@ -557,6 +584,7 @@ def sweep(
     """Evaluate a grid of cells (resumable: finished cells of the same configuration are skipped), then print the summary."""
     from crowdlens.config import SCENARIOS
     from crowdlens.eval.metrics import format_summary, summary_records
+    from crowdlens.experiments.calibrate import apply_calibration, read_calibration
     from crowdlens.experiments.summary import summary_by_run
     from crowdlens.experiments.sweep import grid, method_grid, run_sweep
 
@@ -574,15 +602,15 @@ def sweep(
         "novelty_quantile": _csv(novelty_quantile, float, "--novelty-quantile") if novelty_quantile else [],
     }
     specs = method_grid(_csv(methods, str, "--methods"), params, OPTION_NAMES)
-    paths = _paths(policy, ldm, ensemble)
+    files = [path for text in calibration or [] for path in (_shipped_calibrations() if text == "shipped" else [Path(text)])]
+    found = [(read_calibration(path), path) for path in files]
+    needs = {role for spec in [*specs, *(c.method for c, _ in found)] for role in spec.needs}
+    paths = _paths(policy, ldm, ensemble, needs=sorted(needs))
     calibrated = {}
-    for file in calibration or []:
-        from crowdlens.experiments.calibrate import apply_calibration, read_calibration
-
-        found = read_calibration(file)
-        spec = apply_calibration(found, found.method.name, paths)
+    for cal, path in found:
+        spec = apply_calibration(cal, cal.method.name, paths)
         specs.append(spec)
-        calibrated[spec] = Path(file)
+        calibrated[spec] = path
     base = _eval_config(_sim(preset, None, None, robot_visible, human_quantization), episodes, seed, record, steps, False)
     cells = grid(base, methods=specs, scenarios=scenario_list, humans=human_list, calibrations=calibrated)
     with (
@@ -695,7 +723,8 @@ def calibrate(
     spec = method_spec(method.value)
     steps = 1 if target.kind == "fallback_share" else cfg.iterations + 2
     with progress_bar(f"calibrate {spec.name} on {cfg.sim.scenario} × {cfg.sim.n_humans}", steps) as advance:
-        result = run_calibration(spec, _paths(policy, ldm, ensemble), target, cfg, out, on_point=lambda point: advance(1))
+        paths = _paths(policy, ldm, ensemble, needs=spec.needs)
+        result = run_calibration(spec, paths, target, cfg, out, on_point=lambda point: advance(1))
     if json_output:
         typer.echo(json.dumps({"out": out, "parameter": result.parameter, "threshold": result.threshold, "reached": result.reached}))
         return
@@ -706,6 +735,27 @@ def calibrate(
     if not result.reached:
         typer.echo(f"crowdlens: note: no measured threshold meets the target; the safest one is kept ({out})", err=True)
     typer.echo(f"wrote {out}: {result.parameter} = {result.threshold:.4f}", err=True)
+
+
+@app.command()
+@user_errors
+def models(json_output: JsonOpt = False) -> None:
+    """The models that ship with crowdlens (evaluate and sweep use them when no checkpoint is given)."""
+    from crowdlens.shipped import shipped_models
+
+    shipped = shipped_models()
+    if json_output:
+        rows = [
+            {"path": str(f.path), "role": f.role, "method": f.method, "sha256": f.sha256, "bytes": f.bytes, "command": f.command}
+            for f in shipped.files
+        ]
+        typer.echo(json.dumps({"dataset": shipped.dataset, "crowdlens_version": shipped.crowdlens_version, "files": rows}))
+        return
+    for f in shipped.files:
+        typer.echo(f"{f.role:<12} {f.name:<34} {f.bytes / 2**20:6.2f} MiB  sha256 {f.sha256[:12]}  made by: {f.command}")
+    data = shipped.dataset
+    typer.echo(f"{'dataset':<12} {data['name']:<34} {'':>10}  sha256 {data['sha256'][:12]}  made by: {data['command']}")
+    typer.echo(f"in {shipped.files[0].path.parent if shipped.files else '-'} (crowdlens {shipped.crowdlens_version})", err=True)
 
 
 @app.command()

@@ -50,7 +50,8 @@ def _bad_inputs(root: Path, dataset: Path) -> list[tuple[list[str], str]]:
         (["train", "policy", "--dataset", str(dataset), "--out", str(root / "t"), "--set", "bogus=1"], "bogus"),
         (["train", "flow", "--policy", str(root / "none.safetensors"), "--dataset", str(dataset), "--out", str(root / "f")], "checkpoint"),
         (["evaluate", "--method", "cql", "--policy", garbage, "--out", str(root / "e")], "not a crowdlens checkpoint"),
-        (["evaluate", "--method", "cql", "--out", str(root / "e")], "--policy"),
+        (["evaluate", "--method", "cql", "--ensemble", str(root / "e.safetensors"), "--out", str(root / "e")], "needs --policy"),
+        (["evaluate", "--method", "cql-ldm", "--ldm", str(root / "l.safetensors"), "--out", str(root / "e")], "needs --policy"),
         (["evaluate", "--method", "force", "--episodes", "1", "--out", "/proc/crowdlens-eval"], "/proc"),  # unwritable output
         (["sweep", "--out", str(root / "s"), "--scenarios", "mars"], "mars"),
         (["summary", str(root / "nowhere")], "no episodes.parquet"),
