@@ -6,13 +6,15 @@
 * ``crowdlens.config.train`` — CQL, flow and LDM hyperparameters and ``TrainSettings``;
 * ``crowdlens.config.eval`` — evaluation and ``simulate`` runs (a method's own parameters live
   on its spec, ``crowdlens.eval.methods``);
-* ``crowdlens.config.pipeline`` — ``reproduce`` / ``quickstart``.
+* ``crowdlens.config.pipeline`` — ``reproduce`` / ``quickstart``;
+* ``crowdlens.config.backend`` — where the tasks of a run execute (``Backend``: local or Ray).
 
 Serialization (``to_dict``, ``from_dict``, ``config_hash``) and the one override helper
 (``override``, fed by the CLI's flags and ``--set``) are in ``crowdlens.config.core``. Nothing
 here imports torch, numpy or the simulator.
 """
 
+from crowdlens.config.backend import BACKEND_KINDS, SWEEP_LOCAL_WORKERS, Backend, BackendKind
 from crowdlens.config.core import (
     CONFIG_SCHEMA_VERSION,
     config_hash,
@@ -39,6 +41,7 @@ from crowdlens.config.sim import PRESETS, SCENARIOS, OrcaParams, Scenario, SimCo
 from crowdlens.config.train import ENCODER_KINDS, CQLConfig, EncoderKind, FlowConfig, LDMConfig, TrainSettings
 
 __all__ = [
+    "BACKEND_KINDS",
     "CALIBRATION_SEED",
     "CONFIG_SCHEMA_VERSION",
     "DEFAULT_EVAL_SEED",
@@ -48,6 +51,9 @@ __all__ = [
     "PROTOCOLS",
     "RECORD_MODES",
     "SCENARIOS",
+    "SWEEP_LOCAL_WORKERS",
+    "Backend",
+    "BackendKind",
     "CQLConfig",
     "CalibrateConfig",
     "DetectorConfig",
