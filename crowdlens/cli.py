@@ -23,6 +23,8 @@ import typer
 
 from crowdlens import __version__
 from crowdlens.config import (
+    SWEEP_LOCAL_WORKERS,
+    Backend,
     CalibrateConfig,
     DetectorConfig,
     EvalConfig,
@@ -549,6 +551,28 @@ def evaluate(
     typer.echo(f"wrote {outcome.out_dir}  (open the recordings: rerun {outcome.out_dir}/recordings)", err=True)
 
 
+class BackendName(str, enum.Enum):
+    local = "local"
+    ray = "ray"
+
+
+BackendOpt = Annotated[
+    BackendName | None,
+    typer.Option(case_sensitive=False, help="Where the tasks run: local processes or Ray tasks" + _default(Backend, "kind")),
+]
+AddressOpt = Annotated[
+    str | None,
+    typer.Option(help="Ray cluster: auto, or ray://host:port \\[default: a Ray instance started on this machine for the run]."),
+]
+
+
+def _backend(backend: BackendName | None, address: str | None, workers: int | None = None) -> Backend:
+    """The ``--backend`` / ``--address`` / ``--workers`` of a command as a :class:`Backend`."""
+    if address is not None and backend is not BackendName.ray:
+        raise typer.BadParameter("an address needs --backend ray", param_hint="--address")
+    return override(Backend(), {"kind": backend.value if backend else None, "address": address, "workers": workers})
+
+
 @app.command()
 @user_errors
 def sweep(
@@ -578,7 +602,16 @@ def sweep(
     overwrite: Annotated[
         bool, typer.Option("--overwrite", help="Recompute finished cells made with another configuration or other checkpoints.")
     ] = False,
-    workers: Annotated[int, typer.Option(min=1, help="Processes that evaluate cells side by side (one torch thread each).")] = 1,
+    workers: Annotated[
+        int | None,
+        typer.Option(
+            min=1,
+            help="Cells evaluated side by side, one torch thread each \\[default: "
+            f"{SWEEP_LOCAL_WORKERS} locally; with --backend ray every core of the instance, or the cluster's CPUs].",
+        ),
+    ] = None,
+    backend: BackendOpt = None,
+    address: AddressOpt = None,
     json_output: Annotated[bool, typer.Option("--json", help="Print the summary as a JSON list of rows.")] = False,
 ) -> None:
     """Evaluate a grid of cells (resumable: finished cells of the same configuration are skipped), then print the summary."""
@@ -617,7 +650,14 @@ def sweep(
         _resumable(f"the finished cells in {out} are kept: rerun the same command to continue"),
         progress_bar("sweep", len(cells)) as advance,
     ):
-        run_sweep(cells, paths, out, overwrite=overwrite, workers=workers, on_cell=lambda cell, skipped: advance(1))
+        run_sweep(
+            cells,
+            paths,
+            out,
+            overwrite=overwrite,
+            backend=_backend(backend, address, workers),
+            on_cell=lambda cell, skipped: advance(1),
+        )
     table, _ = summary_by_run(out)
     typer.echo(json.dumps(summary_records(table)) if json_output else format_summary(table))
 
@@ -1075,6 +1115,8 @@ def reproduce(
         int | None,
         typer.Option(min=1, help="Seeds every learned model is trained with" + _default(PipelineConfig, "training_seeds")),
     ] = None,
+    backend: BackendOpt = None,
+    address: AddressOpt = None,
     json_output: Annotated[bool, typer.Option("--json", help="Print the final paths as one JSON object.")] = False,
 ) -> None:
     """The paper's protocol (§V): dataset, SARL/GCN policies, ensemble, flows, LDMs, every table and figure."""
@@ -1083,8 +1125,9 @@ def reproduce(
     overrides = {"eval.episodes": episodes, "eval.record": record.value if record else None, "training_seeds": training_seeds}
     cfg = override(PipelineConfig(), overrides)
     pipeline = Pipeline(cfg, out)
+    chosen = _backend(backend, address)
     with _resumable(f"the finished stages in {out} are kept: rerun the same command to continue"), _task_display("reproduce") as on_event:
-        readme = pipeline.run(on_event=on_event)
+        readme = pipeline.run(on_event=on_event, backend=chosen)
     _closing_lines(pipeline.root, readme, json_output)
 
 

@@ -38,6 +38,7 @@ import torch
 
 from crowdlens import __version__
 from crowdlens.config import (
+    Backend,
     CQLConfig,
     DetectorConfig,
     FlowConfig,
@@ -66,7 +67,6 @@ from crowdlens.train.cql import train_ensemble, train_policy
 from crowdlens.train.features import dataset_latents, transition_tensors
 from crowdlens.train.flow import train_flow
 from crowdlens.train.ldm import train_ldm
-from crowdlens.train.resources import usable_cores
 
 LATENT_SAMPLE = 2_000
 """Training states whose latents form the t-SNE background of Table III."""
@@ -403,10 +403,16 @@ class Pipeline:
         report: bool = True,
         discussion: str | None = None,
         workers: int | None = None,
+        backend: Backend | None = None,
     ) -> Path:
-        """Run every task not yet done on ``workers`` cores (None: all usable); returns the report (or the run directory)."""
+        """Run every task not yet done; returns the report (or the run directory).
+
+        Args:
+            workers: cores to fill (None: ``backend.workers``, else every usable core, or a Ray cluster's CPUs).
+            backend: where the tasks run (default: worker processes of this machine).
+        """
         with owned_directory(self.root):
-            return self._run(on_event=on_event, report=report, discussion=discussion, workers=workers)
+            return self._run(on_event=on_event, report=report, discussion=discussion, workers=workers, backend=backend or Backend())
 
     def _run(
         self,
@@ -415,6 +421,7 @@ class Pipeline:
         report: bool,
         discussion: str | None,
         workers: int | None,
+        backend: Backend,
     ) -> Path:
         # The code and machine at the start: the commit a run was made from, not one checked out while it ran.
         environment = {**environment_facts(), "training_threads": self.cfg.train.threads or 1}
@@ -431,7 +438,7 @@ class Pipeline:
             if on_event is not None:
                 on_event(event)
 
-        run_tasks(tasks, workers=workers or usable_cores(), on_event=recorded)
+        run_tasks(tasks, workers=workers or backend.workers, on_event=recorded, backend=backend.kind, address=backend.address)
         if self.ensemble_encoders:
             by_seed = self.novelty_thresholds()
             ledger.extra["novelty_thresholds_by_seed"] = by_seed

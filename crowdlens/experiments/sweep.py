@@ -7,8 +7,9 @@ names the same configuration (config hash) and the same checkpoints (sha256) as 
 requested; a sweep rerun with other episodes, seeds, thresholds or models refuses before any
 work, naming the cells that differ, or recomputes them with ``overwrite``.
 
-The cells run in ``workers`` processes (one torch thread each, ``crowdlens.experiments.tasks``);
-a cell's tables and recordings do not depend on the number of workers or the order. The
+The cells run in worker processes or as Ray tasks (one torch thread each,
+``crowdlens.experiments.tasks``); a cell's tables and recordings do not depend on the backend,
+the number of workers or the order. The
 directory is held by one sweep at a time (``crowdlens.experiments.locks``); ``sweep.json``
 records the run id of every sweep that wrote into it, the grid's config hash and its cells.
 """
@@ -25,7 +26,7 @@ from pathlib import Path
 from typing import Any
 
 from crowdlens import __version__
-from crowdlens.config import SCENARIOS, EvalConfig, config_hash, is_scenario
+from crowdlens.config import SCENARIOS, SWEEP_LOCAL_WORKERS, Backend, EvalConfig, config_hash, is_scenario
 from crowdlens.errors import CrowdlensError
 from crowdlens.eval.methods import CQLESMNE, CQLLDM, CheckpointPaths, MethodSpec, method_spec
 from crowdlens.experiments.evaluate import EvaluateJob, run_config
@@ -134,7 +135,7 @@ def run_sweep(
     out_dir: str | Path,
     *,
     overwrite: bool = False,
-    workers: int = 1,
+    backend: Backend | None = None,
     on_cell: Callable[[SweepCell, bool], None] | None = None,
 ) -> list[Path]:
     """Evaluate every cell not already finished under ``out_dir``; returns the cell directories.
@@ -144,15 +145,17 @@ def run_sweep(
         paths: every checkpoint given (each cell takes those its method needs).
         out_dir: the sweep directory (one subdirectory per cell).
         overwrite: recompute finished cells made with another configuration or checkpoints.
-        workers: processes that evaluate cells side by side (1: this process).
+        backend: where the cells run (default ``Backend()``: this process, one cell at a time;
+            ``workers`` > 1: that many worker processes; ``ray``: Ray tasks).
         on_cell: called after each cell with ``skipped`` (it was already done).
 
     Raises:
-        CrowdlensError: another run holds ``out_dir``, or a finished cell was made with another
+        CrowdlensError: another run holds ``out_dir``, Ray is missing or unreachable, or a finished cell was made with another
             configuration or other checkpoints (checked for every cell before any work) and
             ``overwrite`` is False.
     """
     root = Path(out_dir)
+    backend = backend or Backend()
     with owned_directory(root):
         finished = [cell for cell in cells if (root / cell.name).exists()]
         # Each given checkpoint is hashed once, not once per finished cell.
@@ -187,7 +190,16 @@ def run_sweep(
             if on_cell is not None and event.kind in ("skipped", "finished"):
                 on_cell(by_name[event.task.name.removeprefix("evaluate ")], event.kind == "skipped")
 
-        run_tasks(tasks, workers=workers, on_event=report, in_process=workers <= 1)
+        local = backend.kind == "local"
+        workers = backend.workers or (SWEEP_LOCAL_WORKERS if local else None)
+        run_tasks(
+            tasks,
+            workers=workers,
+            on_event=report,
+            in_process=local and workers == 1,
+            backend=backend.kind,
+            address=backend.address,
+        )
     return [root / cell.name for cell in cells]
 
 

@@ -5,7 +5,9 @@ declares how many cores it occupies. :func:`run_tasks` starts each task whose de
 done as soon as enough cores are free, in worker processes (``spawn``) that are replaced after
 a few tasks. Separate processes let two single-threaded trainings or evaluations use both
 cores, and bound what a long run accumulates (allocators keep what a task freed; a worker is
-replaced after ``TASKS_PER_WORKER`` tasks).
+replaced after ``TASKS_PER_WORKER`` tasks). The same driver loop can send the tasks to Ray
+instead (``crowdlens.experiments.ray_backend``): one Ray task per task, on a Ray instance
+started for the run or on a cluster.
 
 Results do not depend on the number of workers or the order tasks run in: every task reads
 only its inputs from disk and writes its own output atomically, with a thread count fixed by
@@ -15,6 +17,7 @@ its definition, not by what else runs.
 from __future__ import annotations
 
 import concurrent.futures
+import contextlib
 import logging
 import multiprocessing
 import time
@@ -23,7 +26,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
 
+from crowdlens.config import BackendKind
 from crowdlens.errors import CrowdlensError
+from crowdlens.train.resources import usable_cores
 
 logger = logging.getLogger(__name__)
 
@@ -101,26 +106,90 @@ def _execute(job: Job) -> Any:
     return job()
 
 
+class Executor(Protocol):
+    """Where :func:`run_tasks` sends the tasks it starts: this machine's worker processes or Ray."""
+
+    cores: int
+    """Cores the driver loop fills (a task occupies ``min(task.cpus, cores)``)."""
+
+    def submit(self, task: Task, cpus: int) -> concurrent.futures.Future[Any]:
+        """Start ``task`` on ``cpus`` cores; the future ends with the job's result or exception."""
+        ...
+
+    def error(self, future: concurrent.futures.Future[Any]) -> BaseException | None:
+        """The exception the task's job raised (unwrapped from the backend's own error), or None."""
+        ...
+
+    def finished(self, task: Task) -> None:
+        """Called on the driver when ``task`` ended without error (may check its output)."""
+        ...
+
+
+class _ProcessExecutor:
+    """Worker processes (``spawn``) on this machine, replaced after ``TASKS_PER_WORKER`` tasks."""
+
+    def __init__(self, workers: int) -> None:
+        self.cores = workers
+        context = multiprocessing.get_context("spawn")
+        self._pool = concurrent.futures.ProcessPoolExecutor(max_workers=workers, mp_context=context, max_tasks_per_child=TASKS_PER_WORKER)
+
+    def __enter__(self) -> _ProcessExecutor:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._pool.shutdown()
+
+    def submit(self, task: Task, cpus: int) -> concurrent.futures.Future[Any]:
+        return self._pool.submit(_execute, task.job)
+
+    def error(self, future: concurrent.futures.Future[Any]) -> BaseException | None:
+        return future.exception()
+
+    def finished(self, task: Task) -> None:
+        pass
+
+
+def _executor(backend: BackendKind, address: str | None, workers: int | None) -> contextlib.AbstractContextManager[Executor]:
+    if backend == "ray":
+        # Imported here: Ray is an optional extra and the local backend must not need it.
+        from crowdlens.experiments.ray_backend import RayExecutor
+
+        return RayExecutor(address=address, workers=workers)
+    if address is not None:
+        raise CrowdlensError("--address needs the ray backend: add --backend ray")
+    return _ProcessExecutor(workers or usable_cores())
+
+
 def run_tasks(
     tasks: Sequence[Task],
     *,
-    workers: int,
+    workers: int | None,
     on_event: Callable[[TaskEvent], None] | None = None,
     in_process: bool = False,
+    backend: BackendKind = "local",
+    address: str | None = None,
 ) -> dict[str, float]:
     """Run every task not done yet, respecting dependencies and a budget of ``workers`` cores.
 
+    The driver loop is the same on every backend: a task starts once its dependencies are done
+    and its cores fit in the budget, earlier tasks first; progress events come from this process.
+
     Args:
         tasks: the graph, in a preferred order (earlier tasks start first when ready).
-        workers: cores to fill; a task needing more than ``workers`` cores runs alone.
+        workers: cores to fill; a task needing more than ``workers`` cores runs alone. None: every
+            usable core locally; on Ray, see :class:`~crowdlens.config.Backend`.
         on_event: progress callback.
-        in_process: run the tasks one by one in this process (no workers; for debugging).
+        in_process: run the tasks one by one in this process (no workers; local backend only).
+        backend: ``local`` (worker processes of this machine) or ``ray`` (one Ray task per task).
+        address: Ray only: None starts a Ray instance for the run, ``auto`` or ``ray://host:port``
+            connects to a running cluster.
 
     Returns:
         Wall seconds of every task that ran, by name.
 
     Raises:
-        CrowdlensError: a task failed with a user error (the others already running finish first).
+        CrowdlensError: a task failed with a user error (the others already running finish first),
+            or Ray is not installed or its cluster not reachable.
         ValueError: duplicate names or unknown dependencies.
     """
     by_name = _check(tasks)
@@ -141,7 +210,7 @@ def run_tasks(
     def ready(name: str) -> bool:
         return all(dep in run.done for dep in by_name[name].deps)
 
-    if in_process or workers <= 0:
+    if backend == "local" and (in_process or (workers is not None and workers <= 0)):
         while pending:
             name = next((n for n in pending if ready(n)), None)
             if name is None:
@@ -155,20 +224,22 @@ def run_tasks(
             pending.remove(name)
             emit(task, "finished", seconds[name])
         return seconds
+    if not pending:
+        return seconds  # nothing to run: no worker, no Ray instance
 
-    context = multiprocessing.get_context("spawn")
     failure: BaseException | None = None
-    with concurrent.futures.ProcessPoolExecutor(max_workers=workers, mp_context=context, max_tasks_per_child=TASKS_PER_WORKER) as pool:
+    with _executor(backend, address, workers) as pool:
+        budget = pool.cores
         while pending or run.running:
-            busy = sum(by_name[name].cpus for name, _ in run.running.values())
+            busy = sum(min(by_name[name].cpus, budget) for name, _ in run.running.values())
             for name in list(pending):
                 if failure is not None:
                     break
                 task = by_name[name]
-                fits = busy + min(task.cpus, workers) <= workers
-                if ready(name) and fits:
-                    run.running[pool.submit(_execute, task.job)] = (name, time.perf_counter())
-                    busy += min(task.cpus, workers)
+                cpus = min(task.cpus, budget)
+                if ready(name) and busy + cpus <= budget:
+                    run.running[pool.submit(task, cpus)] = (name, time.perf_counter())
+                    busy += cpus
                     pending.remove(name)
                     emit(task, "started")
             if not run.running:
@@ -178,7 +249,12 @@ def run_tasks(
             finished, _ = concurrent.futures.wait(run.running, return_when=concurrent.futures.FIRST_COMPLETED)
             for future in finished:
                 name, start = run.running.pop(future)
-                error = future.exception()
+                error = pool.error(future)
+                if error is None:
+                    try:
+                        pool.finished(by_name[name])
+                    except CrowdlensError as exc:
+                        error = exc
                 if error is not None:
                     failure = failure or error
                     logger.error("task %s failed: %s", name, error)

@@ -1,0 +1,155 @@
+"""The Ray backend on a real local Ray instance: the local backend's tables, resumable across backends, one-line errors."""
+
+from __future__ import annotations
+
+import logging
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import polars as pl
+import pytest
+from typer.testing import CliRunner
+
+from crowdlens.cli import app
+from crowdlens.config import EvalConfig
+from crowdlens.errors import CrowdlensError
+from crowdlens.eval.methods import CheckpointPaths, method_spec
+from crowdlens.experiments.evaluate import EvaluateJob
+from crowdlens.experiments.tasks import Task, TaskEvent, run_tasks
+
+ray = pytest.importorskip("ray")
+
+ROOT = Path(__file__).resolve().parents[1]
+runner = CliRunner()
+GRID = ["--methods", "force,orca", "--humans", "2,3", "--episodes", "6", "--record", "failures", "--json"]
+CELLS = ["force_circle2", "force_circle3", "orca_circle2", "orca_circle3"]
+TIMING = ("decision_ms_mean", "decision_ms_p95")  # per-episode latencies
+SUMMARY_TIMING = ("decision_ms", "decision_ms_p95")
+
+
+def test_ray_options_are_checked_in_one_line(tmp_path):
+    result = runner.invoke(app, ["sweep", "--out", str(tmp_path / "x"), "--address", "auto", *GRID])
+    assert result.exit_code == 2 and "--backend ray" in result.output
+    # No cluster to join: one line, exit 2. (`auto` finds any Ray running on this host, so this
+    # test comes before the module's instance starts.)
+    env = {key: value for key, value in os.environ.items() if key != "RAY_ADDRESS"}
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "cli.py"), "sweep", "--out", str(tmp_path / "y"), "--backend", "ray", "--address", "auto", *GRID],
+        capture_output=True,
+        text=True,
+        env=env,
+        cwd=ROOT,
+        timeout=120,
+    )
+    lines = [line for line in proc.stderr.splitlines() if line.strip()]
+    assert proc.returncode == 2 and len(lines) == 1 and lines[0].startswith("crowdlens: error: cannot connect to Ray at auto"), proc.stderr
+    assert not (tmp_path / "y" / "force_circle2").exists()
+
+
+@pytest.fixture(scope="module")
+def ray_instance():
+    """One 2-CPU Ray instance for the module; the backend uses a connection it finds and leaves it open."""
+    ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False, logging_level=logging.WARNING)
+    yield
+    ray.shutdown()
+
+
+@pytest.fixture(scope="module")
+def local_sweep(tmp_path_factory):
+    """The grid on the local backend: the reference every Ray run is compared with."""
+    out = tmp_path_factory.mktemp("local") / "sweep"
+    result = runner.invoke(app, ["sweep", "--out", str(out), *GRID])
+    assert result.exit_code == 0, result.output
+    return out
+
+
+def _tables(sweep: Path) -> dict[str, tuple[pl.DataFrame, pl.DataFrame, list[str]]]:
+    """Per cell: episodes and summary without the timing columns, and the recordings' names."""
+    return {
+        d.name: (
+            pl.read_parquet(d / "episodes.parquet").drop(TIMING),
+            pl.read_parquet(d / "summary.parquet").drop(SUMMARY_TIMING),
+            sorted(p.name for p in (d / "recordings").glob("*")) if (d / "recordings").is_dir() else [],
+        )
+        for d in sorted(sweep.iterdir())
+        if d.is_dir()
+    }
+
+
+def _assert_same(a: Path, b: Path) -> None:
+    left, right = _tables(a), _tables(b)
+    assert list(left) == list(right) == CELLS
+    for name in CELLS:
+        for x, y in zip(left[name], right[name], strict=True):
+            assert x.equals(y) if isinstance(x, pl.DataFrame) else x == y, name
+
+
+def test_a_sweep_on_ray_gives_the_tables_of_the_local_backend(ray_instance, local_sweep, tmp_path):
+    out = tmp_path / "ray"
+    result = runner.invoke(app, ["sweep", "--out", str(out), "--backend", "ray", *GRID])
+    assert result.exit_code == 0, result.output
+    _assert_same(local_sweep, out)
+    assert ray.is_initialized()  # a connection the backend found is left to its owner
+
+
+@pytest.mark.parametrize(("first", "then"), [("local", "ray"), ("ray", "local")])
+def test_a_killed_sweep_resumes_on_the_other_backend(ray_instance, local_sweep, tmp_path, first, then):
+    out = tmp_path / "grid"
+    # The sweep "killed" after its 2-human cells: those are finished, a 3-human cell was being written.
+    part = ["sweep", "--out", str(out), "--backend", first, *GRID]
+    part[part.index("2,3")] = "2"
+    assert runner.invoke(app, part).exit_code == 0
+    dead = int(subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True).stdout)
+    leftover = out / f".orca_circle3.{dead}.abc123.part"
+    (leftover / "recordings").mkdir(parents=True)
+    before = {name: (out / name / "episodes.parquet").stat().st_mtime_ns for name in ("force_circle2", "orca_circle2")}
+
+    result = runner.invoke(app, ["sweep", "--out", str(out), "--backend", then, "--workers", "2", *GRID])
+    assert result.exit_code == 0, result.output
+    assert {name: (out / name / "episodes.parquet").stat().st_mtime_ns for name in before} == before  # skipped, not redone
+    assert not leftover.exists()
+    _assert_same(local_sweep, out)
+
+
+def test_ray_tasks_run_after_their_dependencies_and_report_progress(ray_instance, tmp_path):
+    cfg = EvalConfig(episodes=2, record="none")
+    first, second = tmp_path / "first", tmp_path / "second"
+    tasks = [
+        Task("evaluate second", second, "", EvaluateJob(method_spec("orca"), cfg, CheckpointPaths(), second), deps=("evaluate first",)),
+        Task("evaluate first", first, "", EvaluateJob(method_spec("force"), cfg, CheckpointPaths(), first)),
+    ]
+    events: list[TaskEvent] = []
+    seconds = run_tasks(tasks, workers=2, on_event=events.append, backend="ray")
+    assert [(e.kind, e.task.name) for e in events] == [
+        ("started", "evaluate first"),
+        ("finished", "evaluate first"),
+        ("started", "evaluate second"),
+        ("finished", "evaluate second"),
+    ]
+    assert set(seconds) == {"evaluate first", "evaluate second"} and events[-1].finished == 2
+    assert first.is_dir() and second.is_dir()
+
+
+def test_a_user_error_in_a_ray_task_is_the_local_one(ray_instance, tmp_path):
+    missing = tmp_path / "missing" / "policy.safetensors"
+
+    def failing(out: Path) -> list[Task]:
+        job = EvaluateJob(method_spec("cql"), EvalConfig(episodes=2, record="none"), CheckpointPaths(policy=missing), out)
+        return [Task("evaluate cql", out, "", job)]
+
+    with pytest.raises(CrowdlensError) as local:
+        run_tasks(failing(tmp_path / "local"), workers=1, in_process=True)
+    with pytest.raises(CrowdlensError) as remote:
+        run_tasks(failing(tmp_path / "ray"), workers=2, backend="ray")
+    assert type(remote.value) is CrowdlensError and str(remote.value) == str(local.value)
+    assert "\n" not in str(remote.value)
+
+
+def test_without_ray_the_backend_says_how_to_install_it(monkeypatch):
+    from crowdlens.experiments.ray_backend import _import_ray
+
+    monkeypatch.setitem(sys.modules, "ray", None)  # what `import ray` does when it is not installed
+    with pytest.raises(CrowdlensError, match=r"pip install 'crowdlens\[ray\]'"):
+        _import_ray()
