@@ -1,26 +1,33 @@
-"""Sweep wall time with one and with two worker processes (issue 12).
+"""Sweep wall time with one and two local worker processes, and on a 2-CPU local Ray instance (issue 12).
 
-    python benchmarks/sweep.py [--episodes 500] [--json]
+    python benchmarks/sweep.py [--episodes 500] [--backend local|ray] [--json]
 
 A 12-cell grid — the rule-based methods force and orca × circle and street crossing × 4, 6 and
 8 humans, 500 episodes each, recordings of the failures — runs once with ``--workers 1`` (in this
-process) and once with ``--workers 2`` (two spawned processes, one torch thread each), each into
-a fresh directory. Bar: the 2-worker sweep takes at most 0.6× the 1-worker wall time on a 2-core
-machine. The tables of the two runs are compared too (they must be equal but for the timing
-columns).
+process), once with ``--workers 2`` (two spawned processes, one torch thread each) and, with
+``--backend ray``, once on a Ray instance of 2 CPUs that the sweep starts and stops itself (its
+start-up and shutdown are in the figure), each into a fresh directory. Bars (2-core machine):
+
+* ``--workers 2`` and the Ray instance take at most 0.6× the ``--workers 1`` wall time;
+* Ray's start-up and task overhead, its wall time minus ``--workers 2``'s, is at most 10 s.
+
+The tables of every run are compared with the first (equal but for the timing columns). The
+1-minute load average before and after each run is reported beside the figures: another job on
+the machine invalidates them.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import tempfile
 import time
 from pathlib import Path
 
 import polars as pl
 
-from crowdlens.config import EvalConfig
+from crowdlens.config import Backend, EvalConfig
 from crowdlens.eval.methods import CheckpointPaths, method_spec
 from crowdlens.experiments.sweep import grid, run_sweep
 
@@ -30,6 +37,7 @@ TIMING = ("decision_ms_mean", "decision_ms_p95")
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--episodes", type=int, default=500)
+    parser.add_argument("--backend", choices=("local", "ray"), default="local", help="ray: also time a 2-CPU local Ray instance")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args()
     cells = grid(
@@ -38,24 +46,41 @@ def main() -> None:
         scenarios=["circle", "street"],
         humans=[4, 6, 8],
     )
+    runs = {"workers_1": Backend(workers=1), "workers_2": Backend(workers=2)}
+    if args.backend == "ray":
+        runs["ray_2cpu"] = Backend(kind="ray", workers=2)
     report: dict[str, object] = {"cells": len(cells), "episodes_per_cell": args.episodes}
     tables = {}
     with tempfile.TemporaryDirectory() as tmp:
-        for workers in (1, 2):
-            out = Path(tmp) / f"w{workers}"
+        for name, backend in runs.items():
+            out = Path(tmp) / name
+            load_before = os.getloadavg()[0]
             start = time.perf_counter()
-            run_sweep(cells, CheckpointPaths(), out, workers=workers)
-            report[f"wall_s_workers_{workers}"] = round(time.perf_counter() - start, 2)
-            tables[workers] = {c.name: pl.read_parquet(out / c.name / "episodes.parquet").drop(TIMING) for c in cells}
-    report["ratio_2_over_1"] = round(float(report["wall_s_workers_2"]) / float(report["wall_s_workers_1"]), 3)  # type: ignore[arg-type]
-    report["tables_equal"] = all(tables[1][name].equals(tables[2][name]) for name in tables[1])
+            run_sweep(cells, CheckpointPaths(), out, backend=backend)
+            report[f"wall_s_{name}"] = round(time.perf_counter() - start, 2)
+            report[f"load_1min_{name}"] = [round(load_before, 2), round(os.getloadavg()[0], 2)]
+            tables[name] = {c.name: pl.read_parquet(out / c.name / "episodes.parquet").drop(TIMING) for c in cells}
+    one = float(report["wall_s_workers_1"])  # type: ignore[arg-type]
+    report["ratio_workers_2"] = round(float(report["wall_s_workers_2"]) / one, 3)  # type: ignore[arg-type]
+    if "ray_2cpu" in runs:
+        report["ratio_ray_2cpu"] = round(float(report["wall_s_ray_2cpu"]) / one, 3)  # type: ignore[arg-type]
+        report["ray_overhead_s"] = round(float(report["wall_s_ray_2cpu"]) - float(report["wall_s_workers_2"]), 2)  # type: ignore[arg-type]
+    report["tables_equal"] = all(tables[name][cell].equals(tables["workers_1"][cell]) for name in tables for cell in tables[name])
     if args.json:
         print(json.dumps(report))
         return
-    print(
+    line = (
         f"{report['cells']} cells × {args.episodes} episodes: workers 1 {report['wall_s_workers_1']} s, "
-        f"workers 2 {report['wall_s_workers_2']} s (ratio {report['ratio_2_over_1']}; bar ≤ 0.6); "
-        f"tables equal: {report['tables_equal']}"
+        f"workers 2 {report['wall_s_workers_2']} s (ratio {report['ratio_workers_2']}; bar ≤ 0.6)"
+    )
+    if "ray_2cpu" in runs:
+        line += (
+            f", Ray 2 CPUs {report['wall_s_ray_2cpu']} s (ratio {report['ratio_ray_2cpu']}; bar ≤ 0.6; "
+            f"overhead over workers 2 {report['ray_overhead_s']} s, bar ≤ 10 s)"
+        )
+    print(
+        f"{line}; tables equal: {report['tables_equal']}; load (1 min, before/after): "
+        + ", ".join(f"{name} {report[f'load_1min_{name}']}" for name in runs)
     )
 
 

@@ -16,10 +16,13 @@ its definition, not by what else runs.
 
 from __future__ import annotations
 
+import atexit
 import concurrent.futures
 import contextlib
 import logging
 import multiprocessing
+import os
+import sys
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -106,6 +109,23 @@ def _execute(job: Job) -> Any:
     return job()
 
 
+def _exit_without_teardown() -> None:
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(0)
+
+
+def _start_worker() -> None:
+    """Initializer of a local worker process: skip the interpreter's teardown when it exits.
+
+    A worker has nothing left to write when its tasks returned (each task writes and closes its
+    output itself), but freeing torch, numba and Rerun state at exit takes about a second per
+    process, which the pool's shutdown (the end of every sweep) and a worker's replacement wait
+    for. Library atexit handlers registered after this one (by imports in the tasks) still run.
+    """
+    atexit.register(_exit_without_teardown)
+
+
 class Executor(Protocol):
     """Where :func:`run_tasks` sends the tasks it starts: this machine's worker processes or Ray."""
 
@@ -131,7 +151,9 @@ class _ProcessExecutor:
     def __init__(self, workers: int) -> None:
         self.cores = workers
         context = multiprocessing.get_context("spawn")
-        self._pool = concurrent.futures.ProcessPoolExecutor(max_workers=workers, mp_context=context, max_tasks_per_child=TASKS_PER_WORKER)
+        self._pool = concurrent.futures.ProcessPoolExecutor(
+            max_workers=workers, mp_context=context, max_tasks_per_child=TASKS_PER_WORKER, initializer=_start_worker
+        )
 
     def __enter__(self) -> _ProcessExecutor:
         return self
