@@ -197,6 +197,8 @@ def run_sweep(
             workers=workers,
             on_event=report,
             in_process=local and workers == 1,
+            # A sweep's cells are short: its own process evaluates cells too (N − 1 worker processes).
+            driver_runs_tasks=local,
             backend=backend.kind,
             address=backend.address,
         )

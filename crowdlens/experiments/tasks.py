@@ -23,6 +23,7 @@ import logging
 import multiprocessing
 import os
 import sys
+import threading
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -145,23 +146,58 @@ class Executor(Protocol):
         ...
 
 
-class _ProcessExecutor:
-    """Worker processes (``spawn``) on this machine, replaced after ``TASKS_PER_WORKER`` tasks."""
+def _in_thread(job: Job) -> concurrent.futures.Future[Any]:
+    """Run ``job`` in a new daemon thread of this process; an interrupted driver exits without waiting for it."""
+    future: concurrent.futures.Future[Any] = concurrent.futures.Future()
 
-    def __init__(self, workers: int) -> None:
+    def run() -> None:
+        if not future.set_running_or_notify_cancel():
+            return
+        try:
+            future.set_result(job())
+        except BaseException as exc:
+            future.set_exception(exc)
+
+    threading.Thread(target=run, name="crowdlens-driver-task", daemon=True).start()
+    return future
+
+
+class _ProcessExecutor:
+    """Worker processes (``spawn``) on this machine, replaced after ``TASKS_PER_WORKER`` tasks.
+
+    With ``driver_runs_tasks`` this process is one of the ``workers``: it runs one task at a time
+    in a thread beside ``workers − 1`` worker processes. A worker process costs seconds before its
+    first task (the imports of torch, Rerun, Polars and numba, and numba's first calls), which this
+    process has already paid; a short grid (a sweep) gains them. Long graphs (``reproduce``) keep
+    every task in a worker process, replaced after a few tasks, so the driver does not accumulate.
+    """
+
+    def __init__(self, workers: int, *, driver_runs_tasks: bool = False) -> None:
         self.cores = workers
+        self._driver_slot = driver_runs_tasks
+        self._in_driver: concurrent.futures.Future[Any] | None = None
+        processes = workers - 1 if driver_runs_tasks else workers
         context = multiprocessing.get_context("spawn")
-        self._pool = concurrent.futures.ProcessPoolExecutor(
-            max_workers=workers, mp_context=context, max_tasks_per_child=TASKS_PER_WORKER, initializer=_start_worker
+        self._pool = (
+            concurrent.futures.ProcessPoolExecutor(
+                max_workers=processes, mp_context=context, max_tasks_per_child=TASKS_PER_WORKER, initializer=_start_worker
+            )
+            if processes > 0
+            else None
         )
 
     def __enter__(self) -> _ProcessExecutor:
         return self
 
     def __exit__(self, *exc: object) -> None:
-        self._pool.shutdown()
+        if self._pool is not None:
+            self._pool.shutdown()
 
     def submit(self, task: Task, cpus: int) -> concurrent.futures.Future[Any]:
+        if self._driver_slot and (self._in_driver is None or self._in_driver.done()):
+            self._in_driver = _in_thread(task.job)
+            return self._in_driver
+        assert self._pool is not None, "more tasks submitted than the driver loop's budget allows"
         return self._pool.submit(_execute, task.job)
 
     def error(self, future: concurrent.futures.Future[Any]) -> BaseException | None:
@@ -171,7 +207,9 @@ class _ProcessExecutor:
         pass
 
 
-def _executor(backend: BackendKind, address: str | None, workers: int | None) -> contextlib.AbstractContextManager[Executor]:
+def _executor(
+    backend: BackendKind, address: str | None, workers: int | None, driver_runs_tasks: bool
+) -> contextlib.AbstractContextManager[Executor]:
     if backend == "ray":
         # Imported here: Ray is an optional extra and the local backend must not need it.
         from crowdlens.experiments.ray_backend import RayExecutor
@@ -179,7 +217,7 @@ def _executor(backend: BackendKind, address: str | None, workers: int | None) ->
         return RayExecutor(address=address, workers=workers)
     if address is not None:
         raise CrowdlensError("--address needs the ray backend: add --backend ray")
-    return _ProcessExecutor(workers or usable_cores())
+    return _ProcessExecutor(workers or usable_cores(), driver_runs_tasks=driver_runs_tasks)
 
 
 def run_tasks(
@@ -188,6 +226,7 @@ def run_tasks(
     workers: int | None,
     on_event: Callable[[TaskEvent], None] | None = None,
     in_process: bool = False,
+    driver_runs_tasks: bool = False,
     backend: BackendKind = "local",
     address: str | None = None,
 ) -> dict[str, float]:
@@ -202,6 +241,8 @@ def run_tasks(
             usable core locally; on Ray, see :class:`~crowdlens.config.Backend`.
         on_event: progress callback.
         in_process: run the tasks one by one in this process (no workers; local backend only).
+        driver_runs_tasks: local backend: this process runs tasks too, one at a time in a thread,
+            beside ``workers − 1`` worker processes (for short graphs; see ``_ProcessExecutor``).
         backend: ``local`` (worker processes of this machine) or ``ray`` (one Ray task per task).
         address: Ray only: None starts a Ray instance for the run, ``auto`` or ``ray://host:port``
             connects to a running cluster.
@@ -250,7 +291,7 @@ def run_tasks(
         return seconds  # nothing to run: no worker, no Ray instance
 
     failure: BaseException | None = None
-    with _executor(backend, address, workers) as pool:
+    with _executor(backend, address, workers, driver_runs_tasks) as pool:
         budget = pool.cores
         while pending or run.running:
             busy = sum(min(by_name[name].cpus, budget) for name, _ in run.running.values())
