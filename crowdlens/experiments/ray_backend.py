@@ -64,11 +64,14 @@ class RayExecutor:
             already connected to Ray (a test, a notebook) keeps its connection and it is used as is.
         workers: cores the driver keeps busy; None: every usable core (local instance) or the
             cluster's CPUs.
+        short_tasks: the tasks take seconds; a Ray worker then serves the whole run instead of
+            being replaced after ``TASKS_PER_WORKER`` tasks (its start-up costs seconds).
     """
 
-    def __init__(self, *, address: str | None, workers: int | None) -> None:
+    def __init__(self, *, address: str | None, workers: int | None, short_tasks: bool = False) -> None:
         self.address = address
         self.workers = workers
+        self.short_tasks = short_tasks
         self.cores = 0
         self._ray: Any = None
         self._remote: Any = None
@@ -86,9 +89,9 @@ class RayExecutor:
                 raise CrowdlensError(f"the Ray cluster at {self.address or 'this machine'} has no CPU; start workers with `ray start`")
             self.cores = self.workers or cluster_cpus
             # max_calls: a Ray worker is replaced after as many tasks as a local worker process is
-            # (bounds what a long run accumulates). Retries stay Ray's default: a task whose node
-            # died runs again elsewhere, which is safe because every task writes atomically.
-            self._remote = ray.remote(max_calls=TASKS_PER_WORKER)(_run_job)
+            # (bounds what a long run accumulates; 0: never). Retries stay Ray's default: a task whose
+            # node died runs again elsewhere, which is safe because every task writes atomically.
+            self._remote = ray.remote(max_calls=0 if self.short_tasks else TASKS_PER_WORKER)(_run_job)
         except BaseException:
             self._close()
             raise

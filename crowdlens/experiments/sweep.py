@@ -197,8 +197,8 @@ def run_sweep(
             workers=workers,
             on_event=report,
             in_process=local and workers == 1,
-            # A sweep's cells are short: its own process evaluates cells too (N − 1 worker processes).
-            driver_runs_tasks=local,
+            # Cells take seconds: a fresh worker's start-up is not worth paying more than once.
+            short_tasks=True,
             backend=backend.kind,
             address=backend.address,
         )

@@ -165,22 +165,26 @@ def _in_thread(job: Job) -> concurrent.futures.Future[Any]:
 class _ProcessExecutor:
     """Worker processes (``spawn``) on this machine, replaced after ``TASKS_PER_WORKER`` tasks.
 
-    With ``driver_runs_tasks`` this process is one of the ``workers``: it runs one task at a time
-    in a thread beside ``workers − 1`` worker processes. A worker process costs seconds before its
-    first task (the imports of torch, Rerun, Polars and numba, and numba's first calls), which this
-    process has already paid; a short grid (a sweep) gains them. Long graphs (``reproduce``) keep
-    every task in a worker process, replaced after a few tasks, so the driver does not accumulate.
+    With ``short_tasks`` (a sweep's cells, seconds each) a fresh worker's start — the imports of
+    torch, Rerun, Polars and numba, and numba's first calls, seconds before its first task — is
+    a large share of the work. This process, which has paid them, is then one of the ``workers``
+    (one task at a time, in a thread, beside ``workers − 1`` processes), and the worker processes
+    are kept for the whole run. Long graphs (``reproduce``) run every task in a worker process
+    replaced after a few tasks, so no process accumulates what its tasks freed.
     """
 
-    def __init__(self, workers: int, *, driver_runs_tasks: bool = False) -> None:
+    def __init__(self, workers: int, *, short_tasks: bool = False) -> None:
         self.cores = workers
-        self._driver_slot = driver_runs_tasks
+        self._driver_slot = short_tasks
         self._in_driver: concurrent.futures.Future[Any] | None = None
-        processes = workers - 1 if driver_runs_tasks else workers
+        processes = workers - 1 if short_tasks else workers
         context = multiprocessing.get_context("spawn")
         self._pool = (
             concurrent.futures.ProcessPoolExecutor(
-                max_workers=processes, mp_context=context, max_tasks_per_child=TASKS_PER_WORKER, initializer=_start_worker
+                max_workers=processes,
+                mp_context=context,
+                max_tasks_per_child=None if short_tasks else TASKS_PER_WORKER,
+                initializer=_start_worker,
             )
             if processes > 0
             else None
@@ -208,16 +212,16 @@ class _ProcessExecutor:
 
 
 def _executor(
-    backend: BackendKind, address: str | None, workers: int | None, driver_runs_tasks: bool
+    backend: BackendKind, address: str | None, workers: int | None, short_tasks: bool
 ) -> contextlib.AbstractContextManager[Executor]:
     if backend == "ray":
         # Imported here: Ray is an optional extra and the local backend must not need it.
         from crowdlens.experiments.ray_backend import RayExecutor
 
-        return RayExecutor(address=address, workers=workers)
+        return RayExecutor(address=address, workers=workers, short_tasks=short_tasks)
     if address is not None:
         raise CrowdlensError("--address needs the ray backend: add --backend ray")
-    return _ProcessExecutor(workers or usable_cores(), driver_runs_tasks=driver_runs_tasks)
+    return _ProcessExecutor(workers or usable_cores(), short_tasks=short_tasks)
 
 
 def run_tasks(
@@ -226,7 +230,7 @@ def run_tasks(
     workers: int | None,
     on_event: Callable[[TaskEvent], None] | None = None,
     in_process: bool = False,
-    driver_runs_tasks: bool = False,
+    short_tasks: bool = False,
     backend: BackendKind = "local",
     address: str | None = None,
 ) -> dict[str, float]:
@@ -241,8 +245,8 @@ def run_tasks(
             usable core locally; on Ray, see :class:`~crowdlens.config.Backend`.
         on_event: progress callback.
         in_process: run the tasks one by one in this process (no workers; local backend only).
-        driver_runs_tasks: local backend: this process runs tasks too, one at a time in a thread,
-            beside ``workers − 1`` worker processes (for short graphs; see ``_ProcessExecutor``).
+        short_tasks: the tasks take seconds (a sweep's cells): workers are not replaced, and locally
+            this process runs tasks too, beside ``workers − 1`` worker processes (``_ProcessExecutor``).
         backend: ``local`` (worker processes of this machine) or ``ray`` (one Ray task per task).
         address: Ray only: None starts a Ray instance for the run, ``auto`` or ``ray://host:port``
             connects to a running cluster.
@@ -291,7 +295,7 @@ def run_tasks(
         return seconds  # nothing to run: no worker, no Ray instance
 
     failure: BaseException | None = None
-    with _executor(backend, address, workers, driver_runs_tasks) as pool:
+    with _executor(backend, address, workers, short_tasks) as pool:
         budget = pool.cores
         while pending or run.running:
             busy = sum(min(by_name[name].cpus, budget) for name, _ in run.running.values())
