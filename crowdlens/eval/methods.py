@@ -338,8 +338,6 @@ def load_models(spec: MethodSpec, paths: CheckpointPaths) -> Models:
         CrowdlensError: a needed checkpoint is missing, one the method does not use is given, or
             a checkpoint does not fit (another kind; an LDM built on another policy).
     """
-    from crowdlens.train.artifacts import load_ensemble, load_ldm, load_policy
-
     for role in ROLES:
         given = getattr(paths, role) is not None
         if given and role not in spec.needs:
@@ -347,6 +345,12 @@ def load_models(spec: MethodSpec, paths: CheckpointPaths) -> Models:
             raise CrowdlensError(f"method {spec.name} takes no --{role} (it uses {uses})")
         if not given and role in spec.needs:
             raise CrowdlensError(f"method {spec.name} needs --{role}")
+    if not spec.needs:
+        # A rule-based method: the model code is not even imported (nflows alone imports
+        # matplotlib, ~1.5 s in every fresh worker process of a sweep).
+        return Models(policy=None, ldm=None, ensemble=None)
+    from crowdlens.train.artifacts import load_ensemble, load_ldm, load_policy
+
     policy = load_policy(paths.policy) if paths.policy is not None else None
     ldm = None
     if paths.ldm is not None:
