@@ -183,7 +183,9 @@ def run_sweep(
                 "",
                 EvaluateJob(cell.method, cell.cfg, needed_paths(cell.method, paths), root / cell.name, cell.calibration),
             )
-            for cell in cells
+            # Longest first (episodes × agents estimates a cell's time), so the last cells to start
+            # are short and the workers finish together; results do not depend on the order.
+            for cell in sorted(cells, key=lambda c: c.cfg.episodes * (c.cfg.sim.n_humans + 1), reverse=True)
         ]
 
         def report(event: TaskEvent) -> None:
