@@ -164,7 +164,8 @@ def calibrate(
     if chosen is None:  # the target is out of reach: the safest measured setting
         chosen = min(points, key=lambda p: p.threshold) if target.kind == "cr" else max(points, key=lambda p: p.threshold)
     spec = with_threshold(method, parameter, chosen.threshold)
-    checkpoints: dict[str, str] = {role: file_sha256(getattr(paths, role)) for role in spec.needs}
+    # load_models hashed every checkpoint it read: reuse those hashes rather than reading the files again.
+    checkpoints: dict[str, str] = {role: getattr(models, role).checkpoint.sha256 for role in spec.needs}
     result = Calibration(
         method=spec,
         parameter=parameter,
