@@ -739,6 +739,12 @@ def calibrate(
         int | None, typer.Option(min=0, help="Root seed of the calibration episodes" + _default(CalibrateConfig, "seed"))
     ] = None,
     iterations: Annotated[int | None, typer.Option(min=0, help="Bisection steps" + _default(CalibrateConfig, "iterations"))] = None,
+    state_episodes: Annotated[
+        int | None,
+        typer.Option(
+            min=1, help="ORCA demonstrations whose states give the in-distribution scores" + _default(CalibrateConfig, "state_episodes")
+        ),
+    ] = None,
     scenario: ScenarioOpt = None,
     humans: HumansOpt = None,
     preset: PresetOpt = PresetName.paper,
@@ -758,7 +764,7 @@ def calibrate(
     target = CalibrationTarget(kind=given[0][0], value=float(given[0][1]))  # type: ignore[arg-type]
     cfg = override(
         CalibrateConfig(sim=_sim(preset, scenario, humans, robot_visible, human_quantization)),
-        {"episodes": episodes, "seed": seed, "iterations": iterations},
+        {"episodes": episodes, "seed": seed, "iterations": iterations, "state_episodes": state_episodes},
     )
     spec = method_spec(method.value)
     steps = 1 if target.kind == "fallback_share" else cfg.iterations + 2

@@ -43,7 +43,7 @@ def test_quickstart_produces_report_tables_and_readable_recordings(quick):
     assert [s["name"] for s in ledger["stages"]][:2] == ["generate", "train sarl policy s0"]
     assert ledger["environment"]["versions"]["crowdlens"] and ledger["environment"]["torch_threads"] >= 1
     assert set(ledger["models"]) == {f"s{seed}/sarl{kind}" for seed in (0, 1) for kind in ("", "-flow", "-ldm")}
-    for cell in ("sarl-cql_circle4_s0", "sarl-cql-ldm_circle4_k-0.5_s0", "force_circle4"):
+    for cell in ("sarl-cql_circle4_s0", "sarl-cql-ldm_circle4_default_cal_s0", "force_circle4"):
         episodes = pl.read_parquet(quick / "eval" / cell / "episodes.parquet")
         assert episodes.height == 6
         for rel in episodes["recording"].drop_nulls():
@@ -62,10 +62,23 @@ def test_learned_cells_are_averaged_over_the_training_seeds(quick):
     assert sorted(p.name for p in (quick / "detectors").iterdir()) == ["s0", "s1"]
 
 
+def test_the_default_detector_runs_at_each_seeds_calibrated_threshold(quick):
+    for seed in (0, 1):
+        calibration = json.loads((quick / "models" / f"s{seed}" / "calibration" / "sarl-cql-ldm-default.json").read_text())
+        assert calibration["kind"] == "calibration" and calibration["config"]["target"] == {"kind": "cr", "value": 0.04}
+        cell = quick / "eval" / f"sarl-cql-ldm_circle4_default_cal_s{seed}"
+        steps = pl.read_parquet(cell / "steps.parquet") if seed == 0 else None
+        manifest = json.loads((cell / "manifest.json").read_text())
+        assert manifest["config"]["method"]["delta"] == pytest.approx(calibration["threshold"])
+        assert "calibration" in json.dumps(manifest)
+        if steps is not None:
+            np.testing.assert_allclose(steps["delta_nats"].to_numpy(), calibration["threshold"], rtol=1e-6)
+
+
 def test_recordings_hold_every_step_of_steps_parquet(quick):
     from crowdlens.viz.rerun_log import read_episode_steps
 
-    cell = quick / "eval" / "sarl-cql-ldm_circle4_k-0.5_s0"
+    cell = quick / "eval" / "sarl-cql-ldm_circle4_default_cal_s0"
     steps = pl.read_parquet(cell / "steps.parquet")
     episodes = pl.read_parquet(cell / "episodes.parquet")
     assert episodes["recording"].null_count() == 0

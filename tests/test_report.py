@@ -135,17 +135,21 @@ def run_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
     run = tmp_path_factory.mktemp("run")
     rng = np.random.default_rng(7)
     cql, ldm = table3_cells()
-    # Table I: Att-CQL SR 0.7, TR 0.1, CR 0.2; Att-CQL-LDM CR 0.1 (a 50 % reduction); Force all successes.
-    # Att-CQL-ESM is not run.
+    # Table I: Att-CQL SR 0.7, TR 0.1, CR 0.2; Att-CQL-LDM (the paper's setting) CR 0.1 (a 50 %
+    # reduction); Force all successes. Att-CQL-ESM is not run. Table III: the default detector.
     cql_dir = write_cell(run, cql.name, episodes_frame(cql, outcomes(7, 1, COLLIDED), 13.0))
+    paper_ldm = CELLS["sarl-cql-ldm_circle4_paper_k-0.5"]
+    write_cell(run, paper_ldm.name, episodes_frame(paper_ldm, outcomes(9, 0, (101,)), 15.0))
     ldm_dir = write_cell(run, ldm.name, episodes_frame(ldm, outcomes(9, 0, (101,)), 15.0))
     write_cell(run, "force_circle4", episodes_frame(CELLS["force_circle4"], outcomes(10), 18.0))
     # Fig. 3: 6-human static, LDM 0.40 s quicker than Force (the paper: 0.55 s).
-    write_cell(run, "sarl-cql-ldm_static6_k-0.5", episodes_frame(CELLS["sarl-cql-ldm_static6_k-0.5"], outcomes(8, 2), 20.0))
+    static6 = CELLS["sarl-cql-ldm_static6_default_cal"]
+    write_cell(run, static6.name, episodes_frame(static6, outcomes(8, 2), 20.0))
     write_cell(run, "force_static6", episodes_frame(CELLS["force_static6"], outcomes(8, 2), 20.4))
     # Fig. 4 sweeps at 4 humans: below CR 2 % the LDM reaches 16.5 s, the ensemble only 17.5 s.
-    write_cell(run, "sarl-cql-ldm_circle4_k-1.5", episodes_frame(CELLS["sarl-cql-ldm_circle4_k-1.5"], outcomes(10), 16.5))
-    write_cell(run, "sarl-cql-ldm_circle4_k+0.0", episodes_frame(CELLS["sarl-cql-ldm_circle4_k+0.0"], outcomes(8, 0, COLLIDED), 14.0))
+    for name, frame in (("k-1.5", (outcomes(10), 16.5)), ("k+0.0", (outcomes(8, 0, COLLIDED), 14.0))):
+        sweep = CELLS[f"sarl-cql-ldm_circle4_paper_{name}"]
+        write_cell(run, sweep.name, episodes_frame(sweep, *frame))
     write_cell(
         run, "sarl-cql-esm-ne_circle4_q0.90", episodes_frame(CELLS["sarl-cql-esm-ne_circle4_q0.90"], outcomes(10), 17.5, threshold=0.031)
     )
@@ -155,7 +159,8 @@ def run_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
         episodes_frame(CELLS["sarl-cql-esm-ne_circle4_q0.50"], outcomes(9, 0, (101,)), 13.5, threshold=0.02),
     )
     # Fig. 5: one 6-human LDM point only.
-    write_cell(run, "sarl-cql-ldm_circle6_k-1.0", episodes_frame(CELLS["sarl-cql-ldm_circle6_k-1.0"], outcomes(9, 1), 19.0))
+    six = CELLS["sarl-cql-ldm_circle6_paper_k-1.0"]
+    write_cell(run, six.name, episodes_frame(six, outcomes(9, 1), 19.0))
     # Table III material, and a staging directory of an interrupted evaluation that must be ignored.
     trajectories([101, 104]).write_parquet(cql_dir / "trajectories.parquet")
     trajectories([101, 104], fallback_steps=range(5, 9)).write_parquet(ldm_dir / "trajectories.parquet")
@@ -232,7 +237,7 @@ def test_missing_cells_and_tables(built: Path):
     assert row_of(fig3, "street | 8 | Force").endswith(f"| {NOT_RUN} |")
     assert "ours LDM 0.40 s quicker (paper: 0.55 s quicker; difference -0.15 s)" in fig3
     cells = section(text, "cells")
-    assert f"10 of {len(paper_cells())} cells run." in cells
+    assert f"11 of {len(paper_cells())} cells run." in cells
     assert '"method": "force_static6"' in cells and "rollout_s" not in cells  # per-cell configs, no timings
     assert ".force_circle8" not in text  # an evaluation's staging directory is not a result
 

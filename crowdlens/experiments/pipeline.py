@@ -1,7 +1,8 @@
 """``crowdlens reproduce`` and ``crowdlens quickstart``: the whole method, stage by stage.
 
 Tasks: generate the ORCA dataset → for every training seed, train the SARL and GCN policies,
-the SARL ensemble, the flows and the LDMs, and benchmark the SARL detectors → sample training
+the SARL ensemble, the flows and the LDMs (the default and, when a cell needs it, the paper's),
+benchmark the SARL detectors and calibrate the thresholds of the calibrated cells → sample training
 latents → evaluate every cell of the protocol (learned cells once per seed) → write the report.
 Every task writes its output atomically and is skipped when the output exists, so an
 interrupted run resumes where it stopped (training itself resumes from its last checkpoint).
@@ -14,6 +15,8 @@ Layout of ``<out>``::
     data/circle4.mcap
     models/s<seed>/{sarl,gcn}/policy.safetensors, models/s<seed>/sarl-ensemble/ensemble.safetensors,
     models/s<seed>/{sarl,gcn}-flow/flow.safetensors, models/s<seed>/{sarl,gcn}-ldm/ldm.safetensors
+    models/s<seed>/{sarl,gcn}-ldm-paper/ldm.safetensors   (the paper's LDM)
+    models/s<seed>/calibration/<encoder>-<method>[-<ldm variant>].json   (``crowdlens calibrate``)
     models/train_latents.parquet   (the first seed's SARL policy on a sample of training states)
     detectors/s<seed>/...          (``crowdlens detectors`` on that seed's SARL models)
     eval/<cell>_s<seed>/...        (``crowdlens evaluate``: a learned cell, once per training seed)
@@ -39,8 +42,10 @@ import torch
 from crowdlens import __version__
 from crowdlens.config import (
     Backend,
+    CalibrateConfig,
     CQLConfig,
     DetectorConfig,
+    EvalConfig,
     FlowConfig,
     GenerateConfig,
     LDMConfig,
@@ -52,13 +57,15 @@ from crowdlens.config import (
 from crowdlens.data.generate import generate_dataset
 from crowdlens.data.loader import LoadedDataset, load_dataset
 from crowdlens.errors import CrowdlensError
-from crowdlens.eval.methods import CQLESMNE, CQLLDM, CheckpointPaths
+from crowdlens.eval.calibration import CalibrationTarget
+from crowdlens.eval.methods import CQLESMNE, CQLLDM, CheckpointPaths, MethodSpec
 from crowdlens.eval.metrics import write_parquet_atomic
+from crowdlens.experiments.calibrate import apply_calibration, calibrate, read_calibration
 from crowdlens.experiments.detectors import DetectorModels, benchmark_detectors
-from crowdlens.experiments.evaluate import EvaluateJob
+from crowdlens.experiments.evaluate import EvaluateJob, evaluate
 from crowdlens.experiments.locks import owned_directory
 from crowdlens.experiments.tasks import Task, TaskEvent, run_tasks
-from crowdlens.protocol.cells import NOVELTY_QUANTILES, Cell, protocol_cells, table3_cells
+from crowdlens.protocol.cells import LDM_VARIANTS, NOVELTY_QUANTILES, Cell, LDMVariant, protocol_cells, table3_cells
 from crowdlens.provenance import atomic_write_bytes, environment_facts, file_sha256, remove_stale_staging
 from crowdlens.report.build import build_report
 from crowdlens.seeding import named_rng
@@ -156,6 +163,36 @@ class SampleLatentsJob:
 
 
 @dataclass(frozen=True, slots=True)
+class CalibrateJob:
+    """``crowdlens calibrate``: one seed's threshold of a detector, chosen on calibration episodes."""
+
+    method: MethodSpec
+    paths: CheckpointPaths
+    target: CalibrationTarget
+    cfg: CalibrateConfig
+    out: Path
+
+    def __call__(self) -> None:
+        calibrate(self.method, self.paths, self.target, self.cfg, self.out)
+
+
+@dataclass(frozen=True, slots=True)
+class CalibratedEvaluateJob:
+    """``crowdlens evaluate --calibration``: the threshold is read from the seed's calibration file
+    when the task runs (the file is another task's output)."""
+
+    method: str
+    cfg: EvalConfig
+    paths: CheckpointPaths
+    calibration: Path
+    out: Path
+
+    def __call__(self) -> None:
+        spec = apply_calibration(read_calibration(self.calibration), self.method, self.paths)
+        evaluate(spec, self.cfg, self.paths, self.out, calibration=self.calibration)
+
+
+@dataclass(frozen=True, slots=True)
 class DetectorJob:
     """``crowdlens detectors``: one seed's SARL detectors on calibration episodes."""
 
@@ -236,13 +273,32 @@ class Pipeline:
         encoders = {c.encoder for c in self.cells if c.encoder}
         self.encoders = [e for e in ("sarl", "gcn") if e in encoders]
         self.ensemble_encoders = [e for e in self.encoders if any("ensemble" in c.method.needs and c.encoder == e for c in self.cells)]
-        self.ldm_encoders = [e for e in self.encoders if any("ldm" in c.method.needs and c.encoder == e for c in self.cells)]
+        self.ldm_variants: dict[str, list[LDMVariant]] = {}
+        """Encoder → the LDM variants its cells use (in :data:`LDM_VARIANTS` order)."""
+        for enc in self.encoders:
+            used = {c.ldm for c in self.cells if c.encoder == enc and c.ldm is not None}
+            if used:
+                self.ldm_variants[enc] = [v for v in LDM_VARIANTS if v in used]
+        self.ldm_encoders = list(self.ldm_variants)
         self._dataset: LoadedDataset | None = None
 
     # ---- paths
     def model(self, seed: int, name: str, kind: str) -> Path:
         """``models/s<seed>/<name>/<kind>.safetensors``."""
         return self.root / "models" / f"s{seed}" / name / f"{kind}.safetensors"
+
+    @staticmethod
+    def ldm_dir(encoder: str, variant: LDMVariant) -> str:
+        """``<encoder>-ldm`` (the default LDM) or ``<encoder>-ldm-<variant>``."""
+        return f"{encoder}-ldm" if variant == "default" else f"{encoder}-ldm-{variant}"
+
+    def ldm_config(self, variant: LDMVariant) -> LDMConfig:
+        return self.cfg.ldm if variant == "default" else self.cfg.paper_ldm
+
+    def calibration_file(self, cell: Cell, seed: int) -> Path:
+        """``models/s<seed>/calibration/<encoder>-<method>[-<ldm variant>].json``."""
+        name = f"{cell.encoder}-{cell.method.name}" + (f"-{cell.ldm}" if cell.ldm is not None else "")
+        return self.root / "models" / f"s{seed}" / "calibration" / f"{name}.json"
 
     def ensemble_seed(self, seed: int) -> int:
         """The first member seed of training seed ``seed``'s ensemble (members never share a seed)."""
@@ -259,7 +315,7 @@ class Pipeline:
         needs = cell.method.needs
         return CheckpointPaths(
             policy=self.model(seed, f"{enc}", "policy") if "policy" in needs else None,
-            ldm=self.model(seed, f"{enc}-ldm", "ldm") if "ldm" in needs else None,
+            ldm=self.model(seed, self.ldm_dir(f"{enc}", cell.ldm or "default"), "ldm") if "ldm" in needs else None,
             ensemble=self.model(seed, f"{enc}-ensemble", "ensemble") if "ensemble" in needs else None,
         )
 
@@ -289,6 +345,9 @@ class Pipeline:
             )
         if cfg.detectors is not None and "sarl" in self.ldm_encoders:
             tasks += [self._detector_task(cfg.detectors, seed) for seed in self.seeds]
+        calibrations = {self.calibration_file(c, self.seeds[0]).name: c for c in self.cells if c.calibrated}
+        for seed in self.seeds:
+            tasks += [self._calibrate_task(c, seed) for c in calibrations.values()]
         for cell in self.cells:
             tasks += [self._cell_task(cell, seed) for seed in (self.seeds if cell.encoder is not None else self.seeds[:1])]
         return tasks
@@ -296,7 +355,7 @@ class Pipeline:
     def _training_tasks(self, seed: int) -> list[Task]:
         """The trainings of one seed: policies, ensemble, flows and LDMs."""
         cfg, data = self.cfg, self.data_path
-        cql_set, flow_set, ldm_set = _set_args(cfg.cql, CQLConfig()), _set_args(cfg.flow, FlowConfig()), _set_args(cfg.ldm, LDMConfig())
+        cql_set, flow_set = _set_args(cfg.cql, CQLConfig()), _set_args(cfg.flow, FlowConfig())
         # A fixed thread count per training (1 unless set): the pipeline fills the cores with
         # parallel tasks instead, so no result depends on what else runs.
         cpus = cfg.train.threads or 1
@@ -320,32 +379,34 @@ class Pipeline:
             )
             job = TrainJob("ensemble", data, out.parent, cfg.cql, settings, first)
             tasks.append(Task(f"train {enc} ensemble {tag}", out, command, job, deps=("generate",), cpus=cpus))
-        for enc in self.ldm_encoders:
-            policy, flow, ldm = (
-                self.model(seed, enc, "policy"),
-                self.model(seed, f"{enc}-flow", "flow"),
-                self.model(seed, f"{enc}-ldm", "ldm"),
-            )
+        for encoder, variants in self.ldm_variants.items():
+            policy, flow = self.model(seed, encoder, "policy"), self.model(seed, f"{encoder}-flow", "flow")
             command = f"crowdlens train flow --policy {policy} --dataset {data} --seed {seed} --out {flow.parent}{flow_set}{threads}"
             job = TrainJob("flow", data, flow.parent, cfg.flow, train, seed, policy=policy)
-            tasks.append(Task(f"train {enc} flow {tag}", flow, command, job, deps=(f"train {enc} policy {tag}",), cpus=cpus))
-            command = (
-                f"crowdlens train ldm --policy {policy} --flow {flow} --dataset {data} --seed {seed} --out {ldm.parent}{ldm_set}{threads}"
-            )
-            job = TrainJob("ldm", data, ldm.parent, cfg.ldm, train, seed, policy=policy, flow=flow)
-            tasks.append(Task(f"train {enc} ldm {tag}", ldm, command, job, deps=(f"train {enc} flow {tag}",), cpus=cpus))
+            tasks.append(Task(f"train {encoder} flow {tag}", flow, command, job, deps=(f"train {encoder} policy {tag}",), cpus=cpus))
+            for variant in variants:  # every LDM variant on the same flow
+                ldm, ldm_cfg = self.model(seed, self.ldm_dir(encoder, variant), "ldm"), self.ldm_config(variant)
+                command = (
+                    f"crowdlens train ldm --policy {policy} --flow {flow} --dataset {data} --seed {seed} --out {ldm.parent}"
+                    f"{_set_args(ldm_cfg, LDMConfig())}{threads}"
+                )
+                job = TrainJob("ldm", data, ldm.parent, ldm_cfg, train, seed, policy=policy, flow=flow)
+                tasks.append(Task(self._producer(ldm), ldm, command, job, deps=(f"train {encoder} flow {tag}",), cpus=cpus))
         return tasks
 
     def _detector_task(self, cfg: DetectorConfig, seed: int) -> Task:
         out = self.root / "detectors" / f"s{seed}"
+        ldm_dirs = [self.ldm_dir("sarl", variant) for variant in self.ldm_variants["sarl"]]
         models = DetectorModels(
             policy=self.model(seed, "sarl", "policy"),
-            ldms={"sarl-ldm": self.model(seed, "sarl-ldm", "ldm")},
+            ldms={name: self.model(seed, name, "ldm") for name in ldm_dirs},
             flows={"sarl-flow": self.model(seed, "sarl-flow", "flow")},
             ensemble=self.model(seed, "sarl-ensemble", "ensemble") if "sarl" in self.ensemble_encoders else None,
         )
         command = (
-            f"crowdlens detectors --policy {models.policy} --ldm {models.ldms['sarl-ldm']} --flow {models.flows['sarl-flow']}"
+            f"crowdlens detectors --policy {models.policy}"
+            + "".join(f" --ldm {path}" for path in models.ldms.values())
+            + f" --flow {models.flows['sarl-flow']}"
             + (f" --ensemble {models.ensemble}" if models.ensemble else "")
             + f" --episodes {cfg.episodes} --seed {cfg.seed} --out {out}"
         )
@@ -353,6 +414,22 @@ class Pipeline:
             self._producer(path) for path in (models.policy, *models.ldms.values(), *models.flows.values(), models.ensemble) if path
         )
         return Task(f"detectors s{seed}", out, command, DetectorJob(cfg, models, out, threads=1), deps=deps)
+
+    def _calibrate_task(self, cell: Cell, seed: int) -> Task:
+        """The calibration of ``cell``'s detector for one seed's models (shared by every cell of that detector)."""
+        out = self.calibration_file(cell, seed)
+        paths = self.cell_paths(cell, seed)
+        method = type(cell.method)()  # the method's defaults; calibrate sets its threshold
+        target = CalibrationTarget(kind="cr", value=self.cfg.target_cr)
+        c, base = self.cfg.calibration, CalibrateConfig()
+        command = f"crowdlens calibrate --method {method.name} --target-cr {target.value}"
+        command += "".join(f" --{role} {getattr(paths, role)}" for role in method.needs)
+        for name in ("episodes", "seed", "iterations", "state_episodes"):
+            if getattr(c, name) != getattr(base, name):
+                command += f" --{name.replace('_', '-')} {getattr(c, name)}"
+        command += f" --out {out}"
+        deps = tuple(self._producer(path) for path in (paths.policy, paths.ldm, paths.ensemble) if path is not None)
+        return Task(f"calibrate {out.stem} s{seed}", out, command, CalibrateJob(method, paths, target, c, out), deps=deps)
 
     def _cell_task(self, cell: Cell, seed: int) -> Task:
         out = self.cell_dir(cell, seed)
@@ -372,19 +449,28 @@ class Pipeline:
             f"--episodes {cfg.episodes} --seed {cfg.seed} --out {out}"
         )
         command += "".join(f" --{role} {getattr(paths, role)}" for role in cell.method.needs)
-        if isinstance(cell.method, CQLLDM):
-            command += f" --k {cell.method.k}"
-        if isinstance(cell.method, CQLESMNE):
-            command += f" --novelty-quantile {cell.method.novelty_quantile}"
-        command += f" --record {cfg.record}" + (" --latents --steps" if table3 else "")
         deps = tuple(self._producer(path) for path in (paths.policy, paths.ldm, paths.ensemble) if path is not None)
-        return Task(f"evaluate {out.name}", out, command, EvaluateJob(cell.method, cfg, paths, out), deps=deps, cpus=cfg.threads)
+        job: EvaluateJob | CalibratedEvaluateJob
+        if cell.calibrated:
+            calibration = self.calibration_file(cell, seed)
+            command += f" --calibration {calibration}"
+            deps += (f"calibrate {calibration.stem} s{seed}",)
+            job = CalibratedEvaluateJob(cell.method.name, cfg, paths, calibration, out)
+        else:
+            if isinstance(cell.method, CQLLDM):
+                command += f" --k {cell.method.k}"
+            if isinstance(cell.method, CQLESMNE):
+                command += f" --novelty-quantile {cell.method.novelty_quantile}"
+            job = EvaluateJob(cell.method, cfg, paths, out)
+        command += f" --record {cfg.record}" + (" --latents --steps" if table3 else "")
+        return Task(f"evaluate {out.name}", out, command, job, deps=deps, cpus=cfg.threads)
 
     def _producer(self, model: Path) -> str:
-        """The name of the task that writes a model file (``models/s<seed>/<enc>[-kind]/<kind>.safetensors``)."""
+        """The name of the task that writes a model file: ``models/s<seed>/<enc>[-<what>]/<kind>.safetensors``
+        is made by ``train <enc> <what or kind> s<seed>`` (e.g. ``train sarl ldm-paper s0``)."""
         name, kind, seed = model.parent.name, model.stem, model.parent.parent.name
-        encoder = name.split("-")[0]
-        return f"train {encoder} {kind} {seed}"
+        encoder, _, what = name.partition("-")
+        return f"train {encoder} {what or kind} {seed}"
 
     def novelty_thresholds(self) -> dict[str, dict[str, float]]:
         """The absolute ESM-NE thresholds of the protocol's quantiles, per training seed (``s<seed>``)."""

@@ -1,9 +1,10 @@
 """The paper's published numbers (§V-C, Tables I–II, the text on Fig. 3, the captions of Figs. 4–5).
 
 Every number here is copied from the paper, not computed; the report sets ours beside them.
-Rows are keyed like the evaluation tables — (method, encoder, scenario, humans, k) with the
-``EPISODES_SCHEMA`` vocabulary: ``sarl`` is the paper's attention-based ("Att") encoder, k
-the LDM threshold coefficient of δ = m + kσ (None without LDM). Rates are fractions, RT is in
+Rows are keyed like the protocol's cells — (method, encoder, scenario, humans, k, LDM variant,
+calibrated) with the ``EPISODES_SCHEMA`` vocabulary: ``sarl`` is the paper's attention-based
+("Att") encoder, k the LDM threshold coefficient of δ = m + kσ (None without LDM); the paper's
+rows are its own LDM (variant ``paper``) at its k, never calibrated. Rates are fractions, RT is in
 seconds and CT in milliseconds.
 """
 
@@ -34,7 +35,7 @@ class PaperRow:
 
 
 def _key(method: str, encoder: str | None, humans: int = 4, k: float | None = None, scenario: str = "circle") -> Key:
-    return (method, encoder, scenario, humans, k)
+    return (method, encoder, scenario, humans, k, "paper" if method.startswith("cql-ldm") else None, False)
 
 
 TABLE_I: tuple[PaperRow, ...] = (
@@ -121,6 +122,3 @@ TRADEOFF_CLAIMS: dict[int, str] = {
     8: "the LDM detector reaches a much lower CR at a similar navigation time, and lower still with more time",
 }
 """What §V-C3 says each panel shows."""
-
-TABLE_III_KEYS: tuple[Key, Key] = (_key("cql", "sarl"), _key("cql-ldm", "sarl", k=-0.5))
-"""Table III: one 4-human circle episode in which vanilla Att-CQL collides, with and without LDM."""

@@ -6,7 +6,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 from crowdlens.protocol import paper
-from crowdlens.protocol.cells import Cell
+from crowdlens.protocol.cells import Cell, Key
 from crowdlens.report.load import Metrics, find_cell
 from crowdlens.report.markdown import DASH, NOT_RUN, md_table, pct, with_interval
 from crowdlens.viz import plots
@@ -29,7 +29,11 @@ def fig3_results(cells: Sequence[Cell], results: Mapping[str, Metrics]) -> list[
     for scenario, _ in paper.FIG3_SCENARIOS:
         for humans in paper.FIG3_HUMANS:
             for label, method, encoder, k in paper.FIG3_METHODS:
-                cell = find_cell(cells, (method, encoder, scenario, humans, k))
+                # Our LDM row is the default detector at its calibrated threshold (the paper's: its LDM at k).
+                key: Key = (method, encoder, scenario, humans, None, "default", True)
+                if k is None:
+                    key = (method, encoder, scenario, humans, None, None, False)
+                cell = find_cell(cells, key)
                 out.append(SettingResult(scenario, humans, label, cell.name if cell else None, results.get(cell.name) if cell else None))
     return out
 

@@ -20,7 +20,7 @@ import polars as pl
 from crowdlens.errors import CrowdlensError
 from crowdlens.eval.methods import method_spec
 from crowdlens.eval.metrics import SUMMARY_SCHEMA, scan_runs, summarize
-from crowdlens.protocol.cells import Cell, Key
+from crowdlens.protocol.cells import LDM_VARIANTS, Cell, Key, LDMVariant
 
 logger = logging.getLogger(__name__)
 
@@ -150,10 +150,9 @@ def same_threshold(a: float | None, b: float | None) -> bool:
 
 
 def find_cell(cells: Sequence[Cell], key: Key) -> Cell | None:
-    """The first cell with ``key`` = (method, encoder, scenario, humans, k), or None."""
-    method, encoder, scenario, humans, k = key
+    """The first cell with ``key`` = (method, encoder, scenario, humans, k, LDM variant, calibrated), or None."""
     for cell in cells:
-        if cell.key[:4] == (method, encoder, scenario, humans) and same_threshold(cell.k, k):
+        if cell.key[:4] == key[:4] and same_threshold(cell.k, key[4]) and cell.key[5:] == key[5:]:
             return cell
     return None
 
@@ -173,9 +172,14 @@ def infer_cells(summary: pl.DataFrame, novelty_thresholds: Mapping[float, float]
     cells = []
     for row in summary.iter_rows(named=True):
         params: dict[str, Any] = {}
-        if row["method"] == "cql-ldm":
-            params["k"] = finite(row["k"])
-        elif row["method"] == "cql-esm-ne":
+        parts = str(row["run_id"]).split("_")
+        calibrated = "cal" in parts
+        ldm: LDMVariant | None = next((v for v in LDM_VARIANTS if v in parts), None)
+        if row["method"] in ("cql-ldm", "cql-ldm-filter"):
+            ldm = ldm or "default"
+            if not calibrated:  # a calibrated threshold differs between the training seeds: the spec keeps its defaults
+                params["k"] = finite(row["k"])
+        elif row["method"] == "cql-esm-ne" and not calibrated:
             threshold = finite(row["novelty_threshold"])
             quantile = quantile_of(threshold, novelty_thresholds)
             params = {"novelty_quantile": quantile} if quantile is not None else {"novelty_threshold": threshold}
@@ -184,7 +188,7 @@ def infer_cells(summary: pl.DataFrame, novelty_thresholds: Mapping[float, float]
         except CrowdlensError as exc:
             logger.warning("skipping summary row %s: %s", row["run_id"], exc)
             continue
-        cells.append(Cell(row["run_id"], method, row["encoder"], row["scenario"], int(row["humans"])))
+        cells.append(Cell(row["run_id"], method, row["encoder"], row["scenario"], int(row["humans"]), ldm, calibrated))
     return cells
 
 

@@ -11,8 +11,7 @@ import numpy as np
 import polars as pl
 from numpy.typing import NDArray
 
-from crowdlens.protocol import paper
-from crowdlens.protocol.cells import Cell
+from crowdlens.protocol.cells import Cell, table3_cells
 from crowdlens.report.load import find_cell, first_seed_dir, read_optional
 from crowdlens.viz import plots
 from crowdlens.viz.embedding import tsne_map
@@ -111,7 +110,9 @@ def _seeds(frame: pl.DataFrame | None) -> set[int]:
 
 def table3_section(run: Path, cells: Sequence[Cell], staging: Path, tsne_seed: int) -> tuple[str, dict[str, Any]]:
     """Pick the episode, draw its trajectories and the t-SNE of its latents; the Markdown and numbers."""
-    found = [find_cell(cells, key) for key in paper.TABLE_III_KEYS]
+    # The paper's Table III: one 4-human circle episode in which vanilla Att-CQL collides, with and
+    # without LDM; ours shows the default detector (the paper's LDM at its k is the force policy).
+    found = [find_cell(cells, c.key) for c in table3_cells()]
     if found[0] is None or found[1] is None:
         return "_The layout has no Att-CQL / Att-CQL-LDM 4-human circle cells: not drawn._", {}
     cql_cell, ldm_cell = found[0], found[1]

@@ -57,17 +57,17 @@ def tradeoff(cells: Sequence[Cell], results: Mapping[str, Metrics], humans: int,
         if (cell.encoder, cell.scenario, cell.humans) != ("sarl", "circle", humans):
             continue
         ours = results.get(cell.name)
-        if cell.method.name == "cql-ldm" and cell.k is not None:
+        if cell.method.name == "cql-ldm" and cell.k is not None and cell.ldm == "paper":
             ldm.append(SweepPoint("ldm", f"k={cell.k:+.1f}", cell.k, cell.name, ours))
-        elif cell.method.name == "cql-esm-ne":
+        elif cell.method.name == "cql-esm-ne" and not cell.calibrated:
             q = cell.novelty_quantile
             threshold = ours.novelty_threshold if ours is not None and ours.novelty_threshold is not None else None
             if threshold is None and q is not None:
                 threshold = next((v for key, v in novelty_thresholds.items() if same_threshold(key, q)), None)
             order = q if q is not None else (threshold if threshold is not None else math.inf)
             esm.append(SweepPoint("esm", _esm_label(q, threshold), order, cell.name, ours))
-    force = find_cell(cells, ("force", None, "circle", humans, None))
-    cql = find_cell(cells, ("cql", "sarl", "circle", humans, None))
+    force = find_cell(cells, ("force", None, "circle", humans, None, None, False))
+    cql = find_cell(cells, ("cql", "sarl", "circle", humans, None, None, False))
     return Tradeoff(
         humans=humans,
         ldm=tuple(sorted(ldm, key=lambda p: p.order)),
