@@ -36,6 +36,15 @@ from crowdlens.errors import CrowdlensError
 from crowdlens.protocol import paper
 from crowdlens.protocol.cells import Cell
 from crowdlens.provenance import staging_prefix
+from crowdlens.report.ablation import (
+    GCN_DEFAULT,
+    TABLE_I_DEFAULTS,
+    ablation_section,
+    calibrated_thresholds,
+    defaults_findings,
+    ours_rows,
+    ours_table,
+)
 from crowdlens.report.detectors import detectors_section
 from crowdlens.report.fig3 import FIG3_PNG, SettingResult, fig3_findings, fig3_panels, fig3_results, fig3_speedups, fig3_table
 from crowdlens.report.load import Metrics, infer_cells, load_run, novelty_thresholds_of, results_by_cell
@@ -58,13 +67,16 @@ from crowdlens.report.tradeoff import (
     SweepPoint,
     Tradeoff,
     best_rt_below,
+    beyond_paper_findings,
     compare_best,
+    equal_cr,
     has_data,
     point_text,
     tradeoff,
     tradeoff_findings,
     tradeoff_panel,
     tradeoff_table,
+    versus_force,
 )
 from crowdlens.viz import plots
 
@@ -134,6 +146,10 @@ def build_report(
         curves = {h: tradeoff(layout, results, h, thresholds) for h in (4, 6, 8)}
         t1 = table1_findings(table1)
         att_cql, force4 = table1[0], table1[3]
+        chosen = calibrated_thresholds(run, layout)
+        defaults = ours_rows(TABLE_I_DEFAULTS, layout, results)
+        gcn_default = ours_rows([GCN_DEFAULT], layout, results)
+        t1_defaults = defaults_findings(defaults, att_cql.ours, force4.ours)
 
         fig3 = _figure(
             staging,
@@ -161,12 +177,28 @@ def build_report(
         )
         table3, table3_numbers = table3_section(run, layout, staging, tsne_seed)
         detectors, detector_numbers = detectors_section(run, staging)
+        ablation, ablation_numbers = ablation_section(layout, results, detector_numbers)
 
-        numbers = {**_numbers(table1, table2, settings, curves, table3_numbers), "detectors": detector_numbers}
+        numbers = {
+            **_numbers(table1, table2, settings, curves, table3_numbers),
+            "detectors": detector_numbers,
+            "ablation": ablation_numbers,
+            "table1_defaults": {
+                r.label: {"cell": r.cell, "ours": _metrics_dict(r.ours), "thresholds": chosen.get(r.cell or "")} for r in defaults
+            },
+            "table2_default": {
+                r.label: {"cell": r.cell, "ours": _metrics_dict(r.ours), "thresholds": chosen.get(r.cell or "")} for r in gcn_default
+            },
+            "tradeoff_defaults": {
+                str(h): {d: {"equal_cr": equal_cr(t, d), "versus_force": versus_force(t, d)} for d in ("default", "filter")}
+                for h, t in curves.items()
+            },
+        }
         ran = sum(c.name in results for c in layout)
         headline = [
             t1[0],
             t1[1],
+            *t1_defaults[:1],
             *(
                 f"Figs. 4–5, {h} humans — best RT at CR < {100 * paper.TRADEOFF_CR_LEVEL:g} %: LDM "
                 f"{point_text(best_rt_below(curves[h].ldm, paper.TRADEOFF_CR_LEVEL))}, ensemble "
@@ -185,28 +217,55 @@ def build_report(
         )
         body: list[tuple[str, str, str]] = [  # (anchor, heading, Markdown)
             ("summary", "Summary", bullets(headline)),
-            ("table-i", "Table I: 4-human circle crossing (δ = m − 0.5σ)", comparison_table(table1) + "\n\n" + bullets(t1)),
+            (
+                "table-i",
+                "Table I: 4-human circle crossing",
+                "The paper's rows at the paper's setting: its LDM (the max backup of eq. 11) at δ = m − 0.5σ.\n\n"
+                + comparison_table(table1)
+                + "\n\n"
+                + bullets(t1)
+                + "\n\n### Beyond the paper: the default detectors\n\nThe default LDM (data backup) as a gate and as an "
+                "action filter, and ESM-NE, each at the threshold calibrated for its training seed's models (CR at most the "
+                "target on calibration episodes; the thresholds per seed are listed). No published counterpart.\n\n"
+                + ours_table(defaults, chosen)
+                + "\n\n"
+                + bullets(t1_defaults),
+            ),
             (
                 "table-ii",
                 "Table II: GCN encoder",
-                "4-human circle crossing.\n\n" + comparison_table(table2) + "\n\n" + bullets(table2_findings(table2, att_cql, force4)),
+                "4-human circle crossing.\n\n"
+                + comparison_table(table2)
+                + "\n\n"
+                + bullets(table2_findings(table2, att_cql, force4))
+                + "\n\nBeyond the paper, the default LDM with the GCN encoder at its calibrated threshold:\n\n"
+                + ours_table(gcn_default, chosen),
             ),
             (
                 "fig-3",
                 "Fig. 3: nine settings",
-                "Att-CQL, Att-CQL-LDM (δ = m − 0.5σ) and the force-based policy in circle crossing, street crossing and "
-                "circle crossing with static humans, with 4, 6 and 8 humans. Green: success, yellow: timeout, red: "
-                "collision; RT above the bars. The paper shows these bars only as a figure; the two numbers its text "
-                "states are compared below.\n\n" + fig3 + "\n\n" + bullets(fig3_findings(settings)) + "\n\n" + fig3_table(settings),
+                "Att-CQL, Att-CQL-LDM and the force-based policy in circle crossing, street crossing and circle crossing "
+                "with static humans, with 4, 6 and 8 humans. Our Att-CQL-LDM is the default detector at its calibrated "
+                "threshold (chosen once, on 4-human circle crossing); the paper's is its LDM at δ = m − 0.5σ. Green: "
+                "success, yellow: timeout, red: collision; RT above the bars. The paper shows these bars only as a figure; "
+                "the two numbers its text states are compared below.\n\n"
+                + fig3
+                + "\n\n"
+                + bullets(fig3_findings(settings))
+                + "\n\n"
+                + fig3_table(settings),
             ),
             (
                 "fig-4",
                 "Fig. 4: safety–efficiency, 4 humans",
                 f"CR against RT over the detectors' thresholds (paper: {paper.TRADEOFF_RANGES[4]}). Filled markers: "
-                "ours; hollow: the paper's.\n\n"
+                "ours; hollow: the paper's; stars: each detector at its calibrated threshold. Beyond the paper: the default "
+                "LDM's gate and filter over k.\n\n"
                 + fig4
                 + "\n\n"
                 + bullets(tradeoff_findings(curves[4]))
+                + "\n\n**Beyond the paper.**\n\n"
+                + bullets(beyond_paper_findings(curves[4]))
                 + "\n\n"
                 + tradeoff_table(curves[4]),
             ),
@@ -216,11 +275,18 @@ def build_report(
                 f"Paper: {paper.TRADEOFF_RANGES[6]}. Filled markers: ours; hollow: the paper's.\n\n"
                 + fig5
                 + "".join(
-                    f"\n\n### {h} humans\n\n" + bullets(tradeoff_findings(curves[h])) + "\n\n" + tradeoff_table(curves[h]) for h in (6, 8)
+                    f"\n\n### {h} humans\n\n"
+                    + bullets(tradeoff_findings(curves[h]))
+                    + "\n\n**Beyond the paper.**\n\n"
+                    + bullets(beyond_paper_findings(curves[h]))
+                    + "\n\n"
+                    + tradeoff_table(curves[h])
+                    for h in (6, 8)
                 ),
             ),
             ("table-iii", "Table III: one collision of Att-CQL, with and without LDM", table3),
             ("detectors", "Detectors: ranking risk before any threshold", detectors),
+            ("ablation", "Ablation: which LDM, which run-time use", ablation),
             (
                 "discussion",
                 "Discussion",

@@ -29,6 +29,10 @@ DETECTOR_LABELS = {
 }
 
 
+NON_LEARNED = ("neg_ttc", "neg_distance")
+"""The geometric baselines a learned detector is measured against."""
+
+
 def label(detector: str) -> str:
     """A reader's name for a detector column (``ldm:sarl-ldm`` → ``LDM G (sarl-ldm)``)."""
     if detector.startswith("ldm:"):
@@ -97,6 +101,15 @@ def detectors_section(run: Path, staging: Path) -> tuple[str, dict[str, Any]]:
         )
         best = mean_auroc.row(0, named=True)
         ranked.append(f"H = {horizon} steps: the best-ranking score is {label(best['detector'])} (mean AUROC {best['auroc']:.3f}).")
+        learned = mean_auroc.filter(pl.col("detector").str.starts_with("ldm:"))
+        baselines = mean_auroc.filter(pl.col("detector").is_in(list(NON_LEARNED)))
+        if baselines.height:
+            base = baselines.row(0, named=True)
+            for row in learned.iter_rows(named=True):
+                ranked.append(
+                    f"H = {horizon} steps: {label(row['detector'])} {row['auroc']:.3f}, "
+                    f"{base['auroc'] - row['auroc']:+.3f} below {label(base['detector'])} ({base['auroc']:.3f})."
+                )
     first = run / "detectors" / benchmarks[0][0] / "roc.png"
     figure = ""
     if first.is_file():

@@ -1,11 +1,17 @@
-"""Figs. 4–5: the detectors' safety–efficiency curves over their thresholds, with Force and CQL."""
+"""Figs. 4–5: the detectors' safety–efficiency curves over their thresholds, with Force and CQL.
+
+The paper's curves (its LDM over k, ESM-NE over quantiles) are drawn beside ours beyond the
+paper: the default LDM's gate and filter over k, and every detector at its calibrated threshold
+(stars). The default detector is compared with ESM-NE at equal collision rate (the lowest RT each
+reaches with CR at most 1, 2, …, 5 %) and with Force at Force's CR + 1 point.
+"""
 
 from __future__ import annotations
 
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 from crowdlens.protocol import paper
 from crowdlens.protocol.cells import Cell
@@ -23,7 +29,8 @@ class SweepPoint:
     """One threshold of a detector's sweep."""
 
     detector: str
-    """``ldm`` or ``esm`` (the ensemble novelty estimator, ESM-NE)."""
+    """``ldm`` (the paper's LDM), ``esm`` (the ensemble novelty estimator, ESM-NE), ``default``
+    (the default LDM's gate) or ``filter`` (its action filter)."""
     label: str
     order: float
     """k, or the novelty quantile (threshold if no quantile): the sweep order."""
@@ -39,6 +46,31 @@ class Tradeoff:
     force: Metrics | None
     cql: Metrics | None
     published: tuple[paper.PaperPoint, ...] = field(default=())
+    default_gate: tuple[SweepPoint, ...] = ()
+    """The default LDM's gate over k (beyond the paper)."""
+    default_filter: tuple[SweepPoint, ...] = ()
+    """The default LDM's action filter over k."""
+    calibrated: tuple[SweepPoint, ...] = ()
+    """Every detector at its calibrated threshold (``detector`` says which)."""
+
+    def with_calibrated(self, detector: str) -> tuple[SweepPoint, ...]:
+        """A detector's whole curve: its sweep and its calibrated point."""
+        sweep = {"ldm": self.ldm, "esm": self.esm, "default": self.default_gate, "filter": self.default_filter}[detector]
+        return sweep + tuple(p for p in self.calibrated if p.detector == detector)
+
+
+CALIBRATED_DETECTOR: dict[tuple[str, str | None], str] = {
+    ("cql-ldm", "paper"): "ldm",
+    ("cql-ldm", "default"): "default",
+    ("cql-ldm-filter", "default"): "filter",
+    ("cql-esm-ne", None): "esm",
+}
+"""(method, LDM variant) of a calibrated cell → its detector's curve."""
+
+EQUAL_CR_LEVELS = (0.01, 0.02, 0.03, 0.04, 0.05)
+"""The collision rates at which the default detector and ESM-NE are compared."""
+FORCE_CR_MARGIN = 0.01
+"""The default detector against Force: its lowest RT with CR at most Force's CR + this."""
 
 
 def _esm_label(quantile: float | None, threshold: float | None) -> str:
@@ -52,13 +84,24 @@ def _esm_label(quantile: float | None, threshold: float | None) -> str:
 
 def tradeoff(cells: Sequence[Cell], results: Mapping[str, Metrics], humans: int, novelty_thresholds: Mapping[float, float]) -> Tradeoff:
     """The LDM and ESM-NE sweeps at ``humans`` (circle crossing, attention encoder) with Force and CQL."""
-    ldm, esm = [], []
+    ldm: list[SweepPoint] = []
+    esm: list[SweepPoint] = []
+    gate: list[SweepPoint] = []
+    filt: list[SweepPoint] = []
+    calibrated: list[SweepPoint] = []
     for cell in cells:
         if (cell.encoder, cell.scenario, cell.humans) != ("sarl", "circle", humans):
             continue
         ours = results.get(cell.name)
-        if cell.method.name == "cql-ldm" and cell.k is not None and cell.ldm == "paper":
-            ldm.append(SweepPoint("ldm", f"k={cell.k:+.1f}", cell.k, cell.name, ours))
+        if cell.calibrated:
+            detector = CALIBRATED_DETECTOR.get((cell.method.name, cell.ldm))
+            if detector is not None:
+                calibrated.append(SweepPoint(detector, "calibrated", math.inf, cell.name, ours))
+        elif cell.method.name == "cql-ldm" and cell.k is not None:
+            point = SweepPoint("ldm" if cell.ldm == "paper" else "default", f"k={cell.k:+.1f}", cell.k, cell.name, ours)
+            (ldm if cell.ldm == "paper" else gate).append(point)
+        elif cell.method.name == "cql-ldm-filter" and cell.k is not None:
+            filt.append(SweepPoint("filter", f"k={cell.k:+.1f}", cell.k, cell.name, ours))
         elif cell.method.name == "cql-esm-ne" and not cell.calibrated:
             q = cell.novelty_quantile
             threshold = ours.novelty_threshold if ours is not None and ours.novelty_threshold is not None else None
@@ -75,6 +118,9 @@ def tradeoff(cells: Sequence[Cell], results: Mapping[str, Metrics], humans: int,
         force=results.get(force.name) if force else None,
         cql=results.get(cql.name) if cql else None,
         published=tuple(p for p in paper.TRADEOFF_POINTS if p.humans == humans),
+        default_gate=tuple(sorted(gate, key=lambda p: p.order)),
+        default_filter=tuple(sorted(filt, key=lambda p: p.order)),
+        calibrated=tuple(calibrated),
     )
 
 
@@ -94,6 +140,78 @@ def best_rt_below(points: Sequence[SweepPoint], cr_level: float) -> SweepPoint |
     """The point with the lowest RT among those with CR < ``cr_level`` (first in sweep order on ties)."""
     below = [p for p in _plottable(points) if p.cr < cr_level]
     return min(below, key=lambda p: p.rt).point if below else None
+
+
+def best_rt_within(points: Sequence[SweepPoint], cr_level: float) -> SweepPoint | None:
+    """The point with the lowest RT among those with CR ≤ ``cr_level`` (first in sweep order on ties)."""
+    within = [p for p in _plottable(points) if p.cr <= cr_level + 1e-12]
+    return min(within, key=lambda p: p.rt).point if within else None
+
+
+def _rt(point: SweepPoint | None) -> float | None:
+    return None if point is None or point.ours is None else point.ours.rt
+
+
+def equal_cr(t: Tradeoff, detector: str, levels: Sequence[float] = EQUAL_CR_LEVELS) -> list[dict[str, Any]]:
+    """Per CR level: the lowest RT of ``detector``'s whole curve and of ESM-NE's with CR at most the level."""
+    mine, esm = t.with_calibrated(detector), t.with_calibrated("esm")
+    return [{"cr_level": level, detector: _rt(best_rt_within(mine, level)), "esm": _rt(best_rt_within(esm, level))} for level in levels]
+
+
+def versus_force(t: Tradeoff, detector: str, margin: float = FORCE_CR_MARGIN) -> dict[str, Any] | None:
+    """``detector``'s lowest RT with CR at most Force's CR + ``margin``, and how much faster than Force it is (s)."""
+    if t.force is None or t.force.rt is None:
+        return None
+    best = best_rt_within(t.with_calibrated(detector), t.force.cr + margin)
+    rt = _rt(best)
+    return {
+        "force_cr": t.force.cr,
+        "force_rt": t.force.rt,
+        "cr_level": t.force.cr + margin,
+        "rt": rt,
+        "cell": None if best is None else best.cell,
+        "faster_s": None if rt is None else t.force.rt - rt,
+    }
+
+
+def _equal_cr_line(t: Tradeoff, detector: str, name: str) -> str:
+    rows = equal_cr(t, detector)
+    parts, wins, both = [], 0, 0
+    for row in rows:
+        mine, esm = row[detector], row["esm"]
+        parts.append(f"≤ {100 * row['cr_level']:g} %: {num(mine, 2)} / {num(esm, 2)} s")
+        if mine is not None and esm is not None:
+            both += 1
+            wins += int(mine < esm)
+    only = sum(row[detector] is not None and row["esm"] is None for row in rows)
+    return (
+        f"{name} vs ESM-NE at equal CR (lowest RT with CR at most the level, {name} / ESM-NE): " + "; ".join(parts) + f" — "
+        f"{name} is faster at {wins} of the {both} levels both reach" + (f", and alone reaches {only} more" if only else "") + "."
+    )
+
+
+def _force_line(t: Tradeoff, detector: str, name: str) -> str | None:
+    vs = versus_force(t, detector)
+    if vs is None:
+        return None
+    if vs["rt"] is None:
+        return f"{name} has no point with CR ≤ {vs['cr_level']:.3f} (Force's CR + {100 * FORCE_CR_MARGIN:g} pt)."
+    return (
+        f"{name} at CR ≤ {vs['cr_level']:.3f} (Force's CR + {100 * FORCE_CR_MARGIN:g} pt): {vs['rt']:.2f} s, "
+        f"{vs['faster_s']:+.2f} s against Force's {vs['force_rt']:.2f} s."
+    )
+
+
+def beyond_paper_findings(t: Tradeoff) -> list[str]:
+    """The default LDM's gate and filter against ESM-NE at equal CR and against Force."""
+    if not (t.with_calibrated("default") or t.with_calibrated("filter")):
+        return [f"No default-detector cell at {t.humans} humans."]
+    lines = [_equal_cr_line(t, "default", "default LDM gate"), _equal_cr_line(t, "filter", "default LDM filter")]
+    lines += [line for line in (_force_line(t, "default", "Default LDM gate"), _force_line(t, "filter", "Default LDM filter")) if line]
+    for p in t.calibrated:
+        if p.ours is not None:
+            lines.append(f"Calibrated {p.cell}: CR {p.ours.cr:.3f}, RT {num(p.ours.rt, 2)} s, fallback share {pct(p.ours.fallback)}.")
+    return lines
 
 
 def best_rt_at_or_above(points: Sequence[SweepPoint], cr_level: float) -> SweepPoint | None:
@@ -186,9 +304,17 @@ def _published_cell(value: float, digits: int, ours: Metrics | None, attr: str) 
 
 def tradeoff_table(t: Tradeoff) -> str:
     rows = []
-    for name, points in (("LDM (δ = m + kσ)", t.ldm), ("ESM-NE (quantile / threshold)", t.esm)):
+    for name, points in (
+        ("LDM (δ = m + kσ)", t.ldm),
+        ("ESM-NE (quantile / threshold)", t.esm),
+        ("default LDM gate (δ = m + kσ)", t.default_gate),
+        ("default LDM filter (δ = m + kσ)", t.default_filter),
+    ):
         for p in points:
             rows.append([name, p.label, *_metric_cells(p.ours)])
+    calibrated_names = {"ldm": "paper's LDM gate", "default": "default LDM gate", "filter": "default LDM filter", "esm": "ESM-NE"}
+    for p in t.calibrated:
+        rows.append([calibrated_names[p.detector], p.label, *_metric_cells(p.ours)])
     for name, m in (("Force-based", t.force), ("Att-CQL (no detector)", t.cql)):
         rows.append([name, DASH, *_metric_cells(m)])
     for pub in t.published:
@@ -204,6 +330,9 @@ def tradeoff_panel(t: Tradeoff) -> plots.TradeoffPanel:
         return plots.Curve(name=name, color=color, points=tuple(plots.CurvePoint(label=p.point.label, cr=p.cr, rt=p.rt) for p in run))
 
     markers = []
+    for star in _plottable(t.calibrated):
+        color = plots.DETECTOR_COLORS[star.point.detector]
+        markers.append(plots.Marker(name=f"calibrated ({star.point.detector})", cr=star.cr, rt=star.rt, color=color, marker="*"))
     if t.force is not None and t.force.rt is not None:
         markers.append(plots.Marker(name="Force (ours)", cr=t.force.cr, rt=t.force.rt, color="black", marker="s"))
     if t.cql is not None and t.cql.rt is not None:
@@ -214,8 +343,10 @@ def tradeoff_panel(t: Tradeoff) -> plots.TradeoffPanel:
     return plots.TradeoffPanel(
         title=f"circle crossing, {t.humans} humans",
         curves=(
-            curve("LDM detector", plots.DETECTOR_COLORS["ldm"], t.ldm),
+            curve("paper's LDM (gate)", plots.DETECTOR_COLORS["ldm"], t.ldm),
             curve("ensemble novelty (ESM-NE)", plots.DETECTOR_COLORS["esm"], t.esm),
+            curve("default LDM (gate)", plots.DETECTOR_COLORS["default"], t.default_gate),
+            curve("default LDM (filter)", plots.DETECTOR_COLORS["filter"], t.default_filter),
         ),
         markers=tuple(markers),
         cr_level=paper.TRADEOFF_CR_LEVEL,
@@ -223,5 +354,5 @@ def tradeoff_panel(t: Tradeoff) -> plots.TradeoffPanel:
 
 
 def has_data(t: Tradeoff) -> bool:
-    ours = [t.force, t.cql] + [p.ours for p in t.ldm + t.esm]
+    ours = [t.force, t.cql] + [p.ours for p in t.ldm + t.esm + t.default_gate + t.default_filter + t.calibrated]
     return any(m is not None and m.rt is not None for m in ours)

@@ -43,8 +43,9 @@ STYLE: dict[RcKeyType, object] = {
 
 OUTCOME_COLORS = {"success": "#2ca02c", "timeout": "#e6c229", "collision": "#d62728"}
 """Fig. 3: green success, yellow timeout, red collision."""
-DETECTOR_COLORS = {"ldm": "#1f77b4", "esm": "#ff7f0e"}
-"""Figs. 4–5: the LDM detector blue, the ensemble novelty estimator orange (as in the paper)."""
+DETECTOR_COLORS = {"ldm": "#1f77b4", "esm": "#ff7f0e", "default": "#2ca02c", "filter": "#9467bd"}
+"""Figs. 4–5: the paper's LDM detector blue, the ensemble novelty estimator orange (as in the
+paper); the default LDM's gate green and its filter purple."""
 LATENT_COLORS = {"train": "#2ca02c", "with": "#1f77b4", "without": "#d62728"}
 """Table III latent panel: training data green, with LDM blue, without LDM red (as in the paper)."""
 HUMAN_COLORS = ("#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b", "#e377c2", "#17becf", "#bcbd22")
