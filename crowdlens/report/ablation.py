@@ -184,7 +184,9 @@ def defaults_findings(rows: Sequence[OursRow], cql: Metrics | None, force: Metri
         if cql is not None and cql.cr > 0:
             parts.append(f"CR {cql.cr:.3f} → {m.cr:.3f} against Att-CQL ({pct((cql.cr - m.cr) / cql.cr)} fewer collisions)")
         if force is not None and force.rt is not None and m.rt is not None:
-            parts.append(f"RT {m.rt:.2f} s against Force's {force.rt:.2f} s ({force.rt - m.rt:+.2f} s faster) at Force's CR {force.cr:.3f}")
+            gain = force.rt - m.rt
+            verdict = f"faster by {gain:.2f} s" if gain >= 0 else f"slower by {-gain:.2f} s"
+            parts.append(f"RT {m.rt:.2f} s against Force's {force.rt:.2f} s ({verdict}; Force's CR {force.cr:.3f})")
         parts.append(f"the fallback takes {pct(m.fallback)} of the decisions")
         lines.append(f"{row.label}: " + "; ".join(parts) + ".")
     return lines

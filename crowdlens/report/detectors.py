@@ -106,10 +106,10 @@ def detectors_section(run: Path, staging: Path) -> tuple[str, dict[str, Any]]:
         if baselines.height:
             base = baselines.row(0, named=True)
             for row in learned.iter_rows(named=True):
-                ranked.append(
-                    f"H = {horizon} steps: {label(row['detector'])} {row['auroc']:.3f}, "
-                    f"{base['auroc'] - row['auroc']:+.3f} below {label(base['detector'])} ({base['auroc']:.3f})."
-                )
+                gap = base["auroc"] - row["auroc"]
+                side = f"{gap:.3f} below" if gap >= 0 else f"{-gap:.3f} above"
+                baseline = f"{label(base['detector'])} ({base['auroc']:.3f})"
+                ranked.append(f"H = {horizon} steps: {label(row['detector'])} {row['auroc']:.3f}, {side} {baseline}.")
     first = run / "detectors" / benchmarks[0][0] / "roc.png"
     figure = ""
     if first.is_file():

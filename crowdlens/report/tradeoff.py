@@ -196,9 +196,11 @@ def _force_line(t: Tradeoff, detector: str, name: str) -> str | None:
         return None
     if vs["rt"] is None:
         return f"{name} has no point with CR ≤ {vs['cr_level']:.3f} (Force's CR + {100 * FORCE_CR_MARGIN:g} pt)."
+    gain = vs["faster_s"]
+    verdict = f"faster by {gain:.2f} s" if gain >= 0 else f"slower by {-gain:.2f} s"
     return (
         f"{name} at CR ≤ {vs['cr_level']:.3f} (Force's CR + {100 * FORCE_CR_MARGIN:g} pt): {vs['rt']:.2f} s, "
-        f"{vs['faster_s']:+.2f} s against Force's {vs['force_rt']:.2f} s."
+        f"{verdict} than Force's {vs['force_rt']:.2f} s."
     )
 
 
