@@ -10,7 +10,8 @@ Measures, on 4-human circle crossing:
 * CT, the latency of one decision for one state at batch 1, mean and p95 over the run's
   sampled states, for cql-ldm (bar ≤ 1.0 ms; paper 1.8 ms; issue 11 asks ≤ 0.6 ms of the
   default detector, filter included), cql-ldm-filter, cql (≤ 0.7 ms; paper 1.3 ms) and force
-  (≤ 0.1 ms; paper 0.2 ms).
+  (≤ 0.1 ms; paper 0.2 ms). The LDM methods run at the run's calibrated threshold when it has
+  one (``models/s0/calibration/``), else at the spec's default k.
 
 The models come from a quickstart or reproduce run directory (``--run``); without one, a
 seconds-long tiny pipeline is trained first (its near-random policy makes long episodes, a
@@ -29,6 +30,7 @@ import polars as pl
 
 from crowdlens.config import EvalConfig, SimConfig, quickstart_config
 from crowdlens.eval.methods import CheckpointPaths, method_spec
+from crowdlens.experiments.calibrate import apply_calibration, read_calibration
 from crowdlens.experiments.evaluate import evaluate
 from crowdlens.experiments.pipeline import Pipeline
 
@@ -42,6 +44,12 @@ def models(run: Path | None, scratch: Path) -> Path:
     root = scratch / "tiny"
     Pipeline(quickstart_config(tiny=True), root).run(report=False)
     return root
+
+
+def calibration_of(run: Path, method: str) -> Path | None:
+    """The run's calibration file of ``method`` on the first seed's default LDM, if it has one."""
+    path = run / SEED_MODELS / "calibration" / f"sarl-{method}-default.json"
+    return path if path.is_file() else None
 
 
 def main() -> None:
@@ -63,8 +71,11 @@ def main() -> None:
             ("force", CheckpointPaths()),
         ):
             cfg = EvalConfig(sim=SimConfig(n_humans=4), episodes=args.episodes, record="all")
+            spec, calibration = method_spec(method), calibration_of(root, method)
+            if calibration is not None:  # the default detector: the run's calibrated threshold
+                spec = apply_calibration(read_calibration(calibration), method, paths)
             start = time.perf_counter()
-            outcome = evaluate(method_spec(method), cfg, paths, scratch / f"eval-{method}")
+            outcome = evaluate(spec, cfg, paths, scratch / f"eval-{method}", calibration=calibration)
             wall = time.perf_counter() - start
             summary = outcome.summary.row(0, named=True)
             episodes = pl.read_parquet(scratch / f"eval-{method}" / "episodes.parquet")
@@ -80,6 +91,7 @@ def main() -> None:
                     "mean_steps": round(float(episodes["steps"].mean()), 1),
                     "kib_per_recording": round(size / 1024 / args.episodes, 1),
                     "models": str(root if root != scratch / "tiny" else "tiny pipeline"),
+                    "threshold": "calibrated" if calibration is not None else "spec default",
                 }
             )
     if args.json:
@@ -90,7 +102,8 @@ def main() -> None:
             f"{r['method']:14s} {r['episodes']} episodes in {r['wall_s']:6.2f} s wall "
             f"(load {r['load_s']:.2f}, rollout {r['rollout_s']:.2f}, CT timing {r['ct_timing_s']:.2f}, "
             f"recordings {r['recordings_s']:.2f}, tables {r['tables_s']:.2f}); mean {r['mean_steps']} steps; "
-            f"CT {r['ct_mean_ms']:.3f} ms (p95 {r['ct_p95_ms']:.3f}); {r['kib_per_recording']} KiB/recording"
+            f"CT {r['ct_mean_ms']:.3f} ms (p95 {r['ct_p95_ms']:.3f}); {r['kib_per_recording']} KiB/recording; "
+            f"threshold: {r['threshold']}"
         )
     print(f"models: {results[0]['models']}")
 
