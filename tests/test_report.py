@@ -200,7 +200,19 @@ def test_every_table_and_figure_is_written(built: Path):
         assert (built / png).stat().st_size > 1000, png
         assert f"]({png})" in text
         assert (built / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    for anchor in ("summary", "table-i", "table-ii", "fig-3", "fig-4", "fig-5", "table-iii", "ablation", "discussion", "provenance", "cells"):
+    for anchor in (
+        "summary",
+        "table-i",
+        "table-ii",
+        "fig-3",
+        "fig-4",
+        "fig-5",
+        "table-iii",
+        "ablation",
+        "discussion",
+        "provenance",
+        "cells",
+    ):
         assert f'<a id="{anchor}"></a>' in text
     assert not list(built.parent.glob(".full.*"))  # the staging directory is gone
 
