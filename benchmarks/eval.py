@@ -33,6 +33,7 @@ from crowdlens.eval.methods import CheckpointPaths, method_spec
 from crowdlens.experiments.calibrate import apply_calibration, read_calibration
 from crowdlens.experiments.evaluate import evaluate
 from crowdlens.experiments.pipeline import Pipeline
+from crowdlens.protocol.cells import cell
 
 SEED_MODELS = Path("models") / "s0"
 """The first training seed's models in a quickstart or reproduce run directory."""
@@ -48,7 +49,10 @@ def models(run: Path | None, scratch: Path) -> Path:
 
 def calibration_of(run: Path, method: str) -> Path | None:
     """The run's calibration file of ``method`` on the first seed's default LDM, if it has one."""
-    path = run / SEED_MODELS / "calibration" / f"sarl-{method}-default.json"
+    if method not in ("cql-ldm", "cql-ldm-filter"):
+        return None
+    calibrated = cell(method_spec(method), "sarl", "circle", 4, calibrated=True)
+    path = Pipeline(quickstart_config(), run).calibration_file(calibrated, seed=0)
     return path if path.is_file() else None
 
 

@@ -2,9 +2,6 @@
 
 from __future__ import annotations
 
-import json
-from pathlib import Path
-
 import pytest
 
 from crowdlens.protocol.cells import paper_cells
@@ -80,10 +77,10 @@ def test_ablation_rows_and_table_i_defaults():
     ]
 
 
-def test_calibrated_thresholds_come_from_each_seeds_manifest(tmp_path: Path):
+def test_calibrated_thresholds_come_from_each_seeds_manifest():
     cell = next(c for c in CELLS if c.name == "sarl-cql-ldm_circle4_default_cal")
-    for seed, delta in ((10, -60.5), (2, -70.25)):
-        directory = tmp_path / "eval" / f"{cell.name}_s{seed}"
-        directory.mkdir(parents=True)
-        (directory / "manifest.json").write_text(json.dumps({"config": {"method": {"name": "cql-ldm", "delta": delta}}}))
-    assert calibrated_thresholds(tmp_path, CELLS) == {cell.name: [-70.25, -60.5]}  # in seed order
+    manifests = {
+        f"{cell.name}_s{seed}": {"config": {"method": {"name": "cql-ldm", "delta": delta}}} for seed, delta in ((10, -60.5), (2, -70.25))
+    }
+    manifests["force_circle4"] = {"config": {"method": {"name": "force"}}}
+    assert calibrated_thresholds(manifests, CELLS) == {cell.name: [-70.25, -60.5]}  # in seed order

@@ -12,16 +12,14 @@ and test seeds); the same threshold is used at 6 and 8 humans. Two tables come f
 
 from __future__ import annotations
 
-import json
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from crowdlens.protocol.cells import HUMAN_COUNTS, Cell, Key, LDMVariant
-from crowdlens.report.load import Metrics, find_cell
+from crowdlens.report.load import Metrics, find_cell, manifests_of
 from crowdlens.report.markdown import DASH, NOT_RUN, bullets, md_table, num, pct, with_interval
 
 ABLATION_HORIZON = "8"
@@ -102,20 +100,16 @@ def ours_table(rows: Sequence[OursRow], thresholds: Mapping[str, list[float]]) -
     return md_table(headers, body, numeric=[False] + [True] * 6 + [False, True])
 
 
-def calibrated_thresholds(run: Path, cells: Sequence[Cell]) -> dict[str, list[float]]:
-    """Cell name → the threshold each training seed's calibration file chose (seed order), from the cells' manifests."""
+def calibrated_thresholds(manifests: Mapping[str, Mapping[str, Any]], cells: Sequence[Cell]) -> dict[str, list[float]]:
+    """Cell name → the threshold each training seed's calibration chose (seed order), from the evaluations' manifests."""
     out: dict[str, list[float]] = {}
-    eval_dir = run / "eval"
     for cell in cells:
-        if not cell.calibrated or not eval_dir.is_dir():
+        if not cell.calibrated:
             continue
         values = []
-        for directory in sorted(eval_dir.glob(f"{cell.name}_s*"), key=lambda d: int(d.name.rsplit("_s", 1)[1])):
-            try:
-                method = json.loads((directory / "manifest.json").read_text())["config"]["method"]
-            except (OSError, KeyError, ValueError, TypeError):
-                continue
-            value = method.get("delta", method.get("novelty_threshold"))
+        for manifest in manifests_of(manifests, cell.name):
+            method = manifest.get("config", {}).get("method", {})
+            value = method.get("delta", method.get("novelty_threshold")) if isinstance(method, Mapping) else None
             if isinstance(value, int | float):
                 values.append(float(value))
         if values:

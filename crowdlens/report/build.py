@@ -146,7 +146,7 @@ def build_report(
         curves = {h: tradeoff(layout, results, h, thresholds) for h in (4, 6, 8)}
         t1 = table1_findings(table1)
         att_cql, force4 = table1[0], table1[3]
-        chosen = calibrated_thresholds(run, layout)
+        chosen = calibrated_thresholds(data.manifests, layout)
         defaults = ours_rows(TABLE_I_DEFAULTS, layout, results)
         gcn_default = ours_rows([GCN_DEFAULT], layout, results)
         t1_defaults = defaults_findings(defaults, att_cql.ours, force4.ours)

@@ -102,7 +102,7 @@ def tradeoff(cells: Sequence[Cell], results: Mapping[str, Metrics], humans: int,
             (ldm if cell.ldm == "paper" else gate).append(point)
         elif cell.method.name == "cql-ldm-filter" and cell.k is not None:
             filt.append(SweepPoint("filter", f"k={cell.k:+.1f}", cell.k, cell.name, ours))
-        elif cell.method.name == "cql-esm-ne" and not cell.calibrated:
+        elif cell.method.name == "cql-esm-ne":
             q = cell.novelty_quantile
             threshold = ours.novelty_threshold if ours is not None and ours.novelty_threshold is not None else None
             if threshold is None and q is not None:
@@ -136,16 +136,10 @@ def _plottable(points: Sequence[SweepPoint]) -> list[_Plottable]:
     return [_Plottable(p, p.ours.cr, p.ours.rt) for p in points if p.ours is not None and p.ours.rt is not None]
 
 
-def best_rt_below(points: Sequence[SweepPoint], cr_level: float) -> SweepPoint | None:
-    """The point with the lowest RT among those with CR < ``cr_level`` (first in sweep order on ties)."""
-    below = [p for p in _plottable(points) if p.cr < cr_level]
+def best_rt_below(points: Sequence[SweepPoint], cr_level: float, *, inclusive: bool = False) -> SweepPoint | None:
+    """The point with the lowest RT among those with CR < ``cr_level`` (≤ if ``inclusive``; first in sweep order on ties)."""
+    below = [p for p in _plottable(points) if p.cr < cr_level or (inclusive and p.cr <= cr_level + 1e-12)]
     return min(below, key=lambda p: p.rt).point if below else None
-
-
-def best_rt_within(points: Sequence[SweepPoint], cr_level: float) -> SweepPoint | None:
-    """The point with the lowest RT among those with CR ≤ ``cr_level`` (first in sweep order on ties)."""
-    within = [p for p in _plottable(points) if p.cr <= cr_level + 1e-12]
-    return min(within, key=lambda p: p.rt).point if within else None
 
 
 def _rt(point: SweepPoint | None) -> float | None:
@@ -155,14 +149,21 @@ def _rt(point: SweepPoint | None) -> float | None:
 def equal_cr(t: Tradeoff, detector: str, levels: Sequence[float] = EQUAL_CR_LEVELS) -> list[dict[str, Any]]:
     """Per CR level: the lowest RT of ``detector``'s whole curve and of ESM-NE's with CR at most the level."""
     mine, esm = t.with_calibrated(detector), t.with_calibrated("esm")
-    return [{"cr_level": level, detector: _rt(best_rt_within(mine, level)), "esm": _rt(best_rt_within(esm, level))} for level in levels]
+    return [
+        {
+            "cr_level": level,
+            detector: _rt(best_rt_below(mine, level, inclusive=True)),
+            "esm": _rt(best_rt_below(esm, level, inclusive=True)),
+        }
+        for level in levels
+    ]
 
 
 def versus_force(t: Tradeoff, detector: str, margin: float = FORCE_CR_MARGIN) -> dict[str, Any] | None:
     """``detector``'s lowest RT with CR at most Force's CR + ``margin``, and how much faster than Force it is (s)."""
     if t.force is None or t.force.rt is None:
         return None
-    best = best_rt_within(t.with_calibrated(detector), t.force.cr + margin)
+    best = best_rt_below(t.with_calibrated(detector), t.force.cr + margin, inclusive=True)
     rt = _rt(best)
     return {
         "force_cr": t.force.cr,
