@@ -19,8 +19,6 @@ FAULT_TESTS = frozenset(
         "test_step_after_the_end_raises_until_reset",
         "test_a_dense_street_resets_for_every_seed_and_a_too_dense_one_fails_at_construction",
         "test_a_method_refuses_checkpoints_it_does_not_use_and_needs_its_own",
-        "test_evaluate_refusals_leave_nothing_behind",
-        "test_a_sweep_refuses_cells_made_with_other_checkpoints",
         "test_ray_options_are_checked_in_one_line",
         "test_a_killed_sweep_resumes_on_the_other_backend",
         "test_a_user_error_in_a_ray_task_is_the_local_one",

@@ -1,19 +1,34 @@
-"""Small fakes and shortcuts for tests: a dataset built without the simulator, tiny configs."""
+"""Small fakes and shortcuts for tests: a dataset built without the simulator, tiny configs and models."""
 
 from __future__ import annotations
 
+import sys
 from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pytest
 from numpy.typing import NDArray
 
-from crowdlens.config import GenerateConfig, SimConfig, override
+from crowdlens import cli
+from crowdlens.config import CQLConfig, FlowConfig, GenerateConfig, LDMConfig, SimConfig, override
 from crowdlens.data.transitions import TransitionArrays
 from crowdlens.seeding import named_rng
 from crowdlens.sim.actions import action_velocities, quantize_velocities
 from crowdlens.sim.policies import make_policy
 from crowdlens.sim.rollout import EpisodeRecord, policy_controller, run_episodes
+from crowdlens.train.cql import train_ensemble, train_policy
+from crowdlens.train.flow import train_flow
+from crowdlens.train.ldm import train_ldm
+
+TINY_CQL = CQLConfig(
+    n_steps=20, batch_size=16, log_every=10, checkpoint_every=20, target_update_interval=10, head_dims=(16,),
+    sarl_mlp1_dims=(16, 8), sarl_mlp2_dims=(8, 4), sarl_attention_dims=(8,),
+)  # fmt: skip
+TINY_FLOW = FlowConfig(num_layers=1, hidden_features=8, context_dim=2, batch_size=32, max_steps=10, eval_every=10)
+TINY_LDM = LDMConfig(hidden_dims=(8,), batch_size=16, warm_start_steps=10, n_steps=10, log_every=10, checkpoint_every=20)
 
 
 def generate_cfg(
@@ -138,3 +153,39 @@ def synthetic_transitions(
         step=cat["step"].astype(np.int64),
         dt=dt,
     )
+
+
+@dataclass(frozen=True)
+class TinyModels:
+    """Checkpoints of a tiny SARL policy, its flow and LDM, and a 2-member ensemble (None if not trained)."""
+
+    policy: Path
+    flow: Path
+    ldm: Path
+    ensemble: Path | None
+
+
+def train_tiny_models(root: Path, data: TransitionArrays, *, ensemble_seed: int | None = None) -> TinyModels:
+    """The tiny configs trained in a few seconds on one thread: a shape-correct model of every kind, not a good one."""
+    kw: dict[str, Any] = {"dataset_hashes": {"d": "0" * 64}, "progress": False, "threads": 1}
+    policy = train_policy(data, TINY_CQL, encoder="sarl", seed=0, out_dir=root / "policy", **kw).checkpoint
+    flow = train_flow(policy, data, TINY_FLOW, seed=0, out_dir=root / "flow", **kw).checkpoint
+    ldm = train_ldm(policy, flow, data, TINY_LDM, seed=0, out_dir=root / "ldm", **kw).checkpoint
+    ensemble = None
+    if ensemble_seed is not None:
+        ensemble = train_ensemble(data, TINY_CQL, encoder="sarl", seed=ensemble_seed, members=2, out_dir=root / "ensemble", **kw)
+    return TinyModels(policy, flow, ldm, None if ensemble is None else ensemble.checkpoint)
+
+
+def console(monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str], *args: str) -> tuple[int, list[str], str]:
+    """``crowdlens ARGS`` through the console entry point in this process: exit code, non-blank stderr lines, stdout.
+
+    Unlike Typer's CliRunner this goes through ``cli.main``, which turns usage and user errors into one line.
+    """
+    monkeypatch.setattr(sys, "argv", ["crowdlens", *args])
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as exited:
+        cli.main()
+    code = exited.value.code
+    captured = capsys.readouterr()
+    return code if isinstance(code, int) else 0, [line for line in captured.err.splitlines() if line.strip()], captured.out

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 import typer
-from fakes import generate_cfg
+from fakes import TINY_CQL, console, generate_cfg, synthetic_transitions, train_tiny_models
 from typer.testing import CliRunner
 
 from crowdlens.cli import app
@@ -80,27 +80,67 @@ def _bad_inputs(root: Path, dataset: Path) -> list[tuple[list[str], str]]:
     ]
 
 
-def test_every_user_error_exits_2_with_one_line(files):
+def test_every_user_error_exits_2_with_one_line(monkeypatch, capsys, files):
     before = sorted(p.relative_to(files["root"]) for p in files["root"].rglob("*"))
     for args, needle in _bad_inputs(files["root"], files["dataset"]):
-        result = runner.invoke(app, args)
-        assert result.exit_code == 2, (args, result.output, result.exception)
-        # CliRunner runs the app without main(), so usage errors show as Typer's box here; main()
-        # turns them into one line (the subprocess test below).
-        assert needle in result.stderr, (args, result.stderr)
+        code, lines, out = console(monkeypatch, capsys, *args)
+        assert code == 2 and len(lines) == 1 and lines[0].startswith("crowdlens: error: ") and needle in lines[0], (args, lines)
+        assert out == "", args
     # nothing created, deleted or rewritten: the user's files are as they were
     assert sorted(p.relative_to(files["root"]) for p in files["root"].rglob("*")) == before
     assert (files["root"] / "user.txt").read_text() == "a user's notes\n"
     assert (files["root"] / "notes" / "plan.md").read_text() == "a user's plan\n"
 
 
-@pytest.mark.parametrize("index", [0, 4, 12, 18])
+@pytest.mark.parametrize("index", [0, -1])
 def test_the_real_cli_prints_one_line_and_exits_2(files, index):
+    # the launcher in a fresh interpreter: a user error and a usage error
     args, needle = _bad_inputs(files["root"], files["dataset"])[index]
     proc = subprocess.run([sys.executable, str(ROOT / "cli.py"), *args], capture_output=True, text=True, cwd=ROOT, timeout=120)
     lines = [line for line in proc.stderr.splitlines() if line.strip()]
     assert proc.returncode == 2 and len(lines) == 1 and lines[0].startswith("crowdlens: error: ") and needle in lines[0], proc.stderr
     assert proc.stdout == ""
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory) -> dict[str, Path]:
+    """A tiny policy with its LDM, and a second policy (so that an LDM's parent can differ)."""
+    from crowdlens.train.cql import train_policy
+
+    root = tmp_path_factory.mktemp("tiny")
+    data = synthetic_transitions(8, n_humans=3, max_steps=20, seed=1)
+    models = train_tiny_models(root, data)
+    quiet = {"dataset_hashes": {"d": "0" * 64}, "progress": False, "threads": 1}
+    other = train_policy(data, TINY_CQL, encoder="sarl", seed=9, out_dir=root / "other", **quiet).checkpoint
+    return {"policy": models.policy, "ldm": models.ldm, "other": other}
+
+
+def test_evaluate_refusals_leave_nothing_behind(monkeypatch, capsys, tiny, tmp_path):
+    policy, ldm, other = str(tiny["policy"]), str(tiny["ldm"]), str(tiny["other"])
+    cases = [
+        (["--method", "cql", "--policy", str(tmp_path / "missing.safetensors")], "no checkpoint"),
+        (["--method", "cql-ldm", "--policy", other, "--ldm", ldm], "was built on"),
+        (["--method", "cql", "--policy", policy, "--k", "-0.5"], "--k"),
+        (["--method", "cql", "--policy", policy, "--seed", "0"], "overlap"),
+        (["--method", "sarl"], "method"),
+        (["--method", "cql-ldm", "--policy", policy], "--ldm"),
+    ]
+    for args, needle in cases:
+        out = tmp_path / "eval-run"
+        code, lines, _ = console(monkeypatch, capsys, "evaluate", *args, "--episodes", "3", "--out", str(out))
+        assert code == 2 and len(lines) == 1 and needle in lines[0], (args, lines)
+        assert not out.exists() and not list(tmp_path.glob(".eval-run*")), args
+
+
+def test_a_sweep_refuses_cells_made_with_other_checkpoints(tiny, tmp_path):
+    out = tmp_path / "grid"
+    base = ["sweep", "--methods", "cql", "--humans", "3", "--episodes", "2", "--record", "none", "--out", str(out)]
+    first, second = str(tiny["policy"]), str(tiny["other"])
+    assert runner.invoke(app, [*base, "--policy", first]).exit_code == 0
+    assert runner.invoke(app, [*base, "--policy", first]).exit_code == 0  # same checkpoint: reused
+    refused = runner.invoke(app, [*base, "--policy", second])
+    assert refused.exit_code == 2 and "other checkpoints" in refused.stderr
+    assert runner.invoke(app, [*base, "--policy", second, "--overwrite"]).exit_code == 0
 
 
 def test_an_internal_failure_exits_1_with_a_traceback():
@@ -228,10 +268,17 @@ def test_ctrl_c_in_train_says_how_to_resume_and_the_resumed_run_equals_an_uninte
     from crowdlens.train.checkpoint import read_checkpoint
     from crowdlens.train.loop import RESUME_DIR
 
-    sets = ["--set", "n_steps=400", "--set", "log_every=10", "--set", "checkpoint_every=20", "--set", "batch_size=8"]
-    base = [sys.executable, str(ROOT / "cli.py"), "train", "policy", "--dataset", str(files["dataset"]), "--threads", "1", *sets]
+    # 140 steps (about 2 s) remain after the first resume state: time enough to interrupt a running training
+    sets = ["--set", "n_steps=160", "--set", "log_every=10", "--set", "checkpoint_every=20", "--set", "batch_size=8"]
+    train = ["train", "policy", "--dataset", str(files["dataset"]), "--threads", "1", *sets]
     cut = tmp_path / "cut"
-    proc = subprocess.Popen([*base, "--out", str(cut)], stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True, cwd=ROOT)
+    proc = subprocess.Popen(
+        [sys.executable, str(ROOT / "cli.py"), *train, "--out", str(cut)],
+        stderr=subprocess.PIPE,
+        stdout=subprocess.DEVNULL,
+        text=True,
+        cwd=ROOT,
+    )
     deadline = time.monotonic() + 120
     while not (cut / RESUME_DIR / "state.safetensors").exists() and time.monotonic() < deadline:
         time.sleep(0.05)
@@ -240,10 +287,11 @@ def test_ctrl_c_in_train_says_how_to_resume_and_the_resumed_run_equals_an_uninte
     lines = [line for line in err.splitlines() if line.startswith("crowdlens:")]  # besides the progress bar's last state
     assert proc.returncode == 130 and len(lines) == 1 and "--resume" in lines[0] and "Traceback" not in err, err
     assert not (cut / "policy.safetensors").exists() and (cut / RESUME_DIR / "state.safetensors").is_file()
-    resumed = subprocess.run([*base, "--out", str(cut), "--resume"], capture_output=True, text=True, cwd=ROOT, timeout=300)
-    assert resumed.returncode == 0, resumed.stderr
-    whole = subprocess.run([*base, "--out", str(tmp_path / "whole")], capture_output=True, text=True, cwd=ROOT, timeout=300)
-    assert whole.returncode == 0, whole.stderr
+    # the resumed and the uninterrupted runs in this process (the interrupted one was another)
+    resumed = runner.invoke(app, [*train, "--out", str(cut), "--resume"])
+    assert resumed.exit_code == 0, resumed.output
+    whole = runner.invoke(app, [*train, "--out", str(tmp_path / "whole")])
+    assert whole.exit_code == 0, whole.output
     a, b = read_checkpoint(cut / "policy.safetensors").tensors, read_checkpoint(tmp_path / "whole" / "policy.safetensors").tensors
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
     assert not (cut / RESUME_DIR).exists()

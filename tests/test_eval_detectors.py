@@ -8,9 +8,9 @@ from pathlib import Path
 import numpy as np
 import polars as pl
 import pytest
-from fakes import synthetic_transitions
+from fakes import synthetic_transitions, train_tiny_models
 
-from crowdlens.config import CQLConfig, DetectorConfig, FlowConfig, LDMConfig, SimConfig
+from crowdlens.config import DetectorConfig, SimConfig
 from crowdlens.errors import CrowdlensError
 from crowdlens.eval.detectors import (
     auroc,
@@ -23,9 +23,6 @@ from crowdlens.eval.detectors import (
 )
 from crowdlens.experiments.detectors import DetectorModels, benchmark_detectors
 from crowdlens.sim.geometry import time_to_collision
-from crowdlens.train.cql import train_ensemble, train_policy
-from crowdlens.train.flow import train_flow
-from crowdlens.train.ldm import train_ldm
 
 
 def test_a_collision_at_step_t_marks_exactly_the_h_steps_before_it() -> None:
@@ -81,23 +78,11 @@ def test_time_to_collision_by_hand() -> None:
     assert ttc[0] == pytest.approx(1.0) and np.isinf(ttc[1]) and ttc[2] == 0.0 and np.isinf(ttc[3])
 
 
-CQL = CQLConfig(n_steps=20, batch_size=16, log_every=10, checkpoint_every=20, target_update_interval=10, head_dims=(16,),
-                sarl_mlp1_dims=(16, 8), sarl_mlp2_dims=(8, 4), sarl_attention_dims=(8,))  # fmt: skip
-
-
 def test_the_benchmark_end_to_end(tmp_path: Path) -> None:
     data = synthetic_transitions(8, n_humans=3, max_steps=20, seed=2)
-    kw = {"dataset_hashes": {"d": "0" * 64}, "progress": False, "threads": 1}
-    policy = train_policy(data, CQL, encoder="sarl", seed=0, out_dir=tmp_path / "policy", **kw)
-    ensemble = train_ensemble(data, CQL, encoder="sarl", seed=5, members=2, out_dir=tmp_path / "ens", **kw)
-    flow = train_flow(policy.checkpoint, data, FlowConfig(num_layers=1, hidden_features=8, context_dim=2, batch_size=32,
-                      max_steps=10, eval_every=10), seed=0, out_dir=tmp_path / "flow", **kw)  # fmt: skip
-    ldm = train_ldm(policy.checkpoint, flow.checkpoint, data, LDMConfig(hidden_dims=(8,), batch_size=16, warm_start_steps=10,
-                    n_steps=10, log_every=10, checkpoint_every=20), seed=0, out_dir=tmp_path / "ldm", **kw)  # fmt: skip
+    tiny = train_tiny_models(tmp_path, data, ensemble_seed=5)
     cfg = DetectorConfig(sim=SimConfig(n_humans=8), episodes=40, horizons=(4, 8), bootstrap=50)
-    models = DetectorModels(
-        policy=policy.checkpoint, ldms={"g": ldm.checkpoint}, flows={"e": flow.checkpoint}, ensemble=ensemble.checkpoint
-    )
+    models = DetectorModels(policy=tiny.policy, ldms={"g": tiny.ldm}, flows={"e": tiny.flow}, ensemble=tiny.ensemble)
     outcome = benchmark_detectors(cfg, models, tmp_path / "det")
     results = pl.read_parquet(outcome.out_dir / "detectors.parquet")
     assert set(results["detector"]) == {"ldm:g", "energy:e", "esm_novelty", "neg_ttc", "neg_distance"}

@@ -9,35 +9,22 @@ from pathlib import Path
 
 import polars as pl
 import pytest
-from fakes import synthetic_transitions
+from fakes import synthetic_transitions, train_tiny_models
 
-from crowdlens.config import CQLConfig, EvalConfig, FlowConfig, LDMConfig, SimConfig, to_dict
+from crowdlens.config import EvalConfig, SimConfig, to_dict
 from crowdlens.errors import CrowdlensError
 from crowdlens.eval.methods import METHODS, CheckpointPaths, method_from_dict, method_spec
 from crowdlens.experiments.evaluate import evaluate
-from crowdlens.train.cql import train_ensemble, train_policy
-from crowdlens.train.flow import train_flow
-from crowdlens.train.ldm import train_ldm
 
-CQL = CQLConfig(
-    n_steps=20, batch_size=16, log_every=10, checkpoint_every=20, target_update_interval=10, head_dims=(16,),
-    sarl_mlp1_dims=(16, 8), sarl_mlp2_dims=(8, 4), sarl_attention_dims=(8,),
-)  # fmt: skip
-FLOW = FlowConfig(num_layers=1, hidden_features=8, context_dim=2, batch_size=32, max_steps=10, eval_every=10)
-LDM = LDMConfig(hidden_dims=(8,), batch_size=16, warm_start_steps=10, n_steps=10, log_every=10, checkpoint_every=20)
 EVAL = EvalConfig(sim=SimConfig(n_humans=3), episodes=4, record="none", ct_samples=1)
 
 
 @pytest.fixture(scope="module")
 def models(tmp_path_factory: pytest.TempPathFactory) -> CheckpointPaths:
-    root = tmp_path_factory.mktemp("models")
-    data = synthetic_transitions(8, n_humans=3, max_steps=20, seed=1)
-    kw = {"dataset_hashes": {"d": "0" * 64}, "progress": False, "threads": 1}
-    policy = train_policy(data, CQL, encoder="sarl", seed=0, out_dir=root / "policy", **kw)
-    ensemble = train_ensemble(data, CQL, encoder="sarl", seed=10, members=2, out_dir=root / "ensemble", **kw)
-    flow = train_flow(policy.checkpoint, data, FLOW, seed=0, out_dir=root / "flow", **kw)
-    ldm = train_ldm(policy.checkpoint, flow.checkpoint, data, LDM, seed=0, out_dir=root / "ldm", **kw)
-    return CheckpointPaths(policy=policy.checkpoint, ldm=ldm.checkpoint, ensemble=ensemble.checkpoint)
+    tiny = train_tiny_models(
+        tmp_path_factory.mktemp("models"), synthetic_transitions(8, n_humans=3, max_steps=20, seed=1), ensemble_seed=10
+    )
+    return CheckpointPaths(policy=tiny.policy, ldm=tiny.ldm, ensemble=tiny.ensemble)
 
 
 def _paths_for(name: str, models: CheckpointPaths) -> CheckpointPaths:

@@ -92,50 +92,6 @@ def test_recordings_hold_every_step_of_steps_parquet(quick):
         assert recorded["controller"].cast(pl.String).to_list() == table["controller"].cast(pl.String).to_list()
 
 
-def test_evaluate_refusals_leave_nothing_behind(quick, tmp_path):
-    policy = quick / "models" / "s0" / "sarl" / "policy.safetensors"
-    ldm = quick / "models" / "s0" / "sarl-ldm" / "ldm.safetensors"
-    # a second policy, so that the LDM's parent differs
-    other = tmp_path / "other"
-    trained = runner.invoke(
-        app,
-        [
-            "train",
-            "policy",
-            "--dataset",
-            str(quick / "data" / "circle4.mcap"),
-            "--seed",
-            "9",
-            "--out",
-            str(other),
-            "--set",
-            "n_steps=20",
-            "--set",
-            "log_every=10",
-            "--set",
-            "checkpoint_every=20",
-            "--set",
-            "batch_size=16",
-        ],
-    )
-    assert trained.exit_code == 0, trained.output
-    cases = [
-        (["--method", "cql", "--policy", str(tmp_path / "missing.safetensors")], 2, "no checkpoint"),
-        (["--method", "cql-ldm", "--policy", str(other / "policy.safetensors"), "--ldm", str(ldm)], 2, "was built on"),
-        (["--method", "cql", "--policy", str(policy), "--k", "-0.5"], 2, "--k"),
-        (["--method", "cql", "--policy", str(policy), "--seed", "0"], 2, "overlap"),
-        (["--method", "sarl"], 2, "method"),
-        (["--method", "cql-ldm", "--policy", str(policy)], 2, "--ldm"),
-    ]
-    for args, code, needle in cases:
-        out = tmp_path / "eval-run"
-        proc = _cli("evaluate", *args, "--episodes", "3", "--out", str(out))
-        lines = [line for line in proc.stderr.splitlines() if line.strip()]
-        assert proc.returncode == code, (args, proc.stderr)
-        assert len(lines) == 1 and needle in lines[0], (args, proc.stderr)
-        assert not out.exists() and not list(tmp_path.glob(".eval-run*")), args
-
-
 def test_sweep_is_resumable_and_summary_reads_every_cell(quick, tmp_path):
     policy = quick / "models" / "s0" / "sarl" / "policy.safetensors"
     ldm = quick / "models" / "s0" / "sarl-ldm" / "ldm.safetensors"
@@ -187,18 +143,6 @@ def test_report_command_rebuilds_a_report(quick, tmp_path):
     assert result.exit_code == 0, result.output
     text = (tmp_path / "rep" / "README.md").read_text()
     assert "Table I" in text and "Provenance" in text
-
-
-def test_a_sweep_refuses_cells_made_with_other_checkpoints(quick, tmp_path):
-    out = tmp_path / "grid"
-    base = ["sweep", "--methods", "cql", "--humans", "3", "--episodes", "2", "--record", "none", "--out", str(out)]
-    first = quick / "models" / "s0" / "sarl" / "policy.safetensors"
-    second = quick / "models" / "s1" / "sarl" / "policy.safetensors"
-    assert runner.invoke(app, [*base, "--policy", str(first)]).exit_code == 0
-    assert runner.invoke(app, [*base, "--policy", str(first)]).exit_code == 0  # same checkpoint: reused
-    refused = runner.invoke(app, [*base, "--policy", str(second)])
-    assert refused.exit_code == 2 and "other checkpoints" in refused.stderr
-    assert runner.invoke(app, [*base, "--policy", str(second), "--overwrite"]).exit_code == 0
 
 
 def test_calibrate_then_evaluate_and_sweep_the_filter_at_the_chosen_threshold(quick, tmp_path):

@@ -3,13 +3,13 @@
 from __future__ import annotations
 
 import logging
-import os
 import subprocess
 import sys
 from pathlib import Path
 
 import polars as pl
 import pytest
+from fakes import console
 from typer.testing import CliRunner
 
 from crowdlens.cli import app
@@ -30,23 +30,15 @@ TIMING = ("decision_ms_mean", "decision_ms_p95")  # per-episode latencies
 SUMMARY_TIMING = ("decision_ms", "decision_ms_p95")
 
 
-def test_ray_options_are_checked_in_one_line(tmp_path):
+def test_ray_options_are_checked_in_one_line(monkeypatch, capsys, tmp_path):
     result = runner.invoke(app, ["sweep", "--out", str(tmp_path / "x"), "--address", "auto", *GRID])
     assert result.exit_code == 2 and "--backend ray" in result.output
     # No cluster to join: one line, exit 2. (`auto` finds any Ray running on this host, so this
     # test comes before the module's instance starts.)
-    env = {key: value for key, value in os.environ.items() if key != "RAY_ADDRESS"}
-    proc = subprocess.run(
-        [sys.executable, str(ROOT / "cli.py"), "sweep", "--out", str(tmp_path / "y"), "--backend", "ray", "--address", "auto", *GRID],
-        capture_output=True,
-        text=True,
-        env=env,
-        cwd=ROOT,
-        timeout=120,
-    )
-    lines = [line for line in proc.stderr.splitlines() if line.strip()]
-    assert proc.returncode == 2 and len(lines) == 1 and lines[0].startswith("crowdlens: error: cannot connect to Ray at auto"), proc.stderr
-    assert not (tmp_path / "y" / "force_circle2").exists()
+    monkeypatch.delenv("RAY_ADDRESS", raising=False)
+    code, lines, _ = console(monkeypatch, capsys, "sweep", "--out", str(tmp_path / "y"), "--backend", "ray", "--address", "auto", *GRID)
+    assert code == 2 and len(lines) == 1 and lines[0].startswith("crowdlens: error: cannot connect to Ray at auto"), lines
+    assert not (tmp_path / "y" / "force_circle2").exists() and not ray.is_initialized()
 
 
 @pytest.fixture(scope="module")

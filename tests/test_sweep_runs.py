@@ -9,6 +9,7 @@ import sys
 from pathlib import Path
 
 import polars as pl
+from fakes import console
 from typer.testing import CliRunner
 
 from crowdlens.cli import app
@@ -37,16 +38,11 @@ def test_two_workers_give_the_tables_of_one(tmp_path):
     assert len(record["runs"]) == 1 and len(record["runs"][0]["cells"]) == 4 and not (two / LOCK_NAME).exists()
 
 
-def test_a_second_writer_is_refused_in_one_line_and_a_dead_owner_is_taken_over(tmp_path):
+def test_a_second_writer_is_refused_in_one_line_and_a_dead_owner_is_taken_over(monkeypatch, capsys, tmp_path):
     out = tmp_path / "grid"
-    with owned_directory(out):  # a live run (this process) holds the directory
-        proc = subprocess.run(
-            [sys.executable, str(ROOT / "cli.py"), "sweep", "--out", str(out), *GRID], capture_output=True, text=True, cwd=ROOT
-        )
-        lines = [line for line in proc.stderr.splitlines() if line.strip()]
-        assert (
-            proc.returncode == 2 and len(lines) == 1 and "in use by another crowdlens run" in lines[0] and f"pid {os.getpid()}" in lines[0]
-        )
+    with owned_directory(out):  # a live run (this process) holds the directory; the lock is not re-entrant
+        code, lines, _ = console(monkeypatch, capsys, "sweep", "--out", str(out), *GRID)
+        assert code == 2 and len(lines) == 1 and "in use by another crowdlens run" in lines[0] and f"pid {os.getpid()}" in lines[0]
         assert sorted(p.name for p in out.iterdir()) == [LOCK_NAME]  # nothing written
     dead = int(subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True).stdout)
     (out / LOCK_NAME).write_text(json.dumps({"pid": dead, "host": os.uname().nodename}))  # a crashed owner's lock
