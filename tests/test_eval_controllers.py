@@ -127,3 +127,28 @@ def test_ct_is_timed_per_episode_at_batch_one(nets):
     for ep in episodes:
         assert ep.decision_ms.shape == (min(2, ep.record.length),)
         assert np.all(ep.decision_ms > 0)
+
+
+@pytest.mark.parametrize("encoder", ["sarl", "gcn"])
+@pytest.mark.parametrize("rule", ["none", "gate", "filter", "novelty"])
+def test_the_traced_decision_is_the_eager_one_bit_for_bit(encoder, rule):
+    torch.manual_seed(1)
+    members = [build_q_network(encoder, CQLConfig()).eval() for _ in range(3 if rule == "novelty" else 1)]
+    ldm = LDMNetwork(latent_dim=members[0].latent_dim, n_actions=81, hidden_dims=(32, 32)).eval()
+    # one state and a batch, crowd sizes around the trace's example (one state of two humans)
+    inputs = [(torch.randn(b, n, 13) * 3, torch.ones(b, n, dtype=torch.bool)) for b, n in ((1, 1), (1, 4), (1, 13), (6, 3))]
+    with torch.inference_mode():
+        g = [ldm(members[0](ego, mask).latent) for ego, mask in inputs]
+    # some states fire, some do not: the gate at the median G, the filter at the median of each state's least G
+    delta = float(torch.cat([x.amin(dim=1) for x in g]).median() if rule == "filter" else torch.cat(g).median())
+    gate = {"none": None, "gate": LDMGate(ldm, delta), "filter": LDMFilter(ldm, delta), "novelty": NoveltyGate(0.01)}[rule]
+    controller = LearnedController(policies=members, fallback=SocialForcePolicy(dt=SIM.dt) if gate else None, gate=gate)
+    fired = 0
+    for ego, mask in inputs:
+        with torch.inference_mode():
+            eager, traced = controller.decide(ego, mask), type(controller.decide(ego, mask))(*controller.traced(ego, mask))
+        for name, x, y in zip(eager._fields, eager, traced, strict=True):
+            assert x.dtype == y.dtype and x.shape == y.shape, name
+            torch.testing.assert_close(x, y, rtol=0, atol=0, equal_nan=True, msg=name)
+        fired += int(eager.fires.sum())
+    assert (fired > 0) == (rule != "none")

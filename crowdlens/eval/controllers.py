@@ -10,7 +10,9 @@
   the novelty reaches the threshold (``cql-esm-ne``, ThriftyDAgger-style).
 * ``RuleController``: a rule-based policy always in charge (``force``, ``orca``).
 
-Every learned controller makes one batched network call per step. The trace of each step
+Every learned controller makes one batched call per step (``DecisionModule``: the networks and
+the decision rule); a single state, as a robot decides, goes through that call's TorchScript
+trace (``crowdlens.models.traced``: the same numbers, without Python's per-module overhead). The trace of each step
 holds the controller in charge, the policy's proposal (its unconstrained argmax), G of that
 proposal, δ, the novelty (NaN when unused), the filter's number of admissible actions (−1
 without a filter), and optionally the latent h. Which method builds which controller: ``crowdlens.eval.methods``.
@@ -18,19 +20,22 @@ without a filter), and optionally the latent h. Which method builds which contro
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 import torch
 from numpy.typing import NDArray
-from torch import Tensor
+from torch import Tensor, nn
 
 from crowdlens.eval.records import Controller
 from crowdlens.models.ensemble import ensemble_choice
 from crowdlens.models.inputs import ego_tensor
 from crowdlens.models.ldm import LDMNetwork
 from crowdlens.models.q_network import QNetwork
+from crowdlens.models.traced import trace_unpadded
 from crowdlens.sim.actions import goal_frame_velocities
 from crowdlens.sim.observe import JointObservation, goal_heading, v_pref
 from crowdlens.sim.policies import RobotPolicy
@@ -65,8 +70,67 @@ class NoveltyGate:
     threshold: float
 
 
+_FALLBACK, _POLICY = np.int8(Controller.FALLBACK), np.int8(Controller.POLICY)  # numpy scalars: np.where is slow on enums
+
+
 def _nan(batch: int) -> NDArray[np.float64]:
     return np.full(batch, np.nan)
+
+
+class Decision(NamedTuple):
+    """One step's decision over a batch of B states, as tensors.
+
+    Attributes:
+        latent: (B, L) the first policy's latent h.
+        proposal: (B,) the policy's unconstrained choice (the ensemble's mean-advantage action).
+        chosen: (B,) the action executed unless the fallback takes over (the filter's best admissible one).
+        fires: (B,) bool, the fallback takes over.
+        ldm_value: (B,) float64 G(h, proposal) in nats (NaN without an LDM).
+        admissible: (B,) int16 the filter's number of admissible actions (−1 without a filter).
+        novelty: (B,) float64 the ensemble's novelty (NaN with one policy).
+    """
+
+    latent: Tensor
+    proposal: Tensor
+    chosen: Tensor
+    fires: Tensor
+    ldm_value: Tensor
+    admissible: Tensor
+    novelty: Tensor
+
+
+class DecisionModule(nn.Module):
+    """The networks and the decision rule of a learned controller in one forward (one TorchScript trace)."""
+
+    def __init__(self, policies: Sequence[QNetwork], gate: LDMGate | LDMFilter | NoveltyGate | None) -> None:
+        super().__init__()
+        self.policies = nn.ModuleList(policies)
+        self.ldm = gate.network if isinstance(gate, LDMGate | LDMFilter) else None
+        self.rule = "filter" if isinstance(gate, LDMFilter) else "gate" if gate is not None else "none"
+        self.threshold = gate.delta if isinstance(gate, LDMGate | LDMFilter) else gate.threshold if gate is not None else math.nan
+
+    def forward(self, ego: Tensor, mask: Tensor) -> Decision:
+        """The decision for ego rows (B, N, 13) with ``mask`` (B, N)."""
+        outputs = [policy(ego, mask) for policy in self.policies]
+        latent = outputs[0].latent
+        nan = torch.full((latent.shape[0],), math.nan, dtype=torch.float64)
+        admissible = torch.full((latent.shape[0],), -1, dtype=torch.int16)
+        if len(outputs) > 1:
+            proposal, novelty = ensemble_choice(torch.stack([out.q for out in outputs]))  # members' Q: (K, B, 81)
+            fires = novelty >= self.threshold if self.rule == "gate" else torch.zeros_like(proposal, dtype=torch.bool)
+            return Decision(latent, proposal, proposal, fires, nan, admissible, novelty.double())
+        q = outputs[0].q
+        proposal = q.argmax(dim=1)
+        if self.ldm is None:
+            return Decision(latent, proposal, proposal, torch.zeros_like(proposal, dtype=torch.bool), nan, admissible, nan)
+        g_all = self.ldm(latent)  # (B, 81)
+        g = g_all.gather(1, proposal[:, None])[:, 0]
+        if self.rule == "gate":
+            return Decision(latent, proposal, proposal, g >= self.threshold, g.double(), admissible, nan)
+        allowed = g_all < self.threshold
+        counts = allowed.sum(dim=1)
+        chosen = q.masked_fill(~allowed, -torch.inf).argmax(dim=1)
+        return Decision(latent, proposal, chosen, counts == 0, g.double(), counts.to(torch.int16), nan)
 
 
 @dataclass(frozen=True, slots=True)
@@ -84,6 +148,8 @@ class LearnedController:
     fallback: RobotPolicy | None = None
     gate: LDMGate | LDMFilter | NoveltyGate | None = None
     keep_latents: bool = False
+    decide: DecisionModule = field(init=False, repr=False)
+    traced: torch.jit.ScriptModule = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         if self.gate is not None and self.fallback is None:
@@ -92,43 +158,19 @@ class LearnedController:
             raise ValueError("the LDM gate works on one policy's latent")
         if isinstance(self.gate, NoveltyGate) and len(self.policies) < 2:
             raise ValueError("the novelty gate needs an ensemble")
+        decide = DecisionModule(self.policies, self.gate)
+        object.__setattr__(self, "decide", decide)  # derived once; the dataclass stays frozen
+        object.__setattr__(self, "traced", trace_unpadded(decide))
 
     @torch.inference_mode()
     def __call__(self, obs: JointObservation) -> Command:
         ego, mask = observation_tensors(obs)
-        batch = obs.batch_size
-        ldm_value, delta, novelty = _nan(batch), _nan(batch), _nan(batch)
-        admissible = np.full(batch, -1, dtype=np.int16)
-        fires = torch.zeros(batch, dtype=torch.bool)
-        if len(self.policies) == 1:
-            out = self.policies[0](ego, mask)
-            latent = out.latent
-            proposal = out.q.argmax(dim=1)
-            chosen = proposal
-            if isinstance(self.gate, LDMGate | LDMFilter):
-                g_all = self.gate.network(latent)  # (B, 81)
-                g = g_all.gather(1, proposal[:, None])[:, 0]
-                ldm_value = g.double().numpy()
-                delta = np.full(batch, self.gate.delta)
-                if isinstance(self.gate, LDMGate):
-                    fires = g >= self.gate.delta
-                else:
-                    allowed = g_all < self.gate.delta
-                    counts = allowed.sum(dim=1)
-                    fires = counts == 0
-                    chosen = out.q.masked_fill(~allowed, -torch.inf).argmax(dim=1)
-                    admissible = counts.numpy().astype(np.int16)
-        else:
-            outs = [policy(ego, mask) for policy in self.policies]
-            latent = outs[0].latent
-            proposal, spread = ensemble_choice(torch.stack([o.q for o in outs]))  # members' Q: (K, B, 81)
-            chosen = proposal
-            novelty = spread.double().numpy()
-            if isinstance(self.gate, NoveltyGate):
-                fires = spread >= self.gate.threshold
-        policy_action = proposal.numpy().astype(np.int64)
-        action = chosen.numpy().astype(np.int64)
-        fallback_mask = fires.numpy()
+        # The trace pays off where Python's overhead dominates, one state (which never has padding).
+        single = obs.batch_size == 1 and bool(obs.human_mask.all())
+        decision = Decision(*self.traced(ego, mask)) if single else self.decide(ego, mask)
+        policy_action = decision.proposal.numpy().astype(np.int64)
+        action = decision.chosen.numpy().astype(np.int64)
+        fallback_mask = decision.fires.numpy()
         # The networks choose goal-frame actions (see crowdlens.sim.actions); the robot executes world velocities.
         velocity = goal_frame_velocities(action, v_pref(obs.robot), goal_heading(obs.robot))
         if fallback_mask.any():
@@ -136,15 +178,15 @@ class LearnedController:
             velocity[fallback_mask] = self.fallback(obs)[fallback_mask]
             action[fallback_mask] = -1
         trace: dict[str, NDArray[np.generic]] = {
-            "controller": np.where(fallback_mask, Controller.FALLBACK, Controller.POLICY).astype(np.int8),
+            "controller": np.where(fallback_mask, _FALLBACK, _POLICY),
             "policy_action": policy_action,
-            "ldm_value": ldm_value,
-            "delta": delta,
-            "novelty": novelty,
-            "admissible": admissible,
+            "ldm_value": decision.ldm_value.numpy(),
+            "delta": np.full(obs.batch_size, self.decide.threshold if self.decide.ldm is not None else np.nan),
+            "novelty": decision.novelty.numpy(),
+            "admissible": decision.admissible.numpy(),
         }
         if self.keep_latents:
-            trace["latent"] = latent.numpy().astype(np.float32)
+            trace["latent"] = decision.latent.numpy().astype(np.float32)
         return Command(velocity, action, trace)
 
 
