@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import ast
 import re
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -96,3 +98,21 @@ def test_state_columns_are_read_by_name():
 def test_the_package_holds_no_test_fakes():
     for path in PACKAGE.rglob("*.py"):
         assert "synthetic_transitions" not in path.read_text(), path
+
+
+def test_a_rule_based_sweep_never_imports_torch(tmp_path):
+    # torch costs ~2 s per process: a sweep of rule-based cells, and each of its workers, does without it
+    code = (
+        "import sys\n"
+        "from crowdlens.config import EvalConfig\n"
+        "from crowdlens.eval.methods import CheckpointPaths, method_spec\n"
+        "from crowdlens.experiments.sweep import grid, run_sweep\n"
+        "from crowdlens.experiments.calibrate import read_calibration\n"
+        "methods = [method_spec('force'), method_spec('orca')]\n"
+        "cells = grid(EvalConfig(episodes=2, record='none'), methods=methods, scenarios=['circle'], humans=[2])\n"
+        f"run_sweep(cells, CheckpointPaths(), {str(tmp_path / 'grid')!r})\n"
+        "assert 'torch' not in sys.modules, 'torch was imported'\n"
+    )
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert (tmp_path / "grid" / "orca_circle2" / "episodes.parquet").is_file()

@@ -9,8 +9,9 @@ import pytest
 import torch
 
 from crowdlens.config import CQLConfig, SimConfig
-from crowdlens.eval.controllers import LDMFilter, LDMGate, LearnedController, NoveltyGate, RuleController, observation_tensors
+from crowdlens.eval.controllers import LDMFilter, LDMGate, LearnedController, NoveltyGate, observation_tensors
 from crowdlens.eval.records import Controller
+from crowdlens.eval.rules import RuleController
 from crowdlens.eval.runner import run_method
 from crowdlens.models.build import build_q_network
 from crowdlens.models.ldm import LDMNetwork

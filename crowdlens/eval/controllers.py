@@ -8,7 +8,6 @@
 * ``LearnedController`` with several Q-networks: the ensemble's mean-advantage action
   (``cql-esm``, ``crowdlens.models.ensemble``); with a ``NoveltyGate``: the fallback acts when
   the novelty reaches the threshold (``cql-esm-ne``, ThriftyDAgger-style).
-* ``RuleController``: a rule-based policy always in charge (``force``, ``orca``).
 
 Every learned controller makes one batched call per step (``DecisionModule``: the networks and
 the decision rule); a single state, as a robot decides, goes through that call's TorchScript
@@ -71,10 +70,6 @@ class NoveltyGate:
 
 
 _FALLBACK, _POLICY = np.int8(Controller.FALLBACK), np.int8(Controller.POLICY)  # numpy scalars: np.where is slow on enums
-
-
-def _nan(batch: int) -> NDArray[np.float64]:
-    return np.full(batch, np.nan)
 
 
 class Decision(NamedTuple):
@@ -188,25 +183,3 @@ class LearnedController:
         if self.keep_latents:
             trace["latent"] = decision.latent.numpy().astype(np.float32)
         return Command(velocity, action, trace)
-
-
-@dataclass(frozen=True, slots=True)
-class RuleController:
-    """``force`` or ``orca``: the rule-based policy is always in charge."""
-
-    policy: RobotPolicy
-
-    def __call__(self, obs: JointObservation) -> Command:
-        batch = obs.batch_size
-        return Command(
-            self.policy(obs),
-            np.full(batch, -1, dtype=np.int64),
-            {
-                "controller": np.zeros(batch, dtype=np.int8),
-                "policy_action": np.full(batch, -1, dtype=np.int64),
-                "ldm_value": _nan(batch),
-                "delta": _nan(batch),
-                "novelty": _nan(batch),
-                "admissible": np.full(batch, -1, dtype=np.int16),
-            },
-        )

@@ -264,7 +264,7 @@ class Force(MethodSpec):
     """Gains of the social-force policy."""
 
     def controller(self, models: Models, sim: SimConfig, *, keep_latents: bool = False) -> Controller:
-        from crowdlens.eval.controllers import RuleController
+        from crowdlens.eval.rules import RuleController
 
         return RuleController(_rule_policy("force", sim, social_force=self.social_force))
 
@@ -278,7 +278,7 @@ class Orca(MethodSpec):
     """Extra clearance (m) the robot keeps; the demonstrations use 0.1 (``GenerateConfig``)."""
 
     def controller(self, models: Models, sim: SimConfig, *, keep_latents: bool = False) -> Controller:
-        from crowdlens.eval.controllers import RuleController
+        from crowdlens.eval.rules import RuleController
 
         return RuleController(_rule_policy("orca", sim, safety_space=self.safety_space))
 

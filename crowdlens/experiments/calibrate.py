@@ -26,7 +26,6 @@ from crowdlens.config import CalibrateConfig, GenerateConfig, config_hash, from_
 from crowdlens.data.generate import simulate
 from crowdlens.errors import CrowdlensError
 from crowdlens.eval.calibration import CalibrationPoint, CalibrationTarget, bisect, choose, quantile_threshold
-from crowdlens.eval.controllers import LDMGate, LearnedController
 from crowdlens.eval.methods import CheckpointPaths, MethodSpec, Models, load_models, method_from_dict
 from crowdlens.eval.records import EvalEpisode
 from crowdlens.eval.runner import run_method
@@ -85,6 +84,8 @@ def point_of(threshold: float, episodes: Sequence[EvalEpisode]) -> CalibrationPo
 
 def in_distribution_scores(method: MethodSpec, models: Models, cfg: CalibrateConfig) -> NDArray[np.float64]:
     """The detector's score (G(h, π(h)) or the ensemble novelty) on the states of held-out ORCA demonstrations."""
+    from crowdlens.eval.controllers import LDMGate, LearnedController  # torch: not for the CLI's calibration-file reads
+
     records = simulate(GenerateConfig(sim=cfg.sim), episode_seeds(cfg.seed, cfg.state_episodes))
     robot = np.concatenate([r.robot[:-1] for r in records])
     humans = np.concatenate([r.humans[:-1] for r in records])

@@ -16,7 +16,7 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import polars as pl
@@ -40,10 +40,12 @@ from crowdlens.eval.runner import RunResult, run_method
 from crowdlens.provenance import build_manifest, file_sha256, staging_prefix
 from crowdlens.seeding import episode_seeds
 from crowdlens.sim.observe import position, radius
-from crowdlens.train.checkpoint import Checkpoint
 from crowdlens.train.resources import torch_threads
 from crowdlens.viz.blueprints import save_blueprint
 from crowdlens.viz.rerun_log import write_episode_recording
+
+if TYPE_CHECKING:
+    from crowdlens.train.checkpoint import Checkpoint
 
 
 @dataclass(frozen=True, slots=True)
@@ -163,7 +165,7 @@ def evaluate(
     thresholds = method.thresholds(models)
     timings["load_s"] = time.perf_counter() - start
 
-    with torch_threads(cfg.threads):
+    with torch_threads(cfg.threads if method.needs else None):  # a rule-based method runs (and imports) no torch
         result: RunResult = run_method(
             cfg.sim,
             method.name,

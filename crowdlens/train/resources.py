@@ -18,8 +18,6 @@ import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 
-import torch
-
 from crowdlens.provenance import pid_alive
 
 LEASE_DIR_NAME = f"crowdlens-cores-{os.getuid()}"
@@ -75,6 +73,8 @@ def thread_lease(threads: int | None, lease_dir: Path | None = None) -> Iterator
         lease.write_text(json.dumps({"pid": os.getpid(), "threads": count}))
     except OSError:
         lease = None  # type: ignore[assignment]  # an unwritable temp dir only loses the coordination
+    import torch  # here, not at the top: evaluate imports this module for rule-based methods too
+
     previous = torch.get_num_threads()
     torch.set_num_threads(count)
     try:
@@ -91,6 +91,8 @@ def torch_threads(threads: int | None) -> Iterator[None]:
     if threads is None:
         yield
         return
+    import torch  # here, not at the top: evaluate imports this module for rule-based methods too
+
     previous = torch.get_num_threads()
     torch.set_num_threads(threads)
     try:
