@@ -13,6 +13,10 @@ Parts:
   same process order, alternating.
 * ``ensemble`` — a step of the 4-member ensemble (members on two threads) against one member
   alone (2 threads).
+* ``floor`` — the compute floor of one CQL update: its FLOPs (``torch.utils.flop_counter``) and
+  this CPU's matmul rate at the update's largest GEMM (the SARL mlp1 on 256 × 5 rows), at 1 and 2
+  threads; FLOPs over the peak rate is the fastest an update of this size can run (issue 9's
+  2× and "4 members ≤ 2× one" bars are compared with it).
 * ``reproduce`` — every training task of ``crowdlens reproduce`` (dataset, SARL and GCN
   policies, the SARL ensemble, flows, LDMs) on the task runner with all cores: the wall time and
   the peak resident memory of the driver and of the workers. ``--training-seeds 1`` (default)
@@ -47,7 +51,7 @@ from crowdlens.train.cql import CQLTraining  # noqa: E402
 from crowdlens.train.features import transition_tensors  # noqa: E402
 from crowdlens.train.sinks import PhaseTimer  # noqa: E402
 
-PARTS = ("cql", "ensemble", "reproduce")
+PARTS = ("cql", "ensemble", "floor", "reproduce")
 
 BASELINE_STEP = """
 import sys, time, copy, torch
@@ -106,6 +110,47 @@ def baseline_step_seconds(root: Path, data_path: Path, threads: int, steps: int)
         check=True,
     )
     return float(out.stdout.strip().splitlines()[-1])
+
+
+def update_floor(data: Any, steps: int) -> dict[str, Any]:
+    """FLOPs of one SARL CQL update at batch 256 and the matmul rate that bounds it from below."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    previous = torch.get_num_threads()
+    report: dict[str, Any] = {}
+    try:
+        torch.set_num_threads(1)
+        with CQLTraining(data, CQLConfig(), encoder="sarl", seeds=[0], timer=PhaseTimer()) as algo:
+            for step in range(20):
+                algo.update(step)
+            counter = FlopCounterMode(display=False)
+            with counter:
+                for step in range(20, 30):
+                    algo.update(step)
+            start = time.perf_counter()
+            for step in range(30, 30 + steps):
+                algo.update(step)
+            seconds = (time.perf_counter() - start) / steps
+        flops = counter.get_total_flops() / 10
+        report["update_mflop"] = round(flops / 1e6, 1)
+        report["update_ms_1t"] = round(1e3 * seconds, 2)
+        report["achieved_gflops_1t"] = round(flops / seconds / 1e9, 1)
+        rows, d_in, d_out = 256 * 5, 150, 100  # mlp1's second layer on every human row of a batch
+        a, b = torch.randn(rows, d_in), torch.randn(d_in, d_out)
+        for threads in (1, 2):
+            torch.set_num_threads(threads)
+            for _ in range(50):
+                a @ b
+            start = time.perf_counter()
+            for _ in range(500):
+                a @ b
+            rate = 2 * rows * d_in * d_out / ((time.perf_counter() - start) / 500)
+            report[f"matmul_gflops_{threads}t"] = round(rate / 1e9, 1)
+            report[f"floor_ms_one_member_{threads}t"] = round(1e3 * flops / rate, 2)
+            report[f"floor_ms_four_members_{threads}t"] = round(4e3 * flops / rate, 2)
+    finally:
+        torch.set_num_threads(previous)
+    return report
 
 
 def median_of(fn: Any, rounds: int) -> tuple[float, list[float]]:
@@ -174,6 +219,8 @@ def main() -> None:
                 "four_members_serial_2t_ms": round(1e3 * serial, 2),
                 "four_over_one": round(four / one, 2),
             }
+        if "floor" in parts:
+            report["floor"] = update_floor(data, args.steps)
         if "reproduce" in parts:
             report["reproduce_trainings"] = reproduce_trainings(Path(tmp) / "run", args.training_seeds)
     if args.json:
