@@ -860,6 +860,80 @@ ThreadsOpt = Annotated[int | None, typer.Option(min=1, help="torch threads \\[de
 TensorBoardOpt = Annotated[
     str | None, typer.Option("--tensorboard", help="Also write the training curves as TensorBoard events under this directory.")
 ]
+SeedsOpt = Annotated[
+    str | None,
+    typer.Option(help="Comma-separated seeds: one training per seed into OUT/s<seed>/, side by side (resumable; see --backend)."),
+]
+TrainWorkersOpt = Annotated[
+    int | None,
+    typer.Option(min=1, help="With --seeds: cores to fill \\[default: every usable core; with --backend ray the cluster's CPUs]."),
+]
+
+
+def _train_seeds(
+    kind: str,
+    hyperparameters: Any,
+    sets: Sequence[str] | None,
+    datasets: Sequence[str],
+    settings: TrainSettings,
+    seeds_text: str,
+    *,
+    out: str,
+    overwrite: bool,
+    backend: Backend,
+    json_output: bool,
+) -> None:
+    """``--seeds``: one training per seed on the task runner, with progress over the trainings."""
+    from crowdlens.experiments.training import train_seeds
+
+    seeds = _csv(seeds_text, int, "--seeds")
+    for seed in seeds:
+        override(settings, {"seed": seed})  # each seed is checked as --seed is
+    cfg = override(hyperparameters, parse_assignments(type(hyperparameters), sets or []))
+    with (
+        _resumable(f"the finished trainings in {out} are kept: rerun the same command to continue"),
+        progress_bar(f"train {kind} × {len(seeds)} seeds", len(seeds)) as advance,
+    ):
+        checkpoints = train_seeds(
+            kind,  # type: ignore[arg-type]  # the two commands pass "policy" or "ensemble"
+            [Path(d) for d in datasets],
+            cfg,
+            settings,
+            seeds,
+            out,
+            backend=backend,
+            overwrite=overwrite,
+            on_event=lambda event: advance(1) if event.kind in ("finished", "skipped") else None,
+        )
+    rows = [{"seed": seed, "checkpoint": str(path)} for seed, path in zip(seeds, checkpoints, strict=True)]
+    if json_output:
+        typer.echo(json.dumps(rows))
+        return
+    for row in rows:
+        typer.echo(f"s{row['seed']}  {row['checkpoint']}")
+
+
+def _seed_list_options(
+    seeds: str | None,
+    seed: int | None,
+    resume: bool,
+    tensorboard: str | None,
+    backend: BackendName | None,
+    address: str | None,
+    workers: int | None,
+) -> Backend:
+    """Check the options of a seed list against the others; where its trainings run."""
+    if seeds is None:
+        if backend is not None or workers is not None or address is not None:
+            raise typer.BadParameter("--backend, --address and --workers schedule a --seeds list", param_hint="--backend")
+        return Backend()
+    if seed is not None:
+        raise typer.BadParameter("give --seed or --seeds, not both", param_hint="--seeds")
+    if resume:
+        raise typer.BadParameter("a --seeds run always resumes: rerun it without --resume", param_hint="--resume")
+    if tensorboard is not None:
+        raise typer.BadParameter("--tensorboard writes one run's curves; it is not available with --seeds", param_hint="--tensorboard")
+    return _backend(backend, address, workers)
 
 
 def _train(
@@ -913,13 +987,21 @@ def train_policy_command(
     overwrite: OverwriteOpt = False,
     threads: ThreadsOpt = None,
     tensorboard: TensorBoardOpt = None,
+    seeds: SeedsOpt = None,
+    backend: BackendOpt = None,
+    address: AddressOpt = None,
+    workers: TrainWorkersOpt = None,
     json_output: JsonOpt = False,
 ) -> None:
-    """Discrete CQL (paper eq. 6) on the SARL or GCN encoder → policy.safetensors."""
+    """Discrete CQL (paper eq. 6) on the SARL or GCN encoder → policy.safetensors (with --seeds: OUT/s<seed>/policy.safetensors)."""
     from crowdlens.config import CQLConfig
     from crowdlens.train.cql import train_policy
 
+    chosen = _seed_list_options(seeds, seed, resume, tensorboard, backend, address, workers)
     s = _settings(encoder, seed, threads)
+    if seeds is not None:
+        _train_seeds("policy", CQLConfig(), set_, dataset, s, seeds, out=out, overwrite=overwrite, backend=chosen, json_output=json_output)
+        return
     _train(
         CQLConfig(),
         set_,
@@ -946,13 +1028,26 @@ def train_ensemble_command(
     overwrite: OverwriteOpt = False,
     threads: ThreadsOpt = None,
     tensorboard: TensorBoardOpt = None,
+    seeds: Annotated[
+        str | None,
+        typer.Option(help="Comma-separated first-member seeds: one ensemble per seed into OUT/s<seed>/, side by side (resumable)."),
+    ] = None,
+    backend: BackendOpt = None,
+    address: AddressOpt = None,
+    workers: TrainWorkersOpt = None,
     json_output: JsonOpt = False,
 ) -> None:
-    """Several CQL policies from different seeds (the paper's ESM baseline) → ensemble.safetensors."""
+    """Several CQL policies from different seeds (the paper's ESM baseline) → ensemble.safetensors (--seeds: OUT/s<seed>/)."""
     from crowdlens.config import CQLConfig
     from crowdlens.train.cql import train_ensemble
 
+    chosen = _seed_list_options(seeds, seed, resume, tensorboard, backend, address, workers)
     s = _settings(encoder, None, threads, ensemble_seed=seed, ensemble_members=members)
+    if seeds is not None:
+        _train_seeds(
+            "ensemble", CQLConfig(), set_, dataset, s, seeds, out=out, overwrite=overwrite, backend=chosen, json_output=json_output
+        )
+        return
     _train(
         CQLConfig(),
         set_,

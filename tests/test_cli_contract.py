@@ -76,6 +76,10 @@ def _bad_inputs(root: Path, dataset: Path) -> list[tuple[list[str], str]]:
         ),
         (["data", "export", str(dataset), "--format", "minari", "--out", str(root / "m"), "--dataset-id", "../../x-v0"], "dataset id"),
         (["simulate", "--episodes", "0"], "--episodes"),
+        (["train", "policy", "--dataset", str(dataset), "--out", str(root / "t"), "--seed", "1", "--seeds", "0,1"], "not both"),
+        (["train", "policy", "--dataset", str(dataset), "--out", str(root / "t"), "--backend", "ray"], "--seeds list"),
+        (["train", "ensemble", "--dataset", str(dataset), "--out", str(root / "t"), "--seeds", "4,4"], "distinct seeds"),
+        (["train", "policy", "--dataset", missing, "--out", str(root / "t"), "--seeds", "0,1"], "no such file"),
         (["generte"], "No such command"),
     ]
 

@@ -9,6 +9,7 @@ from pathlib import Path
 
 import polars as pl
 import pytest
+import torch
 from fakes import console
 from typer.testing import CliRunner
 
@@ -160,3 +161,22 @@ def test_without_ray_the_backend_says_how_to_install_it(monkeypatch):
     monkeypatch.setitem(sys.modules, "ray", None)  # what `import ray` does when it is not installed
     with pytest.raises(CrowdlensError, match=r"pip install 'crowdlens\[ray\]'"):
         _import_ray()
+
+
+def test_a_seed_list_on_ray_trains_what_one_training_alone_does(ray_instance, tmp_path):
+    from fakes import generate_cfg
+
+    from crowdlens.data.generate import generate_dataset
+    from crowdlens.train.checkpoint import read_checkpoint
+
+    dataset = tmp_path / "d.mcap"
+    generate_dataset(dataset, generate_cfg(episodes=2, seed=0, viz_topics=False))
+    tiny = ["--dataset", str(dataset), "--set", "n_steps=20", "--set", "log_every=10", "--set", "batch_size=16"]
+    result = runner.invoke(app, ["train", "policy", *tiny, "--seeds", "0,1", "--out", str(tmp_path / "ray"), "--backend", "ray"])
+    assert result.exit_code == 0, result.output
+    alone = runner.invoke(app, ["train", "policy", *tiny, "--seed", "1", "--threads", "1", "--out", str(tmp_path / "alone")])
+    assert alone.exit_code == 0, alone.output
+    a = read_checkpoint(tmp_path / "ray" / "s1" / "policy.safetensors").tensors
+    b = read_checkpoint(tmp_path / "alone" / "policy.safetensors").tensors
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    assert (tmp_path / "ray" / "s0" / "policy.safetensors").is_file()

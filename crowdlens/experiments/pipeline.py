@@ -50,7 +50,6 @@ from crowdlens.config import (
     GenerateConfig,
     LDMConfig,
     PipelineConfig,
-    TrainSettings,
     config_hash,
     to_dict,
 )
@@ -65,15 +64,13 @@ from crowdlens.experiments.detectors import DetectorModels, benchmark_detectors
 from crowdlens.experiments.evaluate import EvaluateJob, evaluate
 from crowdlens.experiments.locks import owned_directory
 from crowdlens.experiments.tasks import Task, TaskEvent, run_tasks
+from crowdlens.experiments.training import TrainJob
 from crowdlens.protocol.cells import LDM_VARIANTS, NOVELTY_QUANTILES, Cell, LDMVariant, protocol_cells, table3_cells
 from crowdlens.provenance import atomic_write_bytes, environment_facts, file_sha256, remove_stale_staging
 from crowdlens.report.build import build_report
 from crowdlens.seeding import named_rng
 from crowdlens.train.artifacts import load_ensemble, load_policy
-from crowdlens.train.cql import train_ensemble, train_policy
 from crowdlens.train.features import dataset_latents, transition_tensors
-from crowdlens.train.flow import train_flow
-from crowdlens.train.ldm import train_ldm
 
 LATENT_SAMPLE = 2_000
 """Training states whose latents form the t-SNE background of Table III."""
@@ -102,45 +99,6 @@ class GenerateJob:
 
     def __call__(self) -> None:
         generate_dataset(self.path, self.cfg)
-
-
-@dataclass(frozen=True, slots=True)
-class TrainJob:
-    """One training of the pipeline: ``policy``, ``ensemble``, ``flow`` or ``ldm`` (resumable)."""
-
-    kind: str
-    data: Path
-    out_dir: Path
-    cfg: CQLConfig | FlowConfig | LDMConfig
-    settings: TrainSettings
-    seed: int
-    policy: Path | None = None
-    flow: Path | None = None
-
-    def __call__(self) -> None:
-        dataset = load_dataset([self.data])
-        kw: dict[str, Any] = {
-            "dataset_hashes": dataset.inputs,
-            "resume": True,
-            "progress": False,
-            "threads": self.settings.threads,
-            "out_dir": self.out_dir,
-            "seed": self.seed,
-        }
-        if self.kind == "policy":
-            assert isinstance(self.cfg, CQLConfig)
-            train_policy(dataset.transitions, self.cfg, encoder=self.settings.encoder, **kw)
-        elif self.kind == "ensemble":
-            assert isinstance(self.cfg, CQLConfig)
-            train_ensemble(dataset.transitions, self.cfg, encoder=self.settings.encoder, members=self.settings.ensemble_members, **kw)
-        elif self.kind == "flow":
-            assert isinstance(self.cfg, FlowConfig) and self.policy is not None
-            train_flow(self.policy, dataset.transitions, self.cfg, **kw)
-        elif self.kind == "ldm":
-            assert isinstance(self.cfg, LDMConfig) and self.policy is not None and self.flow is not None
-            train_ldm(self.policy, self.flow, dataset.transitions, self.cfg, **kw)
-        else:
-            raise ValueError(f"unknown training {self.kind!r}")
 
 
 @dataclass(frozen=True, slots=True)
@@ -367,7 +325,7 @@ class Pipeline:
             out = self.model(seed, enc, "policy")
             settings = dataclasses.replace(train, encoder=enc)
             command = f"crowdlens train policy --dataset {data} --encoder {enc} --seed {seed} --out {out.parent}{cql_set}{threads}"
-            job = TrainJob("policy", data, out.parent, cfg.cql, settings, seed)
+            job = TrainJob("policy", (data,), out.parent, cfg.cql, settings, seed)
             tasks.append(Task(f"train {enc} policy {tag}", out, command, job, deps=("generate",), cpus=cpus))
         for enc in self.ensemble_encoders:
             out = self.model(seed, f"{enc}-ensemble", "ensemble")
@@ -377,12 +335,12 @@ class Pipeline:
                 f"crowdlens train ensemble --members {train.ensemble_members} --dataset {data} --encoder {enc} "
                 f"--seed {first} --out {out.parent}{cql_set}{threads}"
             )
-            job = TrainJob("ensemble", data, out.parent, cfg.cql, settings, first)
+            job = TrainJob("ensemble", (data,), out.parent, cfg.cql, settings, first)
             tasks.append(Task(f"train {enc} ensemble {tag}", out, command, job, deps=("generate",), cpus=cpus))
         for encoder, variants in self.ldm_variants.items():
             policy, flow = self.model(seed, encoder, "policy"), self.model(seed, f"{encoder}-flow", "flow")
             command = f"crowdlens train flow --policy {policy} --dataset {data} --seed {seed} --out {flow.parent}{flow_set}{threads}"
-            job = TrainJob("flow", data, flow.parent, cfg.flow, train, seed, policy=policy)
+            job = TrainJob("flow", (data,), flow.parent, cfg.flow, train, seed, policy=policy)
             tasks.append(Task(f"train {encoder} flow {tag}", flow, command, job, deps=(f"train {encoder} policy {tag}",), cpus=cpus))
             for variant in variants:  # every LDM variant on the same flow
                 ldm, ldm_cfg = self.model(seed, self.ldm_dir(encoder, variant), "ldm"), self.ldm_config(variant)
@@ -390,7 +348,7 @@ class Pipeline:
                     f"crowdlens train ldm --policy {policy} --flow {flow} --dataset {data} --seed {seed} --out {ldm.parent}"
                     f"{_set_args(ldm_cfg, LDMConfig())}{threads}"
                 )
-                job = TrainJob("ldm", data, ldm.parent, ldm_cfg, train, seed, policy=policy, flow=flow)
+                job = TrainJob("ldm", (data,), ldm.parent, ldm_cfg, train, seed, policy=policy, flow=flow)
                 tasks.append(Task(self._producer(ldm), ldm, command, job, deps=(f"train {encoder} flow {tag}",), cpus=cpus))
         return tasks
 

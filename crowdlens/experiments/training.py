@@ -1,0 +1,147 @@
+"""Trainings as tasks: the pipeline's ``TrainJob`` and ``crowdlens train policy|ensemble --seeds`` on any backend.
+
+A seed list is one training per seed, each into ``OUT/s<seed>/`` (a normal run directory),
+side by side on local worker processes or as Ray tasks (one task per training, declaring its
+torch threads as its CPUs). A rerun is a resume: a finished seed whose checkpoint was trained
+with the same configuration, settings and data is skipped, an interrupted one continues from
+its resume state, and a finished one made otherwise is refused unless ``overwrite``. Results
+are the same on every backend: a training's numbers depend only on its seed, data, config and
+thread count, never on what runs beside it.
+
+On a cluster the output path must be a shared filesystem: each task writes its run directory
+itself (checkpoints are written atomically where the training ran, as locally).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+from crowdlens.config import Backend, CQLConfig, FlowConfig, LDMConfig, TrainSettings, config_hash
+from crowdlens.data.loader import load_dataset
+from crowdlens.errors import CrowdlensError
+from crowdlens.experiments.locks import owned_directory
+from crowdlens.experiments.tasks import Task, TaskEvent, run_tasks
+from crowdlens.train.artifacts import describe
+from crowdlens.train.checkpoint import read_checkpoint
+from crowdlens.train.cql import train_ensemble, train_policy
+from crowdlens.train.flow import train_flow
+from crowdlens.train.ldm import train_ldm
+from crowdlens.train.loop import claim_out_dir
+
+SeedKind = Literal["policy", "ensemble"]
+"""The trainings a seed list runs: policies, or whole ensembles (each seed an ensemble's first member's)."""
+
+
+@dataclass(frozen=True, slots=True)
+class TrainJob:
+    """One training: ``policy``, ``ensemble``, ``flow`` or ``ldm`` into ``out_dir`` (resumable)."""
+
+    kind: str
+    datasets: tuple[Path, ...]
+    out_dir: Path
+    cfg: CQLConfig | FlowConfig | LDMConfig
+    settings: TrainSettings
+    seed: int
+    policy: Path | None = None
+    flow: Path | None = None
+
+    def __call__(self) -> None:
+        dataset = load_dataset(list(self.datasets))
+        kw: dict[str, Any] = {
+            "dataset_hashes": dataset.inputs,
+            "resume": True,
+            "progress": False,
+            "threads": self.settings.threads,
+            "out_dir": self.out_dir,
+            "seed": self.seed,
+        }
+        if self.kind == "policy":
+            assert isinstance(self.cfg, CQLConfig)
+            train_policy(dataset.transitions, self.cfg, encoder=self.settings.encoder, **kw)
+        elif self.kind == "ensemble":
+            assert isinstance(self.cfg, CQLConfig)
+            train_ensemble(dataset.transitions, self.cfg, encoder=self.settings.encoder, members=self.settings.ensemble_members, **kw)
+        elif self.kind == "flow":
+            assert isinstance(self.cfg, FlowConfig) and self.policy is not None
+            train_flow(self.policy, dataset.transitions, self.cfg, **kw)
+        elif self.kind == "ldm":
+            assert isinstance(self.cfg, LDMConfig) and self.policy is not None and self.flow is not None
+            train_ldm(self.policy, self.flow, dataset.transitions, self.cfg, **kw)
+        else:
+            raise ValueError(f"unknown training {self.kind!r}")
+
+
+def seed_dir(out: Path, seed: int) -> Path:
+    """The run directory of one seed of a seed list."""
+    return out / f"s{seed}"
+
+
+def _differs(checkpoint: Path, kind: SeedKind, cfg: CQLConfig, settings: TrainSettings, seed: int, data: dict[str, str]) -> str | None:
+    """Why a finished checkpoint is not the training asked for (None: it is)."""
+    meta = describe(read_checkpoint(checkpoint, kind=kind))
+    if meta.config_hash != config_hash(cfg):
+        return "hyperparameters"
+    if meta.seed != seed or meta.model.encoder != settings.encoder:
+        return "seed or encoder"
+    if kind == "ensemble" and len(meta.members) != settings.ensemble_members:
+        return "ensemble size"
+    if dict(meta.datasets) != data:
+        return "datasets"
+    return None
+
+
+def train_seeds(
+    kind: SeedKind,
+    datasets: Sequence[Path],
+    cfg: CQLConfig,
+    settings: TrainSettings,
+    seeds: Sequence[int],
+    out: str | Path,
+    *,
+    backend: Backend | None = None,
+    overwrite: bool = False,
+    on_event: Callable[[TaskEvent], None] | None = None,
+) -> list[Path]:
+    """Train ``kind`` once per seed into ``OUT/s<seed>/`` on ``backend``; the checkpoints, in seed order.
+
+    Each training uses ``settings.threads`` torch threads (1 if None: the runner fills the cores
+    with trainings instead, so no result depends on what runs beside it).
+
+    Raises:
+        CrowdlensError: another run holds ``out``, a finished seed was trained otherwise (and
+            ``overwrite`` is not given), a dataset is unreadable, or a training failed with a
+            user error.
+    """
+    if not seeds or len(set(seeds)) != len(seeds):
+        raise CrowdlensError("--seeds needs distinct seeds, e.g. --seeds 0,1,2")
+    backend = backend or Backend()
+    root = Path(out)
+    data = load_dataset(list(datasets)).inputs  # readable before any work, and the hashes a finished seed must match
+    threads = settings.threads or 1
+    fixed = dataclasses.replace(settings, threads=threads)
+    checkpoint_name = f"{kind}.safetensors"
+    with owned_directory(root):
+        tasks = []
+        for seed in seeds:
+            run_dir = seed_dir(root, seed)
+            checkpoint = run_dir / checkpoint_name
+            if checkpoint.is_file():
+                reason = _differs(checkpoint, kind, cfg, fixed, seed, data)
+                if reason is not None and not overwrite:
+                    raise CrowdlensError(
+                        f"{run_dir} was trained with other {reason}; pass --overwrite to retrain it, or choose another --out"
+                    )
+                if reason is not None:
+                    claim_out_dir(run_dir, resume=False, overwrite=True)
+            command = (
+                f"crowdlens train {kind} --dataset {' --dataset '.join(str(p) for p in datasets)} --encoder {fixed.encoder} "
+                f"--seed {seed} --out {run_dir} --threads {threads}"
+            )
+            job = TrainJob(kind, tuple(Path(p) for p in datasets), run_dir, cfg, fixed, seed)
+            tasks.append(Task(f"train {kind} s{seed}", checkpoint, command, job, cpus=threads))
+        run_tasks(tasks, workers=backend.workers, on_event=on_event, backend=backend.kind, address=backend.address)
+    return [t.output for t in tasks]
