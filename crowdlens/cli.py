@@ -17,7 +17,7 @@ import sys
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Annotated, Any, NoReturn, TypeVar
+from typing import Annotated, Any, Literal, NoReturn, TypeVar
 
 import typer
 
@@ -871,7 +871,7 @@ TrainWorkersOpt = Annotated[
 
 
 def _train_seeds(
-    kind: str,
+    kind: Literal["policy", "ensemble"],
     hyperparameters: Any,
     sets: Sequence[str] | None,
     datasets: Sequence[str],
@@ -895,7 +895,7 @@ def _train_seeds(
         progress_bar(f"train {kind} × {len(seeds)} seeds", len(seeds)) as advance,
     ):
         checkpoints = train_seeds(
-            kind,  # type: ignore[arg-type]  # the two commands pass "policy" or "ensemble"
+            kind,
             [Path(d) for d in datasets],
             cfg,
             settings,
