@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from crowdlens.config import CQLConfig, SimConfig
-from crowdlens.eval.controllers import LDMFilter, LDMGate, LearnedController, NoveltyGate, observation_tensors
+from crowdlens.eval.controllers import Decision, LDMFilter, LDMGate, LearnedController, NoveltyGate, observation_tensors
 from crowdlens.eval.records import Controller
 from crowdlens.eval.rules import RuleController
 from crowdlens.eval.runner import run_method
@@ -147,7 +147,7 @@ def test_the_traced_decision_is_the_eager_one_bit_for_bit(encoder, rule):
     fired = 0
     for ego, mask in inputs:
         with torch.inference_mode():
-            eager, traced = controller.decide(ego, mask), type(controller.decide(ego, mask))(*controller.traced(ego, mask))
+            eager, traced = controller.decide(ego, mask), Decision(*controller.traced(ego, mask))
         for name, x, y in zip(eager._fields, eager, traced, strict=True):
             assert x.dtype == y.dtype and x.shape == y.shape, name
             torch.testing.assert_close(x, y, rtol=0, atol=0, equal_nan=True, msg=name)
