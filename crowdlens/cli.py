@@ -887,8 +887,9 @@ def _train_seeds(
     from crowdlens.experiments.training import train_seeds
 
     seeds = _csv(seeds_text, int, "--seeds")
+    field = "seed" if kind == "policy" else "ensemble_seed"  # an ensemble's seed is its first member's
     for seed in seeds:
-        override(settings, {"seed": seed})  # each seed is checked as --seed is
+        override(settings, {field: seed})  # checked as --seed is (range, ensemble size)
     cfg = override(hyperparameters, parse_assignments(type(hyperparameters), sets or []))
     with (
         _resumable(f"the finished trainings in {out} are kept: rerun the same command to continue"),

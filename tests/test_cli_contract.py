@@ -79,6 +79,7 @@ def _bad_inputs(root: Path, dataset: Path) -> list[tuple[list[str], str]]:
         (["train", "policy", "--dataset", str(dataset), "--out", str(root / "t"), "--seed", "1", "--seeds", "0,1"], "not both"),
         (["train", "policy", "--dataset", str(dataset), "--out", str(root / "t"), "--backend", "ray"], "--seeds list"),
         (["train", "ensemble", "--dataset", str(dataset), "--out", str(root / "t"), "--seeds", "4,4"], "distinct seeds"),
+        (["train", "ensemble", "--dataset", str(dataset), "--out", str(root / "t"), "--seeds", "4,6"], "share members"),
         (["train", "policy", "--dataset", missing, "--out", str(root / "t"), "--seeds", "0,1"], "no such file"),
         (["generte"], "No such command"),
     ]

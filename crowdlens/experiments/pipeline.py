@@ -64,7 +64,7 @@ from crowdlens.experiments.detectors import DetectorModels, benchmark_detectors
 from crowdlens.experiments.evaluate import EvaluateJob, evaluate
 from crowdlens.experiments.locks import owned_directory
 from crowdlens.experiments.tasks import Task, TaskEvent, run_tasks
-from crowdlens.experiments.training import TrainJob
+from crowdlens.experiments.training import TrainJob, set_args
 from crowdlens.protocol.cells import LDM_VARIANTS, NOVELTY_QUANTILES, Cell, LDMVariant, protocol_cells, table3_cells
 from crowdlens.provenance import atomic_write_bytes, environment_facts, file_sha256, remove_stale_staging
 from crowdlens.report.build import build_report
@@ -207,17 +207,6 @@ class Ledger:
         atomic_write_bytes(self.path, (json.dumps(body, indent=2, sort_keys=True) + "\n").encode())
 
 
-def _set_args(cfg: Any, base: Any) -> str:
-    """``--set field=value`` for every field that differs from the defaults."""
-    parts = []
-    for f in dataclasses.fields(cfg):
-        value = getattr(cfg, f.name)
-        if value != getattr(base, f.name):
-            text = ",".join(map(str, value)) if isinstance(value, tuple) else str(value)
-            parts.append(f"--set {f.name}={text}")
-    return (" " + " ".join(parts)) if parts else ""
-
-
 class Pipeline:
     """The stages of one run directory (see the module docstring)."""
 
@@ -313,7 +302,7 @@ class Pipeline:
     def _training_tasks(self, seed: int) -> list[Task]:
         """The trainings of one seed: policies, ensemble, flows and LDMs."""
         cfg, data = self.cfg, self.data_path
-        cql_set, flow_set = _set_args(cfg.cql, CQLConfig()), _set_args(cfg.flow, FlowConfig())
+        cql_set, flow_set = set_args(cfg.cql, CQLConfig()), set_args(cfg.flow, FlowConfig())
         # A fixed thread count per training (1 unless set): the pipeline fills the cores with
         # parallel tasks instead, so no result depends on what else runs.
         cpus = cfg.train.threads or 1
@@ -346,7 +335,7 @@ class Pipeline:
                 ldm, ldm_cfg = self.model(seed, self.ldm_dir(encoder, variant), "ldm"), self.ldm_config(variant)
                 command = (
                     f"crowdlens train ldm --policy {policy} --flow {flow} --dataset {data} --seed {seed} --out {ldm.parent}"
-                    f"{_set_args(ldm_cfg, LDMConfig())}{threads}"
+                    f"{set_args(ldm_cfg, LDMConfig())}{threads}"
                 )
                 job = TrainJob("ldm", (data,), ldm.parent, ldm_cfg, train, seed, policy=policy, flow=flow)
                 tasks.append(Task(self._producer(ldm), ldm, command, job, deps=(f"train {encoder} flow {tag}",), cpus=cpus))

@@ -21,7 +21,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 from crowdlens.config import Backend, CQLConfig, FlowConfig, LDMConfig, TrainSettings, config_hash
-from crowdlens.data.loader import load_dataset
+from crowdlens.data.loader import dataset_inputs, expand_paths, load_dataset, read_info
 from crowdlens.errors import CrowdlensError
 from crowdlens.experiments.locks import owned_directory
 from crowdlens.experiments.tasks import Task, TaskEvent, run_tasks
@@ -75,6 +75,17 @@ class TrainJob:
             raise ValueError(f"unknown training {self.kind!r}")
 
 
+def set_args(cfg: Any, base: Any) -> str:
+    """``--set field=value`` for every field of ``cfg`` that differs from ``base`` (the defaults)."""
+    parts = []
+    for f in dataclasses.fields(cfg):
+        value = getattr(cfg, f.name)
+        if value != getattr(base, f.name):
+            text = ",".join(map(str, value)) if isinstance(value, tuple) else str(value)
+            parts.append(f"--set {f.name}={text}")
+    return (" " + " ".join(parts)) if parts else ""
+
+
 def seed_dir(out: Path, seed: int) -> Path:
     """The run directory of one seed of a seed list."""
     return out / f"s{seed}"
@@ -118,9 +129,20 @@ def train_seeds(
     """
     if not seeds or len(set(seeds)) != len(seeds):
         raise CrowdlensError("--seeds needs distinct seeds, e.g. --seeds 0,1,2")
+    if kind == "ensemble":  # member k of the ensemble of seed s trains with seed s + k
+        span, ordered = settings.ensemble_members, sorted(seeds)
+        close = [(a, b) for a, b in zip(ordered, ordered[1:], strict=False) if b - a < span]
+        if close:
+            a, b = close[0]
+            raise CrowdlensError(
+                f"the ensembles of seeds {a} and {b} would share members (member k uses seed + k, {span} members); "
+                f"space --seeds at least {span} apart, e.g. {a},{a + span}"
+            )
     backend = backend or Backend()
     root = Path(out)
-    data = load_dataset(list(datasets)).inputs  # readable before any work, and the hashes a finished seed must match
+    # Each file is checked before any work, and its hash is what a finished seed must match; the
+    # transitions themselves are loaded by each training, not here.
+    data = dataset_inputs([read_info(path) for path in expand_paths(datasets)])
     threads = settings.threads or 1
     fixed = dataclasses.replace(settings, threads=threads)
     checkpoint_name = f"{kind}.safetensors"
@@ -137,9 +159,10 @@ def train_seeds(
                     )
                 if reason is not None:
                     claim_out_dir(run_dir, resume=False, overwrite=True)
+            members = f" --members {fixed.ensemble_members}" if kind == "ensemble" else ""
             command = (
-                f"crowdlens train {kind} --dataset {' --dataset '.join(str(p) for p in datasets)} --encoder {fixed.encoder} "
-                f"--seed {seed} --out {run_dir} --threads {threads}"
+                f"crowdlens train {kind} --dataset {' --dataset '.join(str(p) for p in datasets)} --encoder {fixed.encoder}"
+                f"{members} --seed {seed} --out {run_dir}{set_args(cfg, CQLConfig())} --threads {threads}"
             )
             job = TrainJob(kind, tuple(Path(p) for p in datasets), run_dir, cfg, fixed, seed)
             tasks.append(Task(f"train {kind} s{seed}", checkpoint, command, job, cpus=threads))
