@@ -7,8 +7,6 @@ libraries (numba, torch, rerun, nflows) are imported inside the commands that ne
 ``crowdlens --help`` stays fast. Results go to stdout; progress and messages to stderr.
 """
 
-from __future__ import annotations
-
 import contextlib
 import enum
 import functools
@@ -40,7 +38,10 @@ from crowdlens.config import (
 from crowdlens.errors import CrowdlensError
 from crowdlens.eval.methods import CQLESMNE, CQLLDM
 
+# Plain Click help: Rich's help renderer costs about 0.25 s per `--help`, most of the 0.3 s budget.
+# (No ``from __future__ import annotations`` either: Typer would eval every string annotation.)
 app = typer.Typer(
+    rich_markup_mode=None,
     name="crowdlens",
     help="Risk-sensitive robot crowd navigation: simulate, generate datasets, train, evaluate.",
     no_args_is_help=True,
@@ -54,7 +55,7 @@ F = TypeVar("F", bound=Callable[..., Any])
 def _default(cls: type[Any], field: str) -> str:
     """`` [default: <value>]`` read from a config class (help texts never restate a default)."""
     value = default(cls, field)
-    return f" \\[default: {value}]"  # escaped: Rich would read [default: …] as markup
+    return f" [default: {value}]"
 
 
 class ScenarioName(str, enum.Enum):
@@ -295,7 +296,7 @@ def generate(
     safety_space: Annotated[
         float | None, typer.Option(min=0.0, help="Extra clearance of the ORCA expert, m" + _default(GenerateConfig, "expert_safety_space"))
     ] = None,
-    out: Annotated[str | None, typer.Option(help="Output .mcap \\[default: datasets/generate-<scenario><N>-<hash>-s<seed>.mcap].")] = None,
+    out: Annotated[str | None, typer.Option(help="Output .mcap [default: datasets/generate-<scenario><N>-<hash>-s<seed>.mcap].")] = None,
     workers: Annotated[int, typer.Option(min=1, help="Processes to spread each batch over (1 is usually fastest).")] = 1,
     batch_size: Annotated[int, typer.Option(min=1, help="Episodes stepped together and written per batch.")] = 1024,
     json_output: JsonOpt = False,
@@ -332,7 +333,7 @@ def generate(
     )
 
 
-data_app = typer.Typer(name="data", help="Inspect, validate and export MCAP datasets.", no_args_is_help=True)
+data_app = typer.Typer(rich_markup_mode=None, name="data", help="Inspect, validate and export MCAP datasets.", no_args_is_help=True)
 app.add_typer(data_app, name="data")
 
 
@@ -377,7 +378,7 @@ def data_export(
         ObservationKind,
         typer.Option(case_sensitive=False, help="ego: N×13 ego-centric rows; joint: raw world-frame state."),
     ] = ObservationKind.ego,
-    dataset_id: Annotated[str | None, typer.Option(help="Minari dataset id \\[default: crowdlens/<file stem>-v0].")] = None,
+    dataset_id: Annotated[str | None, typer.Option(help="Minari dataset id [default: crowdlens/<file stem>-v0].")] = None,
     json_output: JsonOpt = False,
 ) -> None:
     """Hand the transitions to Minari or d3rlpy (needs the crowdlens[minari] / crowdlens[d3rlpy] extra)."""
@@ -562,7 +563,7 @@ BackendOpt = Annotated[
 ]
 AddressOpt = Annotated[
     str | None,
-    typer.Option(help="Ray cluster: auto, or ray://host:port \\[default: a Ray instance started on this machine for the run]."),
+    typer.Option(help="Ray cluster: auto, or ray://host:port [default: a Ray instance started on this machine for the run]."),
 ]
 
 
@@ -580,11 +581,11 @@ def sweep(
     methods: Annotated[str, typer.Option(help="Comma-separated methods.")] = "cql,cql-ldm,force",
     scenarios: Annotated[str | None, typer.Option(help="Comma-separated scenarios" + _default(EvalConfig, "sim.scenario"))] = None,
     humans: Annotated[str | None, typer.Option(help="Comma-separated crowd sizes" + _default(EvalConfig, "sim.n_humans"))] = None,
-    k: Annotated[str | None, typer.Option(help="Comma-separated LDM k values of the cql-ldm cells \\[default: the method's].")] = None,
+    k: Annotated[str | None, typer.Option(help="Comma-separated LDM k values of the cql-ldm cells [default: the method's].")] = None,
     delta: Annotated[str | None, typer.Option(help="Comma-separated absolute LDM thresholds δ (nats) of the cql-ldm cells.")] = None,
     novelty: Annotated[str | None, typer.Option(help="Comma-separated absolute novelty thresholds of the cql-esm-ne cells.")] = None,
     novelty_quantile: Annotated[
-        str | None, typer.Option(help="Comma-separated novelty quantiles of the cql-esm-ne cells \\[default: the method's].")
+        str | None, typer.Option(help="Comma-separated novelty quantiles of the cql-esm-ne cells [default: the method's].")
     ] = None,
     calibration: Annotated[
         list[str] | None, typer.Option(help="A crowdlens calibrate file (or `shipped`): adds its calibrated method's cells (repeatable).")
@@ -606,7 +607,7 @@ def sweep(
         int | None,
         typer.Option(
             min=1,
-            help="Cells evaluated side by side, one torch thread each \\[default: "
+            help="Cells evaluated side by side, one torch thread each [default: "
             f"{SWEEP_LOCAL_WORKERS} locally; with --backend ray every core of the instance, or the cluster's CPUs].",
         ),
     ] = None,
@@ -840,7 +841,9 @@ def render(
 
 # --------------------------------------------------------------------------- train
 
-train_app = typer.Typer(name="train", help="Train the policy, ensemble, flow and LDM from MCAP datasets.", no_args_is_help=True)
+train_app = typer.Typer(
+    rich_markup_mode=None, name="train", help="Train the policy, ensemble, flow and LDM from MCAP datasets.", no_args_is_help=True
+)
 app.add_typer(train_app, name="train")
 
 
@@ -856,7 +859,7 @@ EncoderOpt = Annotated[EncoderName | None, typer.Option(case_sensitive=False, he
 SetOpt = Annotated[list[str] | None, typer.Option("--set", help="Override a hyperparameter, e.g. --set n_steps=2000 (repeatable).")]
 ResumeOpt = Annotated[bool, typer.Option("--resume", help="Continue an interrupted run from its last checkpoint.")]
 OverwriteOpt = Annotated[bool, typer.Option("--overwrite", help="Replace the training files of a non-empty --out (other files are kept).")]
-ThreadsOpt = Annotated[int | None, typer.Option(min=1, help="torch threads \\[default: the cores no other crowdlens training holds].")]
+ThreadsOpt = Annotated[int | None, typer.Option(min=1, help="torch threads [default: the cores no other crowdlens training holds].")]
 TensorBoardOpt = Annotated[
     str | None, typer.Option("--tensorboard", help="Also write the training curves as TensorBoard events under this directory.")
 ]
@@ -866,7 +869,7 @@ SeedsOpt = Annotated[
 ]
 TrainWorkersOpt = Annotated[
     int | None,
-    typer.Option(min=1, help="With --seeds: cores to fill \\[default: every usable core; with --backend ray the cluster's CPUs]."),
+    typer.Option(min=1, help="With --seeds: cores to fill [default: every usable core; with --backend ray the cluster's CPUs]."),
 ]
 
 
