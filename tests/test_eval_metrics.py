@@ -188,7 +188,7 @@ def test_parquet_round_trip_keeps_schema_and_provenance(tmp_path, episodes: list
     assert metrics.read_manifest(steps_path) is None
 
 
-def test_scan_runs_and_summary_table(tmp_path):
+def test_scan_runs_and_their_summary(tmp_path):
     table = hand_table()
     metrics.write_parquet_atomic(table.filter(pl.col("run_id") == "A"), tmp_path / "A" / "episodes.parquet", {})
     # A file without path_length_m and with an unknown column still scans.
@@ -199,9 +199,9 @@ def test_scan_runs_and_summary_table(tmp_path):
     assert "extra" not in scanned.columns
     assert scanned.filter(pl.col("run_id") == "B")["path_length_m"].null_count() == 1
     assert set(scanned["source_file"].str.split("/").list.get(-2)) == {"A", "B"}
-    summary = metrics.summary_table(tmp_path)
+    summary = metrics.summarize(metrics.scan_runs(tmp_path))
     assert summary.drop("run_id").equals(metrics.summarize(table).drop("run_id"))
-    assert metrics.summary_table(tmp_path / "A" / "episodes.parquet").height == 1
+    assert metrics.summarize(metrics.scan_runs(tmp_path / "A" / "episodes.parquet")).height == 1
     with pytest.raises(CrowdlensError, match="no episodes.parquet"):
         metrics.scan_runs(tmp_path / "empty")
     # A table of an older schema (other column names) is refused, not read as nulls.

@@ -396,14 +396,11 @@ _FOOTER = 1 + 8 + 8 + 8 + 4  # opcode, length, summary_start, summary_offset_sta
 _DATA_END = 1 + 8 + 4  # opcode, length, data_section_crc
 
 
-def _check_summary_crc(file: Path, stream: Any, size: int) -> None:
-    """Verify the footer's CRC of the summary section (chunk indexes, statistics, metadata index).
-
-    A flipped byte there would otherwise send the reader to wrong offsets or make it skip
-    chunks. A CRC of 0 means "not computed" (MCAP spec); crowdlens writers always compute it.
+def _read_footer(file: Path, stream: Any, size: int) -> tuple[int, int, int]:
+    """The footer's position and its summary offset and summary CRC (0: none / not computed).
 
     Raises:
-        CrowdlensError: a malformed footer or a summary that fails its CRC.
+        CrowdlensError: a file too short for a footer, or a footer of another record type.
     """
     footer_at = size - len(MCAP_MAGIC) - _FOOTER
     if footer_at < len(MCAP_MAGIC):
@@ -413,6 +410,19 @@ def _check_summary_crc(file: Path, stream: Any, size: int) -> None:
     if footer[0] != 0x02:
         raise CrowdlensError(f"{file}: corrupt MCAP footer")
     summary_start, _summary_offsets, crc = struct.unpack_from("<QQI", footer, 9)
+    return footer_at, summary_start, crc
+
+
+def _check_summary_crc(file: Path, stream: Any, size: int) -> None:
+    """Verify the footer's CRC of the summary section (chunk indexes, statistics, metadata index).
+
+    A flipped byte there would otherwise send the reader to wrong offsets or make it skip
+    chunks. A CRC of 0 means "not computed" (MCAP spec); crowdlens writers always compute it.
+
+    Raises:
+        CrowdlensError: a malformed footer or a summary that fails its CRC.
+    """
+    footer_at, summary_start, crc = _read_footer(file, stream, size)
     if summary_start == 0 or crc == 0:
         return
     if not len(MCAP_MAGIC) <= summary_start <= footer_at:
@@ -431,10 +441,8 @@ def check_data_crc(dataset: OpenDataset) -> None:
         CrowdlensError: the data section fails its CRC.
     """
     file, stream = dataset.path, dataset.stream
-    size = file.stat().st_size
-    stream.seek(size - len(MCAP_MAGIC) - _FOOTER + 9)
-    (summary_start,) = struct.unpack("<Q", stream.read(8))
-    data_end_at = (summary_start or size - len(MCAP_MAGIC) - _FOOTER) - _DATA_END
+    footer_at, summary_start, _summary_crc = _read_footer(file, stream, file.stat().st_size)
+    data_end_at = (summary_start or footer_at) - _DATA_END
     if data_end_at < len(MCAP_MAGIC):
         raise CrowdlensError(f"{file}: corrupt MCAP layout (no DataEnd record)")
     stream.seek(data_end_at)

@@ -442,11 +442,6 @@ def scan_runs(directory: str | Path) -> pl.LazyFrame:
     )
 
 
-def summary_table(directory: str | Path) -> pl.DataFrame:
-    """The summary of every run under ``directory`` (for ``crowdlens summary DIR``)."""
-    return summarize(scan_runs(directory))
-
-
 # --- printing ------------------------------------------------------------------------------------
 
 _COLUMNS: tuple[tuple[str, str, str], ...] = (
