@@ -1,6 +1,6 @@
 """Evaluation throughput and decision latency (CT).
 
-    python benchmarks/eval.py [--run runs/quickstart] [--episodes 500] [--json]
+    python benchmarks/eval.py [--run shipped|RUN_DIR] [--episodes 500] [--seed 100000] [--json]
 
 Measures, on 4-human circle crossing:
 
@@ -10,11 +10,13 @@ Measures, on 4-human circle crossing:
 * CT, the latency of one decision for one state at batch 1, mean and p95 over the run's
   sampled states, for cql-ldm (bar ≤ 1.0 ms; paper 1.8 ms; issue 11 asks ≤ 0.6 ms of the
   default detector, filter included), cql-ldm-filter, cql (≤ 0.7 ms; paper 1.3 ms) and force
-  (≤ 0.1 ms; paper 0.2 ms). The LDM methods run at the run's calibrated threshold when it has
-  one (``models/s0/calibration/``), else at the spec's default k.
+  (≤ 0.1 ms; paper 0.2 ms). The LDM methods run at the calibrated threshold of their models
+  when there is one, else at the spec's default k.
 
-The models come from a quickstart or reproduce run directory (``--run``); without one, a
-seconds-long tiny pipeline is trained first (its near-random policy makes long episodes, a
+The models are the shipped ones by default (``--run shipped``: issue 11's bars are stated on
+them, with their shipped calibrations), or a quickstart or reproduce run directory's first
+training seed (``models/s0/``, its ``calibration/``); a directory without them gets a
+seconds-long tiny pipeline trained first (its near-random policy makes long episodes, a
 pessimistic case for the rollout time).
 """
 
@@ -28,45 +30,68 @@ from pathlib import Path
 
 import polars as pl
 
-from crowdlens.config import EvalConfig, SimConfig, quickstart_config
+from crowdlens.config import EvalConfig, SimConfig, default, quickstart_config
 from crowdlens.eval.methods import CheckpointPaths, method_spec
 from crowdlens.experiments.calibrate import apply_calibration, read_calibration
 from crowdlens.experiments.evaluate import evaluate
 from crowdlens.experiments.pipeline import Pipeline
 from crowdlens.protocol.cells import cell
+from crowdlens.shipped import shipped_models
 
 SEED_MODELS = Path("models") / "s0"
 """The first training seed's models in a quickstart or reproduce run directory."""
 
 
-def models(run: Path | None, scratch: Path) -> Path:
-    if run is not None and (run / SEED_MODELS / "sarl-ldm" / "ldm.safetensors").exists():
-        return run
-    root = scratch / "tiny"
-    Pipeline(quickstart_config(tiny=True), root).run(report=False)
-    return root
+class RunModels:
+    """The policy, LDM and calibrations of the first training seed of a run directory."""
+
+    def __init__(self, root: Path) -> None:
+        self.root = root
+        self.policy = root / SEED_MODELS / "sarl" / "policy.safetensors"
+        self.ldm = root / SEED_MODELS / "sarl-ldm" / "ldm.safetensors"
+
+    def calibration(self, method: str) -> Path | None:
+        if method not in ("cql-ldm", "cql-ldm-filter"):
+            return None
+        calibrated = cell(method_spec(method), "sarl", "circle", 4, calibrated=True)
+        path = Pipeline(quickstart_config(), self.root).calibration_file(calibrated, seed=0)
+        return path if path.is_file() else None
 
 
-def calibration_of(run: Path, method: str) -> Path | None:
-    """The run's calibration file of ``method`` on the first seed's default LDM, if it has one."""
-    if method not in ("cql-ldm", "cql-ldm-filter"):
-        return None
-    calibrated = cell(method_spec(method), "sarl", "circle", 4, calibrated=True)
-    path = Pipeline(quickstart_config(), run).calibration_file(calibrated, seed=0)
-    return path if path.is_file() else None
+class Shipped:
+    """The models and calibrations inside the package."""
+
+    def __init__(self) -> None:
+        self.manifest = shipped_models()
+        self.root = Path("shipped")
+        self.policy, self.ldm = self.manifest.path("policy"), self.manifest.path("ldm")
+
+    def calibration(self, method: str) -> Path | None:
+        return self.manifest.calibration(method) if method in ("cql-ldm", "cql-ldm-filter") else None
+
+
+def models(run: str, scratch: Path) -> RunModels | Shipped:
+    if run == "shipped":
+        return Shipped()
+    found = RunModels(Path(run))
+    if found.ldm.exists():
+        return found
+    tiny = RunModels(scratch / "tiny")
+    Pipeline(quickstart_config(tiny=True), tiny.root).run(report=False)
+    return tiny
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--run", type=Path, default=Path("runs/quickstart"))
+    parser.add_argument("--run", default="shipped", help="shipped, or a quickstart / reproduce run directory")
     parser.add_argument("--episodes", type=int, default=500)
+    parser.add_argument("--seed", type=int, default=default(EvalConfig, "seed"), help="root seed of the test episodes")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         scratch = Path(tmp)
-        root = models(args.run, scratch)
-        policy = root / SEED_MODELS / "sarl" / "policy.safetensors"
-        ldm = root / SEED_MODELS / "sarl-ldm" / "ldm.safetensors"
+        found = models(args.run, scratch)
+        policy, ldm = found.policy, found.ldm
         results = []
         for method, paths in (
             ("cql-ldm", CheckpointPaths(policy=policy, ldm=ldm)),
@@ -74,8 +99,8 @@ def main() -> None:
             ("cql", CheckpointPaths(policy=policy)),
             ("force", CheckpointPaths()),
         ):
-            cfg = EvalConfig(sim=SimConfig(n_humans=4), episodes=args.episodes, record="all")
-            spec, calibration = method_spec(method), calibration_of(root, method)
+            cfg = EvalConfig(sim=SimConfig(n_humans=4), episodes=args.episodes, seed=args.seed, record="all")
+            spec, calibration = method_spec(method), found.calibration(method)
             if calibration is not None:  # the default detector: the run's calibrated threshold
                 spec = apply_calibration(read_calibration(calibration), method, paths)
             start = time.perf_counter()
@@ -92,9 +117,10 @@ def main() -> None:
                     **{k: round(v, 2) for k, v in outcome.timings.items()},
                     "ct_mean_ms": round(summary["decision_ms"], 3),
                     "ct_p95_ms": round(summary["decision_ms_p95"], 3),
-                    "mean_steps": round(float(episodes["steps"].mean()), 1),
+                    "mean_steps": round(float(episodes["steps"].cast(pl.Float64).mean() or 0.0), 1),
                     "kib_per_recording": round(size / 1024 / args.episodes, 1),
-                    "models": str(root if root != scratch / "tiny" else "tiny pipeline"),
+                    "models": str(found.root if found.root != scratch / "tiny" else "tiny pipeline"),
+                    "seed": args.seed,
                     "threshold": "calibrated" if calibration is not None else "spec default",
                 }
             )
