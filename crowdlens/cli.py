@@ -952,11 +952,18 @@ def _train(
     tensorboard: str | None = None,
     json_output: bool = False,
 ) -> None:
-    """The shape the four train commands share: --set onto the config, claim --out, load the data, train, print."""
-    from crowdlens.data.loader import load_dataset
-    from crowdlens.train.loop import claim_out_dir
+    """The shape the four train commands share: --set onto the config, claim --out, load the data, train, print.
+
+    ``run`` imports its trainer (and torch, seconds) itself, so a wrong dataset path or a bad
+    --set fails in a fraction of a second: each dataset's info is read before that import.
+    """
+    from crowdlens.data.loader import expand_paths, load_dataset, read_info
 
     cfg = override(hyperparameters, parse_assignments(type(hyperparameters), sets or []))
+    for path in expand_paths(list(datasets)):
+        read_info(path)
+    from crowdlens.train.loop import claim_out_dir
+
     claim_out_dir(out, resume=resume, overwrite=overwrite)
     data = load_dataset(list(datasets))
     extras: dict[str, Any] = {"dataset_hashes": data.inputs}
@@ -999,18 +1006,23 @@ def train_policy_command(
 ) -> None:
     """Discrete CQL (paper eq. 6) on the SARL or GCN encoder → policy.safetensors (with --seeds: OUT/s<seed>/policy.safetensors)."""
     from crowdlens.config import CQLConfig
-    from crowdlens.train.cql import train_policy
 
     chosen = _seed_list_options(seeds, seed, resume, tensorboard, backend, address, workers)
     s = _settings(encoder, seed, threads)
     if seeds is not None:
         _train_seeds("policy", CQLConfig(), set_, dataset, s, seeds, out=out, overwrite=overwrite, backend=chosen, json_output=json_output)
         return
+
+    def run(cfg: Any, data: Any, kw: dict[str, Any]) -> Any:
+        from crowdlens.train.cql import train_policy
+
+        return train_policy(data, cfg, encoder=s.encoder, seed=s.seed, out_dir=out, resume=resume, threads=s.threads, **kw)
+
     _train(
         CQLConfig(),
         set_,
         dataset,
-        lambda cfg, data, kw: train_policy(data, cfg, encoder=s.encoder, seed=s.seed, out_dir=out, resume=resume, threads=s.threads, **kw),
+        run,
         out=out,
         resume=resume,
         overwrite=overwrite,
@@ -1043,7 +1055,6 @@ def train_ensemble_command(
 ) -> None:
     """Several CQL policies from different seeds (the paper's ESM baseline) → ensemble.safetensors (--seeds: OUT/s<seed>/)."""
     from crowdlens.config import CQLConfig
-    from crowdlens.train.cql import train_ensemble
 
     chosen = _seed_list_options(seeds, seed, resume, tensorboard, backend, address, workers)
     s = _settings(encoder, None, threads, ensemble_seed=seed, ensemble_members=members)
@@ -1052,11 +1063,11 @@ def train_ensemble_command(
             "ensemble", CQLConfig(), set_, dataset, s, seeds, out=out, overwrite=overwrite, backend=chosen, json_output=json_output
         )
         return
-    _train(
-        CQLConfig(),
-        set_,
-        dataset,
-        lambda cfg, data, kw: train_ensemble(
+
+    def run(cfg: Any, data: Any, kw: dict[str, Any]) -> Any:
+        from crowdlens.train.cql import train_ensemble
+
+        return train_ensemble(
             data,
             cfg,
             encoder=s.encoder,
@@ -1066,7 +1077,13 @@ def train_ensemble_command(
             resume=resume,
             threads=s.threads,
             **kw,
-        ),
+        )
+
+    _train(
+        CQLConfig(),
+        set_,
+        dataset,
+        run,
         out=out,
         resume=resume,
         overwrite=overwrite,
@@ -1091,14 +1108,19 @@ def train_flow_command(
 ) -> None:
     """Conditional neural spline flow of the latent given the action → flow.safetensors (E, m, σ)."""
     from crowdlens.config import FlowConfig
-    from crowdlens.train.flow import train_flow
 
     s = _settings(None, seed, threads)
+
+    def run(cfg: Any, data: Any, kw: dict[str, Any]) -> Any:
+        from crowdlens.train.flow import train_flow
+
+        return train_flow(policy, data, cfg, seed=s.seed, out_dir=out, resume=resume, threads=s.threads, **kw)
+
     _train(
         FlowConfig(),
         set_,
         dataset,
-        lambda cfg, data, kw: train_flow(policy, data, cfg, seed=s.seed, out_dir=out, resume=resume, threads=s.threads, **kw),
+        run,
         out=out,
         resume=resume,
         overwrite=overwrite,
@@ -1124,14 +1146,19 @@ def train_ldm_command(
 ) -> None:
     """Lyapunov density model G(h, ·) with the CQL-style loss → ldm.safetensors (δ = m + kσ)."""
     from crowdlens.config import LDMConfig
-    from crowdlens.train.ldm import train_ldm
 
     s = _settings(None, seed, threads)
+
+    def run(cfg: Any, data: Any, kw: dict[str, Any]) -> Any:
+        from crowdlens.train.ldm import train_ldm
+
+        return train_ldm(policy, flow, data, cfg, seed=s.seed, out_dir=out, resume=resume, threads=s.threads, **kw)
+
     _train(
         LDMConfig(),
         set_,
         dataset,
-        lambda cfg, data, kw: train_ldm(policy, flow, data, cfg, seed=s.seed, out_dir=out, resume=resume, threads=s.threads, **kw),
+        run,
         out=out,
         resume=resume,
         overwrite=overwrite,

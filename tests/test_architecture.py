@@ -116,3 +116,22 @@ def test_a_rule_based_sweep_never_imports_torch(tmp_path):
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr
     assert (tmp_path / "grid" / "orca_circle2" / "episodes.parquet").is_file()
+
+
+def test_a_train_command_refuses_a_missing_dataset_before_importing_torch(tmp_path):
+    # torch costs seconds to import; a mistyped --dataset is told in a fraction of that
+    argv = ["crowdlens", "train", "policy", "--dataset", str(tmp_path / "missing.mcap"), "--out", str(tmp_path / "out")]
+    code = (
+        "import sys\n"
+        "from crowdlens import cli\n"
+        f"sys.argv = {argv!r}\n"
+        "try:\n"
+        "    cli.main()\n"
+        "except SystemExit as exit:\n"
+        "    assert exit.code == 2, exit.code\n"
+        "assert 'torch' not in sys.modules, 'torch was imported'\n"
+    )
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert "missing.mcap: no such file" in proc.stderr
+    assert not (tmp_path / "out").exists()
