@@ -13,6 +13,7 @@ from fakes import synthetic_transitions, train_tiny_models
 from crowdlens.config import DetectorConfig, SimConfig
 from crowdlens.errors import CrowdlensError
 from crowdlens.eval.detectors import (
+    BOOTSTRAP_CHUNK,
     auroc,
     average_precision,
     bootstrap,
@@ -68,6 +69,20 @@ def test_share_to_catch_and_the_bootstrap() -> None:
     assert weights.shape == (200, 2000) and np.all(weights.sum(axis=1) == 2000)
     interval = bootstrap(auroc, noisy, noisy_labels, weights)
     assert interval.lo <= interval.value <= interval.hi and interval.hi - interval.lo < 0.05
+
+
+@pytest.mark.parametrize("statistic", [auroc, average_precision])
+def test_the_bootstrap_in_chunks_gives_the_draws_of_all_resamples_at_once(statistic) -> None:
+    # 200 resamples are 4 chunks (the last one short); the interval must be the one of one big call
+    rng = np.random.default_rng(5)
+    scores = np.round(rng.normal(size=1500), 2)
+    labels = scores + rng.normal(size=1500) > 1.0
+    weights = episode_weights(np.full(75, 20), 200, np.random.default_rng(6))
+    assert weights.shape[0] > BOOTSTRAP_CHUNK
+    draws = statistic(scores, labels, weights)
+    lo, hi = np.percentile(draws[np.isfinite(draws)], [2.5, 97.5])
+    interval = bootstrap(statistic, scores, labels, weights)
+    assert (interval.value, interval.lo, interval.hi) == (statistic(scores, labels), lo, hi)
 
 
 def test_time_to_collision_by_hand() -> None:

@@ -170,6 +170,12 @@ def episode_weights(lengths: NDArray[np.integer], resamples: int, rng: np.random
     return np.repeat(counts.astype(np.float64), lengths, axis=1)
 
 
+BOOTSTRAP_CHUNK = 64
+"""Resamples a statistic is computed over at once. Its temporaries are (chunk, N) arrays: all
+1,000 resamples of a 25,000-decision benchmark at once took 1.9 GB; every row is computed
+alone, so the draws are the same for any chunk size."""
+
+
 def bootstrap(
     statistic: Callable[..., FloatArray | float],
     scores: FloatArray,
@@ -185,7 +191,8 @@ def bootstrap(
     """
     ranking = Ranking.of(scores)
     value = float(statistic(scores, labels, ranking=ranking))
-    draws = np.asarray(statistic(scores, labels, weights, ranking=ranking))
+    chunks = range(0, weights.shape[0], BOOTSTRAP_CHUNK)
+    draws = np.concatenate([np.asarray(statistic(scores, labels, weights[i : i + BOOTSTRAP_CHUNK], ranking=ranking)) for i in chunks])
     finite = draws[np.isfinite(draws)]
     if finite.size == 0:
         return Interval(value, float("nan"), float("nan"))
