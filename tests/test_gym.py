@@ -17,6 +17,9 @@ import crowdlens.gym  # noqa: E402,F401
 from crowdlens.gym import CrowdNavEnv  # noqa: E402
 
 
+# Built directly, without a spec: given one, check_env also opens render_mode="human", which refuses
+# to start without a display (as it should on a headless CI machine).
+@pytest.mark.filterwarnings("ignore:.*Not able to test alternative render modes")
 @pytest.mark.parametrize(("scenario", "observation"), [("circle", "ego"), ("street", "joint"), ("static", "ego")])
 def test_check_env_passes(scenario, observation):
     env = CrowdNavEnv(scenario=scenario, n_humans=3, observation=observation, render_mode="rgb_array")
