@@ -1,6 +1,9 @@
 """Ecosystem bars of issue 13: CLI start-up, episode videos, the Minari round trip, MCAP → Rerun.
 
 * ``help_s``: wall time of ``crowdlens --help`` in a fresh process (median of 5; bar ≤ 0.3 s).
+  ``help_bytecode_cached`` says whether crowdlens's compiled bytecode was on disk: without it
+  (``PYTHONDONTWRITEBYTECODE=1`` on a fresh checkout, as in the sandbox this was written in)
+  every start compiles the modules it imports again (0.01–0.04 s more on the 2-core VM).
 * ``render_gif_s`` / ``render_mp4_s``: wall time of ``crowdlens render`` of a 40-step episode in a
   fresh process, start-up included (bar ≤ 5 s); the episode is the first 40-step one of an ORCA
   evaluation (circle crossing, 4 humans) made for the purpose.
@@ -14,6 +17,7 @@
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import json
 import os
 import statistics
@@ -34,6 +38,12 @@ def _wall(args: list[str], **kwargs: Any) -> float:
     start = time.perf_counter()
     subprocess.run(args, check=True, capture_output=True, **kwargs)
     return time.perf_counter() - start
+
+
+def help_bytecode_cached() -> bool:
+    import crowdlens.cli
+
+    return Path(importlib.util.cache_from_source(crowdlens.cli.__file__)).is_file()
 
 
 def help_seconds(repeats: int = 5) -> float:
@@ -109,7 +119,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     args = parser.parse_args()
-    results: dict[str, Any] = {"help_s": round(help_seconds(), 3)}
+    results: dict[str, Any] = {"help_s": round(help_seconds(), 3), "help_bytecode_cached": help_bytecode_cached()}
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp)
         results.update({k: round(v, 3) if isinstance(v, float) else v for k, v in render_seconds(root).items()})
