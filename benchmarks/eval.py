@@ -26,6 +26,7 @@ import argparse
 import json
 import tempfile
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import polars as pl
@@ -41,44 +42,48 @@ from crowdlens.shipped import shipped_models
 SEED_MODELS = Path("models") / "s0"
 """The first training seed's models in a quickstart or reproduce run directory."""
 
-
-class RunModels:
-    """The policy, LDM and calibrations of the first training seed of a run directory."""
-
-    def __init__(self, root: Path) -> None:
-        self.root = root
-        self.policy = root / SEED_MODELS / "sarl" / "policy.safetensors"
-        self.ldm = root / SEED_MODELS / "sarl-ldm" / "ldm.safetensors"
-
-    def calibration(self, method: str) -> Path | None:
-        if method not in ("cql-ldm", "cql-ldm-filter"):
-            return None
-        calibrated = cell(method_spec(method), "sarl", "circle", 4, calibrated=True)
-        path = Pipeline(quickstart_config(), self.root).calibration_file(calibrated, seed=0)
-        return path if path.is_file() else None
+CALIBRATED = ("cql-ldm", "cql-ldm-filter")
+"""The methods measured at a calibrated threshold when the models come with one."""
 
 
-class Shipped:
-    """The models and calibrations inside the package."""
+@dataclass(frozen=True, slots=True)
+class BenchModels:
+    """The policy and LDM a benchmark evaluates, and the calibration file of each calibrated method."""
 
-    def __init__(self) -> None:
-        self.manifest = shipped_models()
-        self.root = Path("shipped")
-        self.policy, self.ldm = self.manifest.path("policy"), self.manifest.path("ldm")
-
-    def calibration(self, method: str) -> Path | None:
-        return self.manifest.calibration(method) if method in ("cql-ldm", "cql-ldm-filter") else None
+    label: str
+    policy: Path
+    ldm: Path
+    calibrations: dict[str, Path]
 
 
-def models(run: str, scratch: Path) -> RunModels | Shipped:
+def shipped() -> BenchModels:
+    manifest = shipped_models()
+    policy, ldm = manifest.path("policy"), manifest.path("ldm")
+    assert policy is not None and ldm is not None, "the package ships a policy and an LDM"
+    calibrations = {m: path for m in CALIBRATED if (path := manifest.calibration(m)) is not None}
+    return BenchModels("shipped", policy, ldm, calibrations)
+
+
+def run_models(root: Path, label: str) -> BenchModels:
+    """The first training seed of a run directory, with the calibration files it has."""
+    pipeline = Pipeline(quickstart_config(), root)
+    files = {m: pipeline.calibration_file(cell(method_spec(m), "sarl", "circle", 4, calibrated=True), seed=0) for m in CALIBRATED}
+    return BenchModels(
+        label,
+        root / SEED_MODELS / "sarl" / "policy.safetensors",
+        root / SEED_MODELS / "sarl-ldm" / "ldm.safetensors",
+        {m: path for m, path in files.items() if path.is_file()},
+    )
+
+
+def models(run: str, scratch: Path) -> BenchModels:
     if run == "shipped":
-        return Shipped()
-    found = RunModels(Path(run))
+        return shipped()
+    found = run_models(Path(run), run)
     if found.ldm.exists():
         return found
-    tiny = RunModels(scratch / "tiny")
-    Pipeline(quickstart_config(tiny=True), tiny.root).run(report=False)
-    return tiny
+    Pipeline(quickstart_config(tiny=True), scratch / "tiny").run(report=False)
+    return run_models(scratch / "tiny", "tiny pipeline")
 
 
 def main() -> None:
@@ -100,7 +105,7 @@ def main() -> None:
             ("force", CheckpointPaths()),
         ):
             cfg = EvalConfig(sim=SimConfig(n_humans=4), episodes=args.episodes, seed=args.seed, record="all")
-            spec, calibration = method_spec(method), found.calibration(method)
+            spec, calibration = method_spec(method), found.calibrations.get(method)
             if calibration is not None:  # the default detector: the run's calibrated threshold
                 spec = apply_calibration(read_calibration(calibration), method, paths)
             start = time.perf_counter()
@@ -117,9 +122,9 @@ def main() -> None:
                     **{k: round(v, 2) for k, v in outcome.timings.items()},
                     "ct_mean_ms": round(summary["decision_ms"], 3),
                     "ct_p95_ms": round(summary["decision_ms_p95"], 3),
-                    "mean_steps": round(float(episodes["steps"].cast(pl.Float64).mean() or 0.0), 1),
+                    "mean_steps": round(float(episodes["steps"].to_numpy().mean()), 1),
                     "kib_per_recording": round(size / 1024 / args.episodes, 1),
-                    "models": str(found.root if found.root != scratch / "tiny" else "tiny pipeline"),
+                    "models": found.label,
                     "seed": args.seed,
                     "threshold": "calibrated" if calibration is not None else "spec default",
                 }
