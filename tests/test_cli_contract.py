@@ -241,6 +241,12 @@ def test_train_overwrite_replaces_only_training_files(files, tmp_path):
     stale = out / "policy.safetensors"
     assert runner.invoke(app, [*args, "--overwrite", "--seed", "1"]).exit_code == 0
     assert stale.read_bytes() != first and (out / "notes.md").read_text() == "keep me\n"
+    # A wrong --dataset is refused before --overwrite removes anything
+    kept = stale.read_bytes()
+    missing = [*args, "--overwrite"]
+    missing[missing.index(str(files["dataset"]))] = str(tmp_path / "missing.mcap")
+    assert runner.invoke(app, missing).exit_code == 2
+    assert stale.read_bytes() == kept
 
 
 def test_the_losing_one_of_two_concurrent_evaluations_says_so_and_keeps_the_winner(tmp_path):
