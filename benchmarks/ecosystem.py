@@ -10,6 +10,11 @@
 * ``minari_round_trip``: export of a 20-episode dataset → ``minari.load_dataset`` →
   ``recover_environment()`` → the recovered env replays episode 0's actions to its observations.
 * ``rrd_verify``: ``rerun mcap convert`` of a dataset with viewer topics, then ``rerun rrd verify``.
+* ``bare_make_renders``: a fresh interpreter that imports only gymnasium makes
+  ``crowdlens/CrowdNav-v0`` with ``render_mode="rgb_array"`` and renders a frame (crowdlens not in
+  ``sys.modules`` before ``make``). ``gymnasium_hook_startup_ms``: what the installed hook adds to
+  every interpreter start, from ``python -X importtime`` (median of 5, after one start that
+  writes its bytecode).
 
     python benchmarks/ecosystem.py [--json]
 """
@@ -115,6 +120,31 @@ def rrd_verify(root: Path) -> dict[str, Any]:
     }
 
 
+_BARE_MAKE = (
+    "import sys, gymnasium as gym\n"
+    "assert 'crowdlens' not in sys.modules\n"
+    "env = gym.make('crowdlens/CrowdNav-v0', render_mode='rgb_array')\n"
+    "env.reset(seed=0)\n"
+    "assert env.render().shape == (480, 480, 3)\n"
+)
+
+
+def gymnasium_hook() -> dict[str, Any]:
+    bare = subprocess.run([sys.executable, "-c", _BARE_MAKE], capture_output=True, text=True)
+    environment = {key: value for key, value in os.environ.items() if key != "PYTHONDONTWRITEBYTECODE"}
+
+    def hook_microseconds() -> int:
+        trace = subprocess.run([sys.executable, "-X", "importtime", "-c", "pass"], capture_output=True, text=True, env=environment)
+        rows = [line.split("|") for line in trace.stderr.splitlines() if line.rstrip().endswith("crowdlens_gymnasium_hook")]
+        return int(rows[0][1]) if rows else 0  # cumulative time of the hook's import, µs
+
+    hook_microseconds()  # writes the bytecode
+    return {
+        "bare_make_renders": bare.returncode == 0,
+        "gymnasium_hook_startup_ms": round(statistics.median(hook_microseconds() for _ in range(5)) / 1000, 2),
+    }
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--json", action="store_true", help="print one JSON object")
@@ -125,6 +155,7 @@ def main() -> None:
         results.update({k: round(v, 3) if isinstance(v, float) else v for k, v in render_seconds(root).items()})
         results.update(minari_round_trip(root))
         results.update(rrd_verify(root))
+    results.update(gymnasium_hook())
     if args.json:
         print(json.dumps(results, indent=2))
         return

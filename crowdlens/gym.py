@@ -1,16 +1,16 @@
 """A single-episode Gymnasium environment over the crowdlens simulator (extra ``crowdlens[gym]``).
 
-``crowdlens/CrowdNav-v0`` is registered when this module is imported. Gymnasium 1.x dropped
-the entry-point plugin hook of gym 0.26, so with no crowdlens import at all, name the module in
-the id and Gymnasium imports it::
+``crowdlens/CrowdNav-v0`` is registered when Gymnasium is imported, by the installed import hook
+(``crowdlens_gymnasium_hook``: Gymnasium 1.x has no entry-point plugins), and again when this module
+is imported, so no crowdlens import is needed::
 
     import gymnasium as gym
-    env = gym.make("crowdlens.gym:crowdlens/CrowdNav-v0", n_humans=4, render_mode="rgb_array")
+    env = gym.make("crowdlens/CrowdNav-v0", n_humans=4, render_mode="rgb_array")
     obs, info = env.reset(seed=0)
     frame = env.render()  # (480, 480, 3) uint8
 
-(``import crowdlens.gym`` or ``gym.register_envs(crowdlens.gym)`` first lets ``gym.make`` take
-the bare ``crowdlens/CrowdNav-v0``.)
+(With the hook turned off, ``CROWDLENS_NO_GYMNASIUM_HOOK=1``, name the module in the id,
+``"crowdlens.gym:crowdlens/CrowdNav-v0"``, or ``import crowdlens.gym`` first.)
 
 Arguments: ``sim`` (a ``SimConfig``, or its ``to_dict`` form as Minari stores it), any
 ``SimConfig`` field as a keyword override (``scenario="street"``, ``n_humans=6``, …),

@@ -3,8 +3,11 @@
 from __future__ import annotations
 
 import json
+import os
+import site
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -13,7 +16,8 @@ gymnasium = pytest.importorskip("gymnasium")
 
 from gymnasium.utils.env_checker import check_env  # noqa: E402
 
-import crowdlens.gym  # noqa: E402,F401
+import crowdlens.gym  # noqa: E402
+import crowdlens_gymnasium_hook  # noqa: E402
 from crowdlens.gym import CrowdNavEnv  # noqa: E402
 
 
@@ -27,19 +31,36 @@ def test_check_env_passes(scenario, observation):
     assert env.observation_space.shape == ((3, 13) if observation == "ego" else (9 + 3 * 5,))
 
 
-def test_make_with_no_crowdlens_import_renders_a_frame():
-    # A fresh interpreter: Gymnasium imports the module named in the id (1.x has no plugin hook).
-    code = (
-        "import sys, gymnasium as gym\n"
-        "assert not any(m.startswith('crowdlens') for m in sys.modules)\n"
-        "env = gym.make('crowdlens.gym:crowdlens/CrowdNav-v0', n_humans=3, render_mode='rgb_array')\n"
-        "env.reset(seed=1)\n"
-        "frame = env.render()\n"
-        "print(json.dumps([list(frame.shape), str(frame.dtype), int(frame.min()), int(frame.max())]))\n"
-    )
-    out = subprocess.run([sys.executable, "-c", "import json\n" + code], check=True, capture_output=True, text=True, timeout=120)
+def _fresh_interpreter(code: str, **env: str) -> subprocess.CompletedProcess[str]:
+    environment = {**os.environ, **env}
+    return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, env=environment)
+
+
+_RENDER_A_FRAME = (
+    "import json, sys, gymnasium as gym\n"
+    "assert 'crowdlens' not in sys.modules\n"
+    "env = gym.make('{env_id}', n_humans=3, render_mode='rgb_array')\n"
+    "env.reset(seed=1)\n"
+    "frame = env.render()\n"
+    "print(json.dumps([list(frame.shape), str(frame.dtype), int(frame.min()), int(frame.max())]))\n"
+)
+
+
+@pytest.mark.parametrize("env_id", ["crowdlens/CrowdNav-v0", "crowdlens.gym:crowdlens/CrowdNav-v0"])
+def test_make_with_no_crowdlens_import_renders_a_frame(env_id):
+    # A fresh interpreter: the installed .pth hook registers the bare id when gymnasium is imported.
+    out = _fresh_interpreter(_RENDER_A_FRAME.format(env_id=env_id))
+    assert out.returncode == 0, out.stderr
     shape, dtype, low, high = json.loads(out.stdout.splitlines()[-1])
     assert (shape, dtype) == ([480, 480, 3], "uint8") and low < high  # a drawn scene, not a blank canvas
+
+
+def test_the_bare_id_comes_from_the_installed_hook():
+    pth = [Path(site) / "crowdlens-gymnasium.pth" for site in site.getsitepackages()]
+    assert any(path.is_file() for path in pth), f"the install wrote no crowdlens-gymnasium.pth in {pth} (see setup.py)"
+    disabled = _fresh_interpreter(_RENDER_A_FRAME.format(env_id="crowdlens/CrowdNav-v0"), CROWDLENS_NO_GYMNASIUM_HOOK="1")
+    assert disabled.returncode != 0 and "NamespaceNotFound" in disabled.stderr  # no hook, no id
+    assert (crowdlens_gymnasium_hook.ENV_ID, crowdlens_gymnasium_hook.ENTRY_POINT) == (crowdlens.gym.ENV_ID, crowdlens.gym.ENTRY_POINT)
 
 
 def test_frames_follow_the_state_and_human_mode_needs_a_display(monkeypatch):
