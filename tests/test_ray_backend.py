@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import functools
 import logging
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -40,6 +42,15 @@ def test_ray_options_are_checked_in_one_line(monkeypatch, capsys, tmp_path):
     code, lines, _ = console(monkeypatch, capsys, "sweep", "--out", str(tmp_path / "y"), "--backend", "ray", "--address", "auto", *GRID)
     assert code == 2 and len(lines) == 1 and lines[0].startswith("crowdlens: error: cannot connect to Ray at auto"), lines
     assert not (tmp_path / "y" / "force_circle2").exists() and not ray.is_initialized()
+
+
+def test_the_tasks_of_an_instance_started_for_the_run_are_not_deprioritized(tmp_path):
+    # Ray's workers default to niceness 15, below every other process: beside another job the
+    # run's tasks starved (a sweep 15x slower than the local backend). Before the module's instance.
+    out = tmp_path / "probe"
+    probe = functools.partial(subprocess.run, ["sh", "-c", f'test "$(nice)" -eq {os.nice(0)} && touch "{out}"'], check=True)
+    run_tasks([Task("probe niceness", out, "", probe)], workers=1, backend="ray")
+    assert out.exists() and not ray.is_initialized()
 
 
 @pytest.fixture(scope="module")

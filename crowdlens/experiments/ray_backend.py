@@ -35,6 +35,12 @@ OBJECT_STORE_BYTES = 256 * 2**20
 """Object store of a Ray instance started for a run: tasks pass only small job descriptions
 and return nothing, so a small store spares the memory Ray would reserve (30 % of RAM)."""
 
+WORKER_NICENESS = 0
+"""Niceness of the worker processes of a Ray instance started for a run. Ray's default, 15,
+yields the tasks (the run's whole work) to any other process of the machine: beside another job
+a sweep on a 2-core machine ran 15× slower than the local backend, and Ray's own agents preempt
+the tasks. A running cluster keeps its own setting (``ray start`` reads ``RAY_worker_niceness``)."""
+
 
 def _import_ray() -> Any:
     try:
@@ -111,6 +117,7 @@ class RayExecutor:
                     num_cpus=self.workers or usable_cores(),
                     include_dashboard=False,
                     object_store_memory=OBJECT_STORE_BYTES,
+                    _system_config={"worker_niceness": WORKER_NICENESS},
                     **quiet,
                 )
             else:
