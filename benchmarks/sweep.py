@@ -1,12 +1,20 @@
 """Sweep wall time with one and two local worker processes, and on a 2-CPU local Ray instance (issue 12).
 
-    python benchmarks/sweep.py [--episodes 500] [--backend local|ray] [--json]
+    python benchmarks/sweep.py [--grid detectors|rules] [--episodes 500] [--backend local|ray] [--json]
 
-A 12-cell grid — the rule-based methods force and orca × circle and street crossing × 4, 6 and
-8 humans, 500 episodes each, recordings of the failures — runs once with ``--workers 1`` (in this
-process), once with ``--workers 2`` (two spawned processes, one torch thread each) and, with
-``--backend ray``, once on a Ray instance of 2 CPUs that the sweep starts and stops itself (its
-start-up and shutdown are in the figure), each into a fresh directory. Bars (2-core machine):
+A 12-cell grid of 500-episode evaluations, recordings of the failures, runs once with
+``--workers 1`` (in this process), once with ``--workers 2`` (this process and one spawned worker,
+one torch thread each) and, with ``--backend ray``, once on a Ray instance of 2 CPUs that the sweep
+starts and stops itself (its start-up and shutdown are in the figure), each into a fresh directory.
+The grid:
+
+* ``detectors`` (default; a researcher's grid of detectors × crowd sizes): cql, cql-ldm,
+  cql-ldm-filter and cql-esm-ne on the shipped models at their default thresholds × circle
+  crossing with 4, 6 and 8 humans;
+* ``rules`` (the cheapest cells, where fixed start-up costs weigh most): force and orca × circle
+  and street crossing × 4, 6 and 8 humans.
+
+Bars (2-core machine):
 
 * ``--workers 2`` and the Ray instance take at most 0.6× the ``--workers 1`` wall time;
 * Ray's start-up and task overhead, its wall time minus ``--workers 2``'s, is at most 10 s.
@@ -29,34 +37,43 @@ import polars as pl
 
 from crowdlens.config import Backend, EvalConfig
 from crowdlens.eval.methods import CheckpointPaths, method_spec
-from crowdlens.experiments.sweep import grid, run_sweep
+from crowdlens.experiments.sweep import SweepCell, grid, run_sweep
+from crowdlens.shipped import shipped_models
 
 TIMING = ("decision_ms_mean", "decision_ms_p95")
 
 
+def benchmark_grid(name: str, episodes: int) -> tuple[list[SweepCell], CheckpointPaths]:
+    base = EvalConfig(episodes=episodes, record="failures")
+    if name == "rules":
+        return grid(
+            base, methods=[method_spec(m) for m in ("force", "orca")], scenarios=["circle", "street"], humans=[4, 6, 8]
+        ), CheckpointPaths()
+    shipped = shipped_models()
+    paths = CheckpointPaths(policy=shipped.path("policy"), ldm=shipped.path("ldm"), ensemble=shipped.path("ensemble"))
+    methods = [method_spec(m) for m in ("cql", "cql-ldm", "cql-ldm-filter", "cql-esm-ne")]
+    return grid(base, methods=methods, scenarios=["circle"], humans=[4, 6, 8]), paths
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--grid", choices=("detectors", "rules"), default="detectors")
     parser.add_argument("--episodes", type=int, default=500)
     parser.add_argument("--backend", choices=("local", "ray"), default="local", help="ray: also time a 2-CPU local Ray instance")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args()
-    cells = grid(
-        EvalConfig(episodes=args.episodes, record="failures"),
-        methods=[method_spec("force"), method_spec("orca")],
-        scenarios=["circle", "street"],
-        humans=[4, 6, 8],
-    )
+    cells, paths = benchmark_grid(args.grid, args.episodes)
     runs = {"workers_1": Backend(workers=1), "workers_2": Backend(workers=2)}
     if args.backend == "ray":
         runs["ray_2cpu"] = Backend(kind="ray", workers=2)
-    report: dict[str, object] = {"cells": len(cells), "episodes_per_cell": args.episodes}
+    report: dict[str, object] = {"grid": args.grid, "cells": len(cells), "episodes_per_cell": args.episodes}
     tables = {}
     with tempfile.TemporaryDirectory() as tmp:
         for name, backend in runs.items():
             out = Path(tmp) / name
             load_before = os.getloadavg()[0]
             start = time.perf_counter()
-            run_sweep(cells, CheckpointPaths(), out, backend=backend)
+            run_sweep(cells, paths, out, backend=backend)
             report[f"wall_s_{name}"] = round(time.perf_counter() - start, 2)
             report[f"load_1min_{name}"] = [round(load_before, 2), round(os.getloadavg()[0], 2)]
             tables[name] = {c.name: pl.read_parquet(out / c.name / "episodes.parquet").drop(TIMING) for c in cells}
@@ -70,7 +87,7 @@ def main() -> None:
         print(json.dumps(report))
         return
     line = (
-        f"{report['cells']} cells × {args.episodes} episodes: workers 1 {report['wall_s_workers_1']} s, "
+        f"{args.grid}: {report['cells']} cells × {args.episodes} episodes: workers 1 {report['wall_s_workers_1']} s, "
         f"workers 2 {report['wall_s_workers_2']} s (ratio {report['ratio_workers_2']}; bar ≤ 0.6)"
     )
     if "ray_2cpu" in runs:

@@ -13,7 +13,10 @@ from fakes import console
 from typer.testing import CliRunner
 
 from crowdlens.cli import app
+from crowdlens.config import EvalConfig
+from crowdlens.eval.methods import method_spec
 from crowdlens.experiments.locks import LOCK_NAME, owned_directory
+from crowdlens.experiments.sweep import estimated_cost, grid
 
 ROOT = Path(__file__).resolve().parents[1]
 runner = CliRunner()
@@ -59,3 +62,17 @@ def test_summary_keeps_two_sweeps_with_the_same_cell_names_apart(tmp_path):
     rows = {row["run_id"]: row["episodes"] for row in json.loads(result.stdout)}
     assert rows == {"a/force_circle2": 6, "b/force_circle2": 4}  # not one cell of 10 episodes
     assert "2 runs of cell force_circle2" in result.stderr
+
+
+def test_cells_start_longest_first_by_method_and_crowd():
+    # The order only balances the workers (results do not depend on it): a 4-human ensemble cell
+    # outlasts a 4-human cql cell, and any cell at 8 humans one at 4 (measured, benchmarks/sweep.py).
+    cells = {
+        c.name: estimated_cost(c)
+        for c in grid(EvalConfig(), methods=[method_spec(m) for m in ("cql", "cql-esm-ne", "orca")], scenarios=["circle"], humans=[4, 8])
+    }
+    assert cells["cql-esm-ne_circle4_q0.90"] > cells["cql_circle4"] > cells["orca_circle4"]
+    assert (
+        min(cells[f"{m}_circle8"] for m in ("cql", "orca")) > cells["orca_circle4"]
+        and cells["cql_circle8"] > cells["cql-esm-ne_circle4_q0.90"]
+    )

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import shutil
 import uuid
 from collections.abc import Callable, Mapping, Sequence
@@ -104,6 +105,13 @@ def grid(
     return cells
 
 
+def estimated_cost(cell: SweepCell) -> float:
+    """A cell's evaluation time up to a constant: episodes × the method's relative cost × a power
+    of the agents (the time of a 500-episode cell grows as (N + 1)^1.6 from 4 to 8 humans: longer
+    episodes of more agents; measured with benchmarks/sweep.py)."""
+    return cell.cfg.episodes * cell.method.relative_cost * math.pow(cell.cfg.sim.n_humans + 1, 1.6)
+
+
 def needed_paths(method: MethodSpec, paths: CheckpointPaths) -> CheckpointPaths:
     """The given checkpoints the method needs (a sweep passes every model to every cell)."""
     return CheckpointPaths(**{role: getattr(paths, role) if role in method.needs else None for role in ("policy", "ldm", "ensemble")})
@@ -183,9 +191,9 @@ def run_sweep(
                 "",
                 EvaluateJob(cell.method, cell.cfg, needed_paths(cell.method, paths), root / cell.name, cell.calibration),
             )
-            # Longest first (episodes × agents estimates a cell's time), so the last cells to start
-            # are short and the workers finish together; results do not depend on the order.
-            for cell in sorted(cells, key=lambda c: c.cfg.episodes * (c.cfg.sim.n_humans + 1), reverse=True)
+            # Longest first, so the last cells to start are short and the workers finish together;
+            # results do not depend on the order.
+            for cell in sorted(cells, key=estimated_cost, reverse=True)
         ]
 
         def report(event: TaskEvent) -> None:
