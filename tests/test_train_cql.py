@@ -154,6 +154,8 @@ def test_resume_refuses_state_of_another_run(tmp_path: Path) -> None:
         )
 
 
+# The planted pickle is meant to reach torch's weights_only unpickler, which warns about its protocol before refusing it.
+@pytest.mark.filterwarnings("ignore:Detected pickle protocol:UserWarning")
 def test_resume_never_follows_a_path_or_unpickles(tmp_path: Path) -> None:
     import json
     import pickle
