@@ -6,7 +6,7 @@ import numpy as np
 
 from crowdlens.sim.geometry import time_to_collision
 from crowdlens.sim.observe import JointObservation
-from crowdlens.sim.social_force import lookahead_filter
+from crowdlens.sim.social_force import lookahead_filter, nearest_safe_candidate
 
 
 def test_time_to_collision_known_answers():
@@ -48,3 +48,32 @@ def test_lookahead_with_no_safe_candidate_takes_the_latest_contact():
     overlap = _observation((0.0, 0.5), (0.0, 0.0))
     chosen = lookahead_filter(overlap, preferred, np.array([0.6]), horizon=4.0, clearance=0.0)
     np.testing.assert_array_equal(chosen, preferred)
+
+
+def test_the_preferred_first_shortcut_is_the_full_scoring_bit_for_bit():
+    # lookahead_filter scores all 82 candidates only for rows whose preferred velocity is unsafe;
+    # every row (safe, vetoed, none safe, padded humans) must equal the full scoring exactly.
+    rng = np.random.default_rng(7)
+    batch, humans = 400, 5
+    robot = np.concatenate(
+        [
+            rng.uniform(-3, 3, (batch, 2)),
+            rng.uniform(-0.7, 0.7, (batch, 2)),
+            np.full((batch, 1), 0.3),
+            rng.uniform(-4, 4, (batch, 2)),
+            np.ones((batch, 2)),
+        ],
+        axis=1,
+    )
+    crowd = np.concatenate(
+        [rng.uniform(-3, 3, (batch, humans, 2)), rng.uniform(-1, 1, (batch, humans, 2)), np.full((batch, humans, 1), 0.3)], axis=-1
+    )
+    mask = rng.random((batch, humans)) < 0.8
+    obs = JointObservation(robot=robot, humans=crowd, human_mask=mask)
+    preferred, speed = rng.uniform(-0.6, 0.6, (batch, 2)), np.full(batch, 0.6)
+    chosen = lookahead_filter(obs, preferred, speed, horizon=4.0, clearance=0.05)
+    rel_position = crowd[..., :2] - robot[:, None, :2]
+    full = nearest_safe_candidate(rel_position, crowd[..., 2:4], crowd[..., 4] + 0.3 + 0.05, mask, preferred, speed, 4.0)
+    kept = np.all(chosen == preferred, axis=1)
+    assert 0.2 < kept.mean() < 0.9  # both branches exercised
+    assert chosen.tobytes() == full.tobytes()

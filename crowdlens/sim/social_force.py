@@ -81,14 +81,45 @@ def lookahead_filter(
         (B, 2): ``preferred`` where it is safe; else the safe candidate nearest to it (the 81
         actions scaled to ``max_speed``); else the candidate whose first contact is latest.
     """
-    candidates = np.concatenate([preferred[:, None, :], _UNIT_ACTIONS[None] * max_speed[:, None, None]], axis=1)  # (B, K, 2)
-    rel_position = position(obs.humans)[:, None] - position(obs.robot)[:, None, None]  # (B, 1, N, 2)
-    rel_velocity = velocity(obs.humans)[:, None] - candidates[:, :, None]  # (B, K, N, 2)
-    radius_sum = (radius(obs.humans) + radius(obs.robot)[:, None] + clearance)[:, None]  # (B, 1, N)
-    ttc = np.where(obs.human_mask[:, None], time_to_collision(rel_position, rel_velocity, radius_sum), np.inf)
-    first_contact = ttc.min(axis=2)  # (B, K)
+    rel_position = position(obs.humans) - position(obs.robot)[:, None]  # (B, N, 2)
+    humans_velocity = velocity(obs.humans)
+    radius_sum = radius(obs.humans) + radius(obs.robot)[:, None] + clearance  # (B, N)
+    # The preferred velocity alone first: where it is safe (most rows) it is the answer and the 81
+    # candidates need no scoring. The same elementwise arithmetic as there, so the same bits.
+    ttc = np.where(obs.human_mask, time_to_collision(rel_position, humans_velocity - preferred[:, None], radius_sum), np.inf)
+    chosen = preferred.copy()
+    unsafe = ~(ttc.min(axis=1) >= horizon)
+    if unsafe.any():
+        chosen[unsafe] = nearest_safe_candidate(
+            rel_position[unsafe],
+            humans_velocity[unsafe],
+            radius_sum[unsafe],
+            obs.human_mask[unsafe],
+            preferred[unsafe],
+            max_speed[unsafe],
+            horizon,
+        )
+    return chosen
+
+
+def nearest_safe_candidate(
+    rel_position: NDArray[np.float64],
+    humans_velocity: NDArray[np.float64],
+    radius_sum: NDArray[np.float64],
+    human_mask: NDArray[np.bool_],
+    preferred: NDArray[np.float64],
+    max_speed: NDArray[np.float64],
+    horizon: float,
+) -> NDArray[np.float64]:
+    """``lookahead_filter``'s choice scored over every candidate: the preferred velocity and the 81
+    actions at ``max_speed``. Arguments per row: (b, N, 2) human − robot positions (m), (b, N, 2)
+    human velocities (m/s), (b, N) radius sums with the clearance (m), (b, N) mask, (b, 2), (b,)."""
+    candidates = np.concatenate([preferred[:, None, :], _UNIT_ACTIONS[None] * max_speed[:, None, None]], axis=1)  # (b, K, 2)
+    rel_velocity = humans_velocity[:, None] - candidates[:, :, None]  # (b, K, N, 2)
+    ttc = np.where(human_mask[:, None], time_to_collision(rel_position[:, None], rel_velocity, radius_sum[:, None]), np.inf)
+    first_contact = ttc.min(axis=2)  # (b, K)
     safe = first_contact >= horizon
-    deviation = np.sum((candidates - preferred[:, None]) ** 2, axis=-1)  # (B, K); 0 for the preferred one
+    deviation = np.sum((candidates - preferred[:, None]) ** 2, axis=-1)  # (b, K); 0 for the preferred one
     # Safe candidates rank by deviation; if none is safe, the latest contact wins (deviation breaks ties).
     cost = np.where(safe, deviation, np.inf)
     best = np.argmin(cost, axis=1)
