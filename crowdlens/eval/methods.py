@@ -147,7 +147,7 @@ class CQLLDM(MethodSpec):
     """CQL with the LDM risk detector (eq. 9): the fallback acts when G(h, π(s)) ≥ δ = m + kσ."""
 
     name: ClassVar[str] = "cql-ldm"
-    relative_cost: ClassVar[float] = 1.4
+    relative_cost: ClassVar[float] = 1.0
     needs: ClassVar[tuple[Role, ...]] = ("policy", "ldm")
     k: float = -0.5
     """δ = m + kσ with m, σ the mean and std of E over the flow's training pairs [P Table I: −0.5]."""
@@ -190,7 +190,7 @@ class CQLLDMFilter(CQLLDM):
     fallback acts only when no action qualifies (not in the paper; [LDM2]'s run-time use)."""
 
     name: ClassVar[str] = "cql-ldm-filter"
-    relative_cost: ClassVar[float] = 1.2
+    relative_cost: ClassVar[float] = 1.0
 
     def controller(self, models: Models, sim: SimConfig, *, keep_latents: bool = False) -> Controller:
         from crowdlens.eval.controllers import LDMFilter, LearnedController
@@ -209,7 +209,7 @@ class CQLESM(MethodSpec):
     """The ensemble's mean-advantage action, no detector (the paper's Att-CQL-ESM)."""
 
     name: ClassVar[str] = "cql-esm"
-    relative_cost: ClassVar[float] = 1.8
+    relative_cost: ClassVar[float] = 1.7
     needs: ClassVar[tuple[Role, ...]] = ("ensemble",)
 
     def controller(self, models: Models, sim: SimConfig, *, keep_latents: bool = False) -> Controller:
@@ -224,7 +224,7 @@ class CQLESMNE(MethodSpec):
     """The ensemble with the novelty gate (ESM-NE): the fallback acts when the novelty reaches the threshold."""
 
     name: ClassVar[str] = "cql-esm-ne"
-    relative_cost: ClassVar[float] = 1.8
+    relative_cost: ClassVar[float] = 1.7
     needs: ClassVar[tuple[Role, ...]] = ("ensemble",)
     novelty_quantile: float = 0.9
     """The threshold as a quantile of the ensemble's novelty over its training states
@@ -267,7 +267,7 @@ class Force(MethodSpec):
     """The cautious social-force policy alone (§IV.E; the paper's Force-based row)."""
 
     name: ClassVar[str] = "force"
-    relative_cost: ClassVar[float] = 0.8
+    relative_cost: ClassVar[float] = 0.45
     social_force: SocialForceParams = field(default_factory=SocialForceParams)
     """Gains of the social-force policy."""
 
@@ -282,7 +282,7 @@ class Orca(MethodSpec):
     """The ORCA expert as the robot (an upper reference: it assumes reciprocating humans)."""
 
     name: ClassVar[str] = "orca"
-    relative_cost: ClassVar[float] = 0.3
+    relative_cost: ClassVar[float] = 0.35
     safety_space: float = 0.0
     """Extra clearance (m) the robot keeps; the demonstrations use 0.1 (``GenerateConfig``)."""
 

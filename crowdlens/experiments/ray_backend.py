@@ -38,7 +38,8 @@ and return nothing, so a small store spares the memory Ray would reserve (30 % o
 WORKER_NICENESS = 0
 """Niceness of the worker processes of a Ray instance started for a run. Ray's default, 15,
 yields the tasks (the run's whole work) to any other process of the machine: beside another job
-on the 2-core VM a 2-cell sweep took 199 s instead of 30 s, and Ray's own agents preempt the tasks. A running cluster keeps its own setting (``ray start`` reads ``RAY_worker_niceness``)."""
+on the 2-core VM a 2-cell sweep took 199 s instead of 30 s, and Ray's own agents preempt the
+tasks. A running cluster keeps its own setting (``ray start`` reads ``RAY_worker_niceness``)."""
 
 
 def _import_ray() -> Any:

@@ -107,9 +107,9 @@ def grid(
 
 def estimated_cost(cell: SweepCell) -> float:
     """A cell's evaluation time up to a constant: episodes × the method's relative cost × a power
-    of the agents (the time of a 500-episode cell grows as (N + 1)^1.6 from 4 to 8 humans: longer
-    episodes of more agents; measured with benchmarks/sweep.py)."""
-    return cell.cfg.episodes * cell.method.relative_cost * math.pow(cell.cfg.sim.n_humans + 1, 1.6)
+    of the agents (a 500-episode cell's time grows about as (N + 1)^1.2 from 4 to 8 humans: longer
+    episodes of more agents; measured with benchmarks/sweep.py's grids)."""
+    return cell.cfg.episodes * cell.method.relative_cost * math.pow(cell.cfg.sim.n_humans + 1, 1.2)
 
 
 def needed_paths(method: MethodSpec, paths: CheckpointPaths) -> CheckpointPaths:
