@@ -56,7 +56,7 @@ def test_make_with_no_crowdlens_import_renders_a_frame(env_id):
 
 
 def test_the_bare_id_comes_from_the_installed_hook():
-    pth = [Path(site) / "crowdlens-gymnasium.pth" for site in site.getsitepackages()]
+    pth = [Path(directory) / "crowdlens-gymnasium.pth" for directory in site.getsitepackages()]
     assert any(path.is_file() for path in pth), f"the install wrote no crowdlens-gymnasium.pth in {pth} (see setup.py)"
     disabled = _fresh_interpreter(_RENDER_A_FRAME.format(env_id="crowdlens/CrowdNav-v0"), CROWDLENS_NO_GYMNASIUM_HOOK="1")
     assert disabled.returncode != 0 and "NamespaceNotFound" in disabled.stderr  # no hook, no id
