@@ -133,16 +133,15 @@ def gymnasium_hook() -> dict[str, Any]:
     bare = subprocess.run([sys.executable, "-c", _BARE_MAKE], capture_output=True, text=True)
     environment = {key: value for key, value in os.environ.items() if key != "PYTHONDONTWRITEBYTECODE"}
 
-    def hook_microseconds() -> int:
+    def hook_microseconds() -> int | None:
         trace = subprocess.run([sys.executable, "-X", "importtime", "-c", "pass"], capture_output=True, text=True, env=environment)
         rows = [line.split("|") for line in trace.stderr.splitlines() if line.rstrip().endswith("crowdlens_gymnasium_hook")]
-        return int(rows[0][1]) if rows else 0  # cumulative time of the hook's import, µs
+        return int(rows[0][1]) if rows else None  # cumulative time of the hook's import, µs; None: no hook installed
 
-    hook_microseconds()  # writes the bytecode
-    return {
-        "bare_make_renders": bare.returncode == 0,
-        "gymnasium_hook_startup_ms": round(statistics.median(hook_microseconds() for _ in range(5)) / 1000, 2),
-    }
+    if hook_microseconds() is None:  # (this first start also writes the bytecode)
+        return {"bare_make_renders": bare.returncode == 0, "gymnasium_hook_startup_ms": None}
+    startups = [hook_microseconds() or 0 for _ in range(5)]
+    return {"bare_make_renders": bare.returncode == 0, "gymnasium_hook_startup_ms": round(statistics.median(startups) / 1000, 2)}
 
 
 def main() -> None:

@@ -56,9 +56,7 @@ from crowdlens.sim.observe import (
     v_pref,
 )
 from crowdlens.sim.scenarios import check_layout
-
-ENV_ID = "crowdlens/CrowdNav-v0"
-ENTRY_POINT = "crowdlens.gym:CrowdNavEnv"
+from crowdlens_gymnasium_hook import ENTRY_POINT, ENV_ID  # the id's one home, installed beside crowdlens
 
 
 def observation_space(n_humans: int, observation: ObservationKind = "ego") -> spaces.Box:

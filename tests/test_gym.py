@@ -16,8 +16,7 @@ gymnasium = pytest.importorskip("gymnasium")
 
 from gymnasium.utils.env_checker import check_env  # noqa: E402
 
-import crowdlens.gym  # noqa: E402
-import crowdlens_gymnasium_hook  # noqa: E402
+import crowdlens.gym  # noqa: E402,F401
 from crowdlens.gym import CrowdNavEnv  # noqa: E402
 
 
@@ -60,7 +59,6 @@ def test_the_bare_id_comes_from_the_installed_hook():
     assert any(path.is_file() for path in pth), f"the install wrote no crowdlens-gymnasium.pth in {pth} (see setup.py)"
     disabled = _fresh_interpreter(_RENDER_A_FRAME.format(env_id="crowdlens/CrowdNav-v0"), CROWDLENS_NO_GYMNASIUM_HOOK="1")
     assert disabled.returncode != 0 and "NamespaceNotFound" in disabled.stderr  # no hook, no id
-    assert (crowdlens_gymnasium_hook.ENV_ID, crowdlens_gymnasium_hook.ENTRY_POINT) == (crowdlens.gym.ENV_ID, crowdlens.gym.ENTRY_POINT)
 
 
 def test_frames_follow_the_state_and_human_mode_needs_a_display(monkeypatch):
