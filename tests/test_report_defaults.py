@@ -31,9 +31,14 @@ RESULTS = {
 }
 
 
+def test_cell_names_keep_every_k_apart():
+    names = [c.name for c in CELLS if c.name.startswith("sarl-cql-ldm_circle8_default_k")]
+    assert names == [f"sarl-cql-ldm_circle8_default_k{k}" for k in ("+1.0", "+1.25", "+1.5", "+1.75", "+2.0", "+2.5")]
+
+
 def test_the_curves_sort_every_detector_and_its_calibrated_point():
     t = tradeoff(CELLS, RESULTS, 4, {})
-    assert [p.label for p in t.default_gate] == ["k=+1.0", "k=+1.5", "k=+2.0", "k=+2.5"]
+    assert [p.label for p in t.default_gate] == ["k=+1.0", "k=+1.25", "k=+1.5", "k=+1.75", "k=+2.0", "k=+2.5"]
     assert [p.cell for p in t.ldm][2] == "sarl-cql-ldm_circle4_paper_k-0.5"
     assert {p.detector for p in t.calibrated} == {"ldm", "default", "filter", "esm"}
     assert [p.cell for p in t.with_calibrated("default") if p.ours is not None] == [

@@ -22,11 +22,14 @@ FIG4_K = (-1.5, -1.0, -0.5, 0.0, 0.5, 1.0)
 """Fig. 4: δ = m + kσ over k ∈ [−1.5, 1] at 4 humans."""
 FIG5_K = (-1.5, -1.0, -0.5, 0.0)
 """Fig. 5: k ∈ [−1.5, 0] at 6 and 8 humans."""
-DEFAULT_LDM_K = (1.0, 1.5, 2.0, 2.5)
+DEFAULT_LDM_K = (1.0, 1.25, 1.5, 1.75, 2.0, 2.5)
 """The default LDM's curve (gate and filter) at 4, 6 and 8 humans: δ = m + kσ with m, σ of E as in
 the paper. The data backup puts G on another scale than the paper's max backup; the calibration
 curves of ``reports/calibration/ldm_variants.md`` (episodes from seed 200000) place the
-decisions between k ≈ 1.4 and 2.1, which this grid spans."""
+decisions between k ≈ 1.4 and 2.1, which this grid spans. Steps of 0.25 in [1, 2]: on calibration
+episodes (``reports/calibration/ldm_k_grid.md``) the collision rate at 8 humans goes from 1 % to
+2.4 % between k = 1.25 and 1.5, and 0.5 steps left no point between Force's CR and Force's CR + 1
+point but the slow k = 1.0."""
 NOVELTY_QUANTILES = (0.5, 0.75, 0.9, 0.95, 0.99)
 """ESM-NE thresholds as quantiles of the ensemble's novelty on the training states.
 
@@ -83,6 +86,11 @@ class Cell:
         return (self.method.name, self.encoder, self.scenario, self.humans, self.k, self.ldm, self.calibrated)
 
 
+def k_text(k: float) -> str:
+    """A signed k with one decimal, or two where one would round it: ``+1.0``, ``-0.5``, ``+1.25``."""
+    return f"{k:+.1f}" if round(k, 1) == k else f"{k:+.2f}"
+
+
 def cell(
     method: MethodSpec,
     encoder: str | None,
@@ -105,7 +113,7 @@ def cell(
             raise ValueError(f"{method.name} has no threshold to calibrate")
         parts.append("cal")
     elif isinstance(method, CQLLDM):
-        parts.append(f"k{method.k:+.1f}")
+        parts.append(f"k{k_text(method.k)}")
     elif isinstance(method, CQLESMNE):
         parts.append(f"q{method.novelty_quantile:.2f}")
     return Cell("_".join(parts), method, encoder, scenario, humans, ldm if with_ldm else None, calibrated)

@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 from typing import Any, NamedTuple
 
 from crowdlens.protocol import paper
-from crowdlens.protocol.cells import Cell
+from crowdlens.protocol.cells import Cell, k_text
 from crowdlens.report.load import Metrics, find_cell, same_threshold
 from crowdlens.report.markdown import DASH, NOT_RUN, md_table, num, pct, versus_interval, with_interval
 from crowdlens.viz import plots
@@ -98,10 +98,10 @@ def tradeoff(cells: Sequence[Cell], results: Mapping[str, Metrics], humans: int,
             if detector is not None:
                 calibrated.append(SweepPoint(detector, "calibrated", math.inf, cell.name, ours))
         elif cell.method.name == "cql-ldm" and cell.k is not None:
-            point = SweepPoint("ldm" if cell.ldm == "paper" else "default", f"k={cell.k:+.1f}", cell.k, cell.name, ours)
+            point = SweepPoint("ldm" if cell.ldm == "paper" else "default", f"k={k_text(cell.k)}", cell.k, cell.name, ours)
             (ldm if cell.ldm == "paper" else gate).append(point)
         elif cell.method.name == "cql-ldm-filter" and cell.k is not None:
-            filt.append(SweepPoint("filter", f"k={cell.k:+.1f}", cell.k, cell.name, ours))
+            filt.append(SweepPoint("filter", f"k={k_text(cell.k)}", cell.k, cell.name, ours))
         elif cell.method.name == "cql-esm-ne":
             q = cell.novelty_quantile
             threshold = ours.novelty_threshold if ours is not None and ours.novelty_threshold is not None else None
