@@ -160,6 +160,32 @@ class TradeoffPanel:
     """A horizontal reference line (the paper's CR = 2 %)."""
 
 
+def uncluttered(xy: NDArray[np.float64], *, min_dx: float, min_dy: float) -> list[bool]:
+    """Which of the points ``xy`` (n, 2), in order, get a label: a point is skipped when an
+    earlier labelled point lies closer than ``min_dx`` in x and ``min_dy`` in y (overlapping text)."""
+    placed: list[NDArray[np.float64]] = []
+    keep = []
+    for point in xy:
+        clear = all(abs(point[0] - q[0]) >= min_dx or abs(point[1] - q[1]) >= min_dy for q in placed)
+        keep.append(clear)
+        if clear:
+            placed.append(point)
+    return keep
+
+
+def _label_points(ax: Axes, curves: Sequence[Curve]) -> None:
+    """Each curve point's threshold label, leaving out those that would overprint an earlier one
+    (the tables list every point). Distances are in axes fractions, so the limits must be final."""
+    points = [(curve, p) for curve in curves for p in curve.points]
+    if not points:
+        return
+    (x0, x1), (y0, y1) = ax.get_xlim(), ax.get_ylim()
+    xy = np.array([((p.rt - x0) / (x1 - x0), (100 * p.cr - y0) / (y1 - y0)) for _, p in points])
+    for (curve, p), keep in zip(points, uncluttered(xy, min_dx=0.09, min_dy=0.035), strict=True):
+        if keep:
+            ax.annotate(p.label, (p.rt, 100 * p.cr), textcoords="offset points", xytext=(4, 3), fontsize=6, color=curve.color)
+
+
 def tradeoff_figure(panels: Sequence[TradeoffPanel]) -> Figure:
     """Figs. 4–5: CR (y, %) against RT (x, s), one panel per crowd size."""
     with _style():
@@ -172,8 +198,6 @@ def tradeoff_figure(panels: Sequence[TradeoffPanel]) -> Figure:
                 rt = [p.rt for p in curve.points]
                 cr = [100 * p.cr for p in curve.points]
                 ax.plot(rt, cr, "-o", color=curve.color, label=curve.name, markersize=4, linewidth=1.2)
-                for p in curve.points:
-                    ax.annotate(p.label, (p.rt, 100 * p.cr), textcoords="offset points", xytext=(4, 3), fontsize=6, color=curve.color)
             for m in panel.markers:
                 face = "none" if m.hollow else m.color
                 ax.plot(
@@ -193,6 +217,7 @@ def tradeoff_figure(panels: Sequence[TradeoffPanel]) -> Figure:
             ax.set_title(panel.title)
             top = max([100 * m.cr for m in panel.markers] + [100 * p.cr for c in panel.curves for p in c.points] + [2.0])
             ax.set_ylim(-0.04 * top, 1.12 * top)
+            _label_points(ax, panel.curves)
             ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.14), ncols=2)  # below: never hides a point
     return fig
 
