@@ -26,11 +26,11 @@ from crowdlens.config.eval import CALIBRATION_SEED
 from crowdlens.eval.methods import CQLLDM, CheckpointPaths, CQLLDMFilter, Force
 from crowdlens.experiments.summary import summary_by_run
 from crowdlens.experiments.sweep import grid, run_sweep
+from crowdlens.protocol.cells import HUMAN_COUNTS as HUMANS
+from crowdlens.report.tradeoff import FORCE_CR_MARGIN
 
 FINE_K = (0.75, 1.0, 1.25, 1.5, 1.75, 2.0, 2.25)
 CANDIDATE_GRIDS = {"0.5 steps (1.0, 1.5, 2.0)": (1.0, 1.5, 2.0), "0.25 steps (1.0 … 2.0)": (1.0, 1.25, 1.5, 1.75, 2.0)}
-HUMANS = (4, 6, 8)
-FORCE_CR_MARGIN = 0.01
 
 
 def evaluate_seed(run: Path, seed: int, episodes: int, out: Path) -> list[dict[str, Any]]:
@@ -44,16 +44,22 @@ def evaluate_seed(run: Path, seed: int, episodes: int, out: Path) -> list[dict[s
     return [dict(row, training_seed=seed) for row in table.to_dicts()]
 
 
+def mean_rt(rows: list[dict[str, Any]]) -> float | None:
+    """Mean RT over the seeds that had a successful episode (None if none had)."""
+    times = [r["nav_time_s"] for r in rows if r["nav_time_s"] is not None]
+    return statistics.mean(times) if times else None
+
+
 def curve_tables(rows: list[dict[str, Any]]) -> str:
     """Per crowd size: the curve (means over training seeds) and each candidate grid's margin over Force."""
     mean = statistics.mean
     parts = []
     for humans in HUMANS:
         force = [r for r in rows if r["method"] == "force" and r["humans"] == humans]
-        force_cr, force_rt = mean(r["collision_rate"] for r in force), mean(r["nav_time_s"] for r in force)
+        force_cr, force_rt = mean(r["collision_rate"] for r in force), mean_rt(force)
         level = force_cr + FORCE_CR_MARGIN
         lines = [
-            f"### {humans} humans: Force CR {force_cr:.3f}, RT {force_rt:.2f} s; level CR ≤ {level:.3f}",
+            f"### {humans} humans: Force CR {force_cr:.3f}, RT {'—' if force_rt is None else f'{force_rt:.2f}'} s; level CR ≤ {level:.3f}",
             "",
             "| mode | k | CR (mean; per seed) | RT [s] | fallback share |",
             "|---|---:|---|---:|---:|",
@@ -63,14 +69,15 @@ def curve_tables(rows: list[dict[str, Any]]) -> str:
             points = {}
             for k in FINE_K:
                 mine = [r for r in rows if r["method"] == method and r["humans"] == humans and r["k"] == k]
-                cr, rt = mean(r["collision_rate"] for r in mine), mean(r["nav_time_s"] for r in mine)
+                cr, rt = mean(r["collision_rate"] for r in mine), mean_rt(mine)
                 points[k] = (cr, rt)
                 per_seed = ", ".join(f"{r['collision_rate']:.3f}" for r in mine)
-                lines.append(f"| {method} | {k:+.2f} | {cr:.3f} ({per_seed}) | {rt:.2f} | {mean(r['fallback_share'] for r in mine):.2f} |")
+                rt_text = "—" if rt is None else f"{rt:.2f}"
+                lines.append(f"| {method} | {k:+.2f} | {cr:.3f} ({per_seed}) | {rt_text} | {mean(r['fallback_share'] for r in mine):.2f} |")
             for name, ks in CANDIDATE_GRIDS.items():
-                within = [points[k][1] for k in ks if points[k][0] <= level + 1e-9]
+                within = [rt for k in ks for cr, rt in [points[k]] if rt is not None and cr <= level + 1e-9]
                 best = min(within) if within else None
-                margin = "—" if best is None else f"{best:.2f} s, {force_rt - best:.2f} s below Force"
+                margin = "—" if best is None or force_rt is None else f"{best:.2f} s, {force_rt - best:.2f} s below Force"
                 margins.append(f"- {method}, grid {name}: lowest RT at CR ≤ {level:.3f}: {margin}")
         parts.append("\n".join([*lines, "", *margins]))
     return "\n\n".join(parts)
@@ -91,7 +98,8 @@ def main() -> None:
     header = (
         "# The default LDM's k grid: calibration\n\n"
         f"Training seeds {', '.join(map(str, seeds))} of `{args.run}`; {args.episodes} circle-crossing episodes per cell from "
-        f"seed {CALIBRATION_SEED}. Made by `python reports/calibration/ldm_k_grid.py --run {args.run} --out {args.out}`.\n\n"
+        f"seed {CALIBRATION_SEED}. Made by `python reports/calibration/ldm_k_grid.py --run {args.run} --seeds {args.seeds} "
+        f"--episodes {args.episodes} --out {args.out}`.\n\n"
     )
     args.out.write_text(header + curve_tables(rows) + "\n")
     args.out.with_suffix(".json").write_text(json.dumps(rows, indent=1, default=str) + "\n")
