@@ -16,7 +16,6 @@ gymnasium = pytest.importorskip("gymnasium")
 
 from gymnasium.utils.env_checker import check_env  # noqa: E402
 
-import crowdlens.gym  # noqa: E402,F401
 from crowdlens.gym import CrowdNavEnv  # noqa: E402
 
 

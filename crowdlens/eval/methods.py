@@ -147,7 +147,6 @@ class CQLLDM(MethodSpec):
     """CQL with the LDM risk detector (eq. 9): the fallback acts when G(h, π(s)) ≥ δ = m + kσ."""
 
     name: ClassVar[str] = "cql-ldm"
-    relative_cost: ClassVar[float] = 1.0
     needs: ClassVar[tuple[Role, ...]] = ("policy", "ldm")
     k: float = -0.5
     """δ = m + kσ with m, σ the mean and std of E over the flow's training pairs [P Table I: −0.5]."""
@@ -190,7 +189,6 @@ class CQLLDMFilter(CQLLDM):
     fallback acts only when no action qualifies (not in the paper; [LDM2]'s run-time use)."""
 
     name: ClassVar[str] = "cql-ldm-filter"
-    relative_cost: ClassVar[float] = 1.0
 
     def controller(self, models: Models, sim: SimConfig, *, keep_latents: bool = False) -> Controller:
         from crowdlens.eval.controllers import LDMFilter, LearnedController
