@@ -27,16 +27,21 @@ from crowdlens.eval.methods import CQLLDM, CheckpointPaths, CQLLDMFilter, Force
 from crowdlens.experiments.summary import summary_by_run
 from crowdlens.experiments.sweep import grid, run_sweep
 from crowdlens.protocol.cells import HUMAN_COUNTS as HUMANS
+from crowdlens.provenance import atomic_write_bytes
 from crowdlens.report.tradeoff import FORCE_CR_MARGIN
 
 FINE_K = (0.75, 1.0, 1.25, 1.5, 1.75, 2.0, 2.25)
 CANDIDATE_GRIDS = {"0.5 steps (1.0, 1.5, 2.0)": (1.0, 1.5, 2.0), "0.25 steps (1.0 … 2.0)": (1.0, 1.25, 1.5, 1.75, 2.0)}
 
 
-def evaluate_seed(run: Path, seed: int, episodes: int, out: Path) -> list[dict[str, Any]]:
-    """Summary rows of the fine grid and Force for one training seed's models."""
+def seed_paths(run: Path, seed: int) -> CheckpointPaths:
+    """The SARL policy and default LDM of one training seed of a reproduce run."""
     models = run / "models" / f"s{seed}"
-    paths = CheckpointPaths(policy=models / "sarl" / "policy.safetensors", ldm=models / "sarl-ldm" / "ldm.safetensors")
+    return CheckpointPaths(policy=models / "sarl" / "policy.safetensors", ldm=models / "sarl-ldm" / "ldm.safetensors")
+
+
+def evaluate_seed(paths: CheckpointPaths, seed: int, episodes: int, out: Path) -> list[dict[str, Any]]:
+    """Summary rows of the fine grid and Force for one training seed's models."""
     methods = [spec(k=k) for spec in (CQLLDM, CQLLDMFilter) for k in FINE_K] + [Force()]
     cells = grid(EvalConfig(episodes=episodes, seed=CALIBRATION_SEED, record="none"), methods=methods, scenarios=["circle"], humans=HUMANS)
     run_sweep(cells, paths, out, backend=Backend(workers=2))
@@ -90,19 +95,26 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=500)
     parser.add_argument("--out", type=Path, required=True, help="Markdown file; the rows go beside it as .json")
     args = parser.parse_args()
-    seeds = [int(s) for s in args.seeds.split(",")]
+    try:
+        seeds = [int(s) for s in args.seeds.split(",")]
+    except ValueError:
+        parser.error(f"--seeds must be comma-separated integers, got {args.seeds!r}")
+    paths = {seed: seed_paths(args.run, seed) for seed in seeds}
+    missing = [str(path) for p in paths.values() for path in (p.policy, p.ldm) if path is None or not path.is_file()]
+    if missing:
+        parser.error(f"{missing[0]} does not exist: --run must be a `crowdlens reproduce` run with models for every --seeds entry")
     rows: list[dict[str, Any]] = []
     with tempfile.TemporaryDirectory() as tmp:
         for seed in seeds:
-            rows += evaluate_seed(args.run, seed, args.episodes, Path(tmp) / f"s{seed}")
+            rows += evaluate_seed(paths[seed], seed, args.episodes, Path(tmp) / f"s{seed}")
     header = (
         "# The default LDM's k grid: calibration\n\n"
         f"Training seeds {', '.join(map(str, seeds))} of `{args.run}`; {args.episodes} circle-crossing episodes per cell from "
         f"seed {CALIBRATION_SEED}. Made by `python reports/calibration/ldm_k_grid.py --run {args.run} --seeds {args.seeds} "
         f"--episodes {args.episodes} --out {args.out}`.\n\n"
     )
-    args.out.write_text(header + curve_tables(rows) + "\n")
-    args.out.with_suffix(".json").write_text(json.dumps(rows, indent=1, default=str) + "\n")
+    atomic_write_bytes(args.out, (header + curve_tables(rows) + "\n").encode())
+    atomic_write_bytes(args.out.with_suffix(".json"), (json.dumps(rows, indent=1, default=str) + "\n").encode())
 
 
 if __name__ == "__main__":
