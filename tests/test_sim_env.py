@@ -53,6 +53,30 @@ def test_quantizer_maps_each_action_to_itself_and_snaps_to_nearest():
     assert quantize_velocities(np.array([0.01, -0.02]), 1.0) == 0
 
 
+def _nearest_over_whole_table(velocities: np.ndarray, v_pref: np.ndarray | float) -> np.ndarray:
+    scale = np.asarray(v_pref, dtype=np.float64)[..., None, None]
+    return np.argmin(np.sum((velocities[..., None, :] - unit_action_table() * scale) ** 2, axis=-1), axis=-1)
+
+
+def test_quantizer_equals_the_argmin_over_all_81_actions_ties_included():
+    rng = np.random.default_rng(7)
+    velocities = rng.normal(size=(200_000, 2)) * rng.uniform(0.0, 1.6, size=(200_000, 1))
+    v_pref = rng.uniform(0.5, 1.5, size=200_000)
+    np.testing.assert_array_equal(quantize_velocities(velocities, v_pref), _nearest_over_whole_table(velocities, v_pref))
+    # Exact ties and edges: every heading and every bisector between two, at every speed, halfway
+    # between speeds, below the slowest, zero, subnormal and beyond v_pref; and a zero v_pref
+    # (all 81 actions at the origin: the lowest index, stop, wins).
+    angles = np.concatenate([np.arange(16) * np.pi / 8, np.arange(16) * np.pi / 8 + np.pi / 16])
+    fractions = unit_action_table()[1:6, 0]
+    speeds = np.concatenate([fractions, (fractions[1:] + fractions[:-1]) / 2, [fractions[0] / 2, 0.0, 1e-310, 2.0]])
+    a, s = np.meshgrid(angles, speeds)
+    edges = np.stack([s * np.cos(a), s * np.sin(a)], axis=-1).reshape(-1, 2)
+    for scale in (1.0, 0.7, 0.0):
+        np.testing.assert_array_equal(quantize_velocities(edges, scale), _nearest_over_whole_table(edges, scale))
+    # Batched shapes (episodes, humans, 2) keep their leading axes.
+    assert quantize_velocities(velocities[:24].reshape(3, 8, 2), v_pref[:24].reshape(3, 8)).shape == (3, 8)
+
+
 # ----------------------------------------------------------------------------- observation
 
 

@@ -16,7 +16,9 @@ N_HEADINGS = 16
 
 SPEED_FRACTIONS: NDArray[np.float64] = (np.exp((np.arange(N_SPEEDS) + 1) / N_SPEEDS) - 1.0) / (np.e - 1.0)
 """The five speeds as fractions of v_pref: 0.128851, 0.286231, 0.478454, 0.713236, 1.0."""
-HEADINGS: NDArray[np.float64] = np.arange(N_HEADINGS, dtype=np.float64) * (2.0 * np.pi / N_HEADINGS)
+HEADING_STEP = 2.0 * np.pi / N_HEADINGS
+"""Angle between neighbouring headings (rad)."""
+HEADINGS: NDArray[np.float64] = np.arange(N_HEADINGS, dtype=np.float64) * HEADING_STEP
 
 
 def unit_action_table() -> NDArray[np.float64]:
@@ -38,13 +40,32 @@ def action_velocities(actions: NDArray[np.integer], v_pref: NDArray[np.floating]
 def quantize_velocities(velocities: NDArray[np.floating], v_pref: NDArray[np.floating] | float) -> NDArray[np.int64]:
     """Index (…,) of the action nearest (Euclidean, in velocity space) to each velocity (…, 2).
 
-    Speeds are scaled by each agent's v_pref, so the table is the agent's own action set.
+    Speeds are scaled by each agent's v_pref, so the table is the agent's own action set. Ties go
+    to the lowest index, as ``argmin`` over the whole table would give them.
+
+    Only 11 of the 81 actions can be nearest: stop and the five speeds of the two headings that
+    bracket the velocity's direction. For a speed s on a ray at angle gap φ from a velocity of
+    norm r, the squared distance r² + s² − 2rs·cos φ grows with |φ|, so for every speed the
+    angularly closest ray wins; bracketing with two rays keeps that ray even when ``arctan2``
+    rounds a direction that lies exactly on a ray into the bin below. The candidates' distances
+    are computed with the same arithmetic as the full table's, so the result is the full
+    table's argmin, bit for bit, in a tenth of the time.
     """
     velocities = np.asarray(velocities, dtype=np.float64)
-    scale = np.asarray(v_pref, dtype=np.float64)[..., None, None]
-    table = _UNIT_TABLE * scale  # (…, 81, 2)
-    dist2 = np.sum((velocities[..., None, :] - table) ** 2, axis=-1)  # (…, 81)
-    nearest: NDArray[np.int64] = np.argmin(dist2, axis=-1)
+    scale = np.asarray(v_pref, dtype=np.float64)[..., None]
+    vx, vy = velocities[..., 0, None], velocities[..., 1, None]
+    heading = np.mod(np.arctan2(vy[..., 0], vx[..., 0]), 2.0 * np.pi)
+    lower = np.floor(heading / HEADING_STEP).astype(np.int64) % N_HEADINGS  # (…,)
+    upper = (lower + 1) % N_HEADINGS
+    # Ascending indices (stop, then the lower-numbered heading), so argmin's first-of-ties is the table's.
+    first, second = np.minimum(lower, upper)[..., None], np.maximum(lower, upper)[..., None]
+    speeds = np.arange(N_SPEEDS)
+    zeros = np.zeros(lower.shape + (1,), dtype=np.int64)
+    candidates = np.concatenate([zeros, 1 + N_SPEEDS * first + speeds, 1 + N_SPEEDS * second + speeds], axis=-1)  # (…, 11)
+    # dx² + dy² is what a sum of squares over the last axis of length 2 computes, bit for bit.
+    dx = vx - _UNIT_TABLE[candidates, 0] * scale
+    dy = vy - _UNIT_TABLE[candidates, 1] * scale
+    nearest: NDArray[np.int64] = np.take_along_axis(candidates, np.argmin(dx * dx + dy * dy, axis=-1)[..., None], axis=-1)[..., 0]
     return nearest
 
 
