@@ -430,8 +430,10 @@ def _csv(text: str, cast: Callable[[str], Any], option: str) -> list[Any]:
     return values
 
 
-def _eval_config(sim: Any, episodes: int | None, seed: int | None, record: RecordChoice | None, steps: bool, latents: bool) -> EvalConfig:
-    changes = {"episodes": episodes, "seed": seed, "record": record.value if record else None}
+def _eval_config(
+    sim: Any, episodes: int | None, seed: int | None, record: RecordChoice | None, steps: bool, latents: bool, ct_samples: int | None
+) -> EvalConfig:
+    changes = {"episodes": episodes, "seed": seed, "record": record.value if record else None, "ct_samples": ct_samples}
     if steps:
         changes["save_steps"] = True
     if latents:
@@ -478,6 +480,9 @@ RecordOpt = Annotated[
 ]
 StepsOpt = Annotated[bool, typer.Option("--steps", help="Also write steps.parquet (G, δ, novelty, controller per step).")]
 LatentsOpt = Annotated[bool, typer.Option("--latents", help="Also write the latents and trajectories of recorded episodes.")]
+CTSamplesOpt = Annotated[
+    int | None, typer.Option(min=0, help="States per episode timed at batch 1 for CT (0: no timing)" + _default(EvalConfig, "ct_samples"))
+]
 
 
 CalibrationOpt = Annotated[
@@ -525,6 +530,7 @@ def evaluate(
     record: RecordOpt = None,
     steps: StepsOpt = False,
     latents: LatentsOpt = False,
+    ct_samples: CTSamplesOpt = None,
     preset: PresetOpt = PresetName.paper,
     robot_visible: VisibleOpt = None,
     human_quantization: QuantizationOpt = None,
@@ -542,7 +548,9 @@ def evaluate(
     paths = _paths(policy, ldm, ensemble, needs=method_class(method.value).needs)
     if calibration_file is not None:
         spec = _calibrated(calibration_file, method.value, paths, thresholds)
-    cfg = _eval_config(_sim(preset, scenario, humans, robot_visible, human_quantization), episodes, seed, record, steps, latents)
+    cfg = _eval_config(
+        _sim(preset, scenario, humans, robot_visible, human_quantization), episodes, seed, record, steps, latents, ct_samples
+    )
     with progress_bar(f"evaluate {spec.name} on {cfg.sim.scenario} × {cfg.sim.n_humans}", cfg.episodes) as advance:
         outcome = run_evaluation(spec, cfg, paths, out, on_episode_end=advance, calibration=calibration_file)
     if json_output:
@@ -597,6 +605,7 @@ def sweep(
     ensemble: EnsembleOpt = None,
     record: RecordOpt = None,
     steps: StepsOpt = False,
+    ct_samples: CTSamplesOpt = None,
     preset: PresetOpt = PresetName.paper,
     robot_visible: VisibleOpt = None,
     human_quantization: QuantizationOpt = None,
@@ -645,7 +654,7 @@ def sweep(
         spec = apply_calibration(cal, cal.method.name, paths)
         specs.append(spec)
         calibrated[spec] = path
-    base = _eval_config(_sim(preset, None, None, robot_visible, human_quantization), episodes, seed, record, steps, False)
+    base = _eval_config(_sim(preset, None, None, robot_visible, human_quantization), episodes, seed, record, steps, False, ct_samples)
     cells = grid(base, methods=specs, scenarios=scenario_list, humans=human_list, calibrations=calibrated)
     with (
         _resumable(f"the finished cells in {out} are kept: rerun the same command to continue"),

@@ -48,9 +48,10 @@ class PipelineConfig:
     target_cr: float = 0.04
     """The calibrated detectors' collision rate on the calibration episodes: at most this (the
     shipped models' target, a point below Table I's 0.05)."""
-    eval: EvalConfig = field(default_factory=lambda: EvalConfig(record="failures"))
+    eval: EvalConfig = field(default_factory=lambda: EvalConfig(record="failures", ct_samples=1))
     """Settings of every evaluation cell (the cells' scenario and crowd size replace ``eval.sim``'s;
-    the Table III cells always record every episode with latents and steps)."""
+    the Table III cells always record every episode with latents and steps). One timed decision
+    per episode gives each cell's CT 500 samples and took 21 % of the evaluation time at 4 [MEAS]."""
 
     def __post_init__(self) -> None:
         if self.training_seeds < 1:

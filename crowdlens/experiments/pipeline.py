@@ -410,6 +410,8 @@ class Pipeline:
                 command += f" --novelty-quantile {cell.method.novelty_quantile}"
             job = EvaluateJob(cell.method, cfg, paths, out)
         command += f" --record {cfg.record}" + (" --latents --steps" if table3 else "")
+        if cfg.ct_samples != EvalConfig().ct_samples:
+            command += f" --ct-samples {cfg.ct_samples}"
         return Task(f"evaluate {out.name}", out, command, job, deps=deps, cpus=cfg.threads)
 
     def _producer(self, model: Path) -> str:
