@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from crowdlens.sim.geometry import time_to_collision
+from crowdlens.sim.geometry import dot2, time_to_collision
 from crowdlens.sim.observe import JointObservation
 from crowdlens.sim.social_force import lookahead_filter, nearest_safe_candidate
 
@@ -19,6 +19,14 @@ def test_time_to_collision_known_answers():
     assert ttc[2] == 0.0  # already overlapping
     assert ttc[3] == np.inf  # no relative motion
     assert ttc[4] == np.inf  # passes 3 m to the side, radii 1 m
+
+
+def test_dot2_is_the_two_term_sum_bit_for_bit():
+    rng = np.random.default_rng(3)
+    x, y = rng.normal(size=(2, 500, 82, 8, 2)) * rng.uniform(0.0, 1e3, size=(2, 500, 82, 8, 1))
+    np.testing.assert_array_equal(dot2(x, y), np.sum(x * y, axis=-1))
+    # on a non-contiguous view too (the look-ahead passes broadcast slices)
+    np.testing.assert_array_equal(dot2(x[:, ::3], y[:, ::3]), np.sum(x[:, ::3] * y[:, ::3], axis=-1))
 
 
 def _observation(human_xy: tuple[float, float], human_v: tuple[float, float]) -> JointObservation:

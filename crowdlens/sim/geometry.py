@@ -6,6 +6,16 @@ import numpy as np
 from numpy.typing import NDArray
 
 
+def dot2(x: NDArray[np.float64], y: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Dot products (…,) of 2-vectors (…, 2): x₀y₀ + x₁y₁.
+
+    The same bits as ``np.sum(x * y, axis=-1)`` (a reduction over two terms adds them in this
+    order), without a reduction's per-call overhead, which dominates on short last axes.
+    """
+    out: NDArray[np.float64] = x[..., 0] * y[..., 0] + x[..., 1] * y[..., 1]
+    return out
+
+
 def time_to_collision(
     rel_position: NDArray[np.floating], rel_velocity: NDArray[np.floating], radius_sum: NDArray[np.floating] | float
 ) -> NDArray[np.float64]:
@@ -17,9 +27,9 @@ def time_to_collision(
         radius_sum: (…,) sum of the radii (m).
     """
     p, v = np.asarray(rel_position, dtype=np.float64), np.asarray(rel_velocity, dtype=np.float64)
-    c = np.sum(p * p, axis=-1) - np.asarray(radius_sum, dtype=np.float64) ** 2  # > 0: apart now
-    b = np.sum(p * v, axis=-1)  # < 0: closing
-    a = np.sum(v * v, axis=-1)
+    c = dot2(p, p) - np.asarray(radius_sum, dtype=np.float64) ** 2  # > 0: apart now
+    b = dot2(p, v)  # < 0: closing
+    a = dot2(v, v)
     disc = b * b - a * c
     with np.errstate(divide="ignore", invalid="ignore"):
         t = (-b - np.sqrt(np.maximum(disc, 0.0))) / a

@@ -24,7 +24,7 @@ from numpy.typing import NDArray
 
 from crowdlens.config import SocialForceParams
 from crowdlens.sim.actions import unit_action_table
-from crowdlens.sim.geometry import time_to_collision
+from crowdlens.sim.geometry import dot2, time_to_collision
 from crowdlens.sim.observe import JointObservation, goal, position, radius, v_pref, velocity
 
 _UNIT_ACTIONS = unit_action_table()  # (81, 2), v_pref = 1
@@ -119,7 +119,8 @@ def nearest_safe_candidate(
     ttc = np.where(human_mask[:, None], time_to_collision(rel_position[:, None], rel_velocity, radius_sum[:, None]), np.inf)
     first_contact = ttc.min(axis=2)  # (b, K)
     safe = first_contact >= horizon
-    deviation = np.sum((candidates - preferred[:, None]) ** 2, axis=-1)  # (b, K); 0 for the preferred one
+    offset = candidates - preferred[:, None]
+    deviation = dot2(offset, offset)  # (b, K); 0 for the preferred one
     # Safe candidates rank by deviation; if none is safe, the latest contact wins (deviation breaks ties).
     cost = np.where(safe, deviation, np.inf)
     best = np.argmin(cost, axis=1)
