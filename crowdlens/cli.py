@@ -1048,6 +1048,12 @@ def train_ensemble_command(
     members: Annotated[int | None, typer.Option(min=2, help="Ensemble size" + _default(TrainSettings, "ensemble_members"))] = None,
     encoder: EncoderOpt = None,
     seed: Annotated[int | None, typer.Option(min=0, help="Member k uses seed + k" + _default(TrainSettings, "ensemble_seed"))] = None,
+    policy: Annotated[
+        str | None,
+        typer.Option(
+            help="A trained policy (same dataset, encoder and --set options) to take as member 0; the other members train with seed + k."
+        ),
+    ] = None,
     set_: SetOpt = None,
     resume: ResumeOpt = False,
     overwrite: OverwriteOpt = False,
@@ -1066,6 +1072,8 @@ def train_ensemble_command(
     from crowdlens.config import CQLConfig
 
     chosen = _seed_list_options(seeds, seed, resume, tensorboard, backend, address, workers)
+    if seeds is not None and policy is not None:
+        raise typer.BadParameter("one policy cannot be member 0 of several ensembles; drop --policy or --seeds", param_hint="--policy")
     s = _settings(encoder, None, threads, ensemble_seed=seed, ensemble_members=members)
     if seeds is not None:
         _train_seeds(
@@ -1082,6 +1090,7 @@ def train_ensemble_command(
             encoder=s.encoder,
             seed=s.ensemble_seed,
             members=s.ensemble_members,
+            first_member=policy,
             out_dir=out,
             resume=resume,
             threads=s.threads,

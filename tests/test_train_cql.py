@@ -14,6 +14,7 @@ from fakes import synthetic_transitions
 
 from crowdlens.config import CQLConfig
 from crowdlens.data.transitions import TransitionArrays
+from crowdlens.errors import CrowdlensError
 from crowdlens.train.artifacts import load_ensemble, load_policy
 from crowdlens.train.checkpoint import METADATA_KEY, read_checkpoint
 from crowdlens.train.cql import cql_loss, train_ensemble, train_policy
@@ -143,7 +144,6 @@ def test_resume_equals_uninterrupted(tmp_path: Path) -> None:
 
 
 def test_resume_refuses_state_of_another_run(tmp_path: Path) -> None:
-    from crowdlens.errors import CrowdlensError
 
     data = synthetic_transitions(10, max_steps=20, seed=3)
     with pytest.raises(Interrupt):
@@ -162,8 +162,6 @@ def test_resume_never_follows_a_path_or_unpickles(tmp_path: Path) -> None:
 
     from safetensors import safe_open
     from safetensors.torch import save_file
-
-    from crowdlens.errors import CrowdlensError
 
     data = synthetic_transitions(10, max_steps=20, seed=3)
     with pytest.raises(Interrupt):
@@ -204,6 +202,34 @@ def test_ensemble_members_are_the_policies_of_their_seeds(tmp_path: Path) -> Non
     # A rerun is deterministic: the same file.
     again = train_ensemble(data, cfg, encoder="sarl", seed=7, members=2, out_dir=tmp_path / "again", dataset_hashes={}, **QUIET)
     assert again.sha256 == result.sha256
+
+
+def test_an_ensemble_takes_a_trained_policy_as_member_0_and_trains_the_rest(tmp_path: Path) -> None:
+    data = synthetic_transitions(10, max_steps=20, seed=5)
+    cfg = dataclasses.replace(TINY, n_steps=20)
+    hashes = {"d.mcap": "ab" * 32}
+    policy = train_policy(data, cfg, encoder="sarl", seed=3, out_dir=tmp_path / "policy", dataset_hashes=hashes, **QUIET)
+    kw = {"encoder": "sarl", "members": 3, "dataset_hashes": hashes, **QUIET}
+    reused = train_ensemble(data, cfg, seed=7, out_dir=tmp_path / "reused", first_member=policy.checkpoint, **kw)
+    fresh = train_ensemble(data, cfg, seed=7, out_dir=tmp_path / "fresh", **{**kw, "members": 2})
+    ensemble = load_ensemble(reused.checkpoint)
+    assert ensemble.seeds == (3, 7, 8)
+    # Member 0 is the policy's weights as they are; members 1, 2 are what an ensemble of seeds 7, 8 trains.
+    ours, theirs, alone = (read_checkpoint(r.checkpoint).tensors for r in (reused, fresh, policy))
+    for name, tensor in alone.items():
+        assert torch.equal(ours[name.replace("q.", "member0.", 1)], tensor)
+    for k in (0, 1):
+        for name, tensor in theirs.items():
+            if name.startswith(f"member{k}."):
+                assert torch.equal(ours[name.replace(f"member{k}.", f"member{k + 1}.", 1)], tensor)
+    assert ensemble.meta.parents["member0"].sha256 == policy.sha256
+    # A policy trained otherwise is refused in one line: other hyperparameters, data or encoder.
+    with pytest.raises(CrowdlensError, match="other CQL hyperparameters"):
+        train_ensemble(data, dataclasses.replace(cfg, alpha=0.5), seed=7, out_dir=tmp_path / "a", first_member=policy.checkpoint, **kw)
+    with pytest.raises(CrowdlensError, match="other data"):
+        train_ensemble(data, cfg, seed=7, out_dir=tmp_path / "b", first_member=policy.checkpoint, **{**kw, "dataset_hashes": {}})
+    with pytest.raises(CrowdlensError, match="sarl policy, the ensemble is gcn"):
+        train_ensemble(data, cfg, seed=7, out_dir=tmp_path / "c", first_member=policy.checkpoint, **{**kw, "encoder": "gcn"})
 
 
 def test_ensemble_members_on_two_threads_equal_the_serial_ones(tmp_path: Path) -> None:

@@ -1,6 +1,9 @@
-"""``train policy|ensemble --seeds``: one training per seed as if alone, resumable, refusing finished seeds made otherwise."""
+"""``train policy|ensemble --seeds``: one training per seed as if alone, resumable, refusing finished seeds made otherwise;
+``train ensemble --policy`` and the protocol's ensembles, which reuse their seed's policy."""
 
 from __future__ import annotations
+
+import dataclasses
 
 import pytest
 import torch
@@ -8,7 +11,9 @@ from fakes import generate_cfg
 from typer.testing import CliRunner
 
 from crowdlens.cli import app
+from crowdlens.config import PipelineConfig
 from crowdlens.data.generate import generate_dataset
+from crowdlens.experiments.pipeline import Pipeline
 from crowdlens.train.checkpoint import read_checkpoint
 from crowdlens.train.loop import RESUME_DIR
 
@@ -69,3 +74,37 @@ def test_an_ensemble_seed_list(dataset, tmp_path):
     alone = ["train", "ensemble", "--dataset", str(dataset), "--members", "2", "--seed", "5", "--threads", "1"]
     assert runner.invoke(app, [*alone, "--out", str(tmp_path / "alone"), *TINY]).exit_code == 0
     assert _equal(_tensors(out / "s5" / "ensemble.safetensors"), _tensors(tmp_path / "alone" / "ensemble.safetensors"))
+
+
+def test_an_ensemble_reuses_a_policy_given_with_policy(dataset, tmp_path):
+    policy = tmp_path / "policy"
+    trained = runner.invoke(
+        app, ["train", "policy", "--dataset", str(dataset), "--seed", "2", "--threads", "1", "--out", str(policy), *TINY]
+    )
+    assert trained.exit_code == 0, trained.output
+    base = ["train", "ensemble", "--dataset", str(dataset), "--members", "2", "--policy", str(policy / "policy.safetensors")]
+    made = runner.invoke(app, [*base, "--seed", "9", "--threads", "1", "--out", str(tmp_path / "ens"), *TINY])
+    assert made.exit_code == 0, made.output
+    ours = _tensors(tmp_path / "ens" / "ensemble.safetensors")
+    assert all(torch.equal(ours[name.replace("q.", "member0.", 1)], t) for name, t in _tensors(policy / "policy.safetensors").items())
+    assert [m["seed"] for m in read_checkpoint(tmp_path / "ens" / "ensemble.safetensors").meta["members"]] == [2, 9]
+    # one policy cannot open several ensembles: refused in one line before any training
+    refused = runner.invoke(app, [*base, "--seeds", "9,20", "--out", str(tmp_path / "many"), *TINY])
+    assert refused.exit_code == 2 and "drop --policy or --seeds" in refused.stderr and not (tmp_path / "many").exists()
+
+
+def test_the_paper_protocols_ensembles_reuse_their_seeds_policy_and_share_no_member(tmp_path):
+    tasks = {task.name: task for task in Pipeline(PipelineConfig(), tmp_path).tasks()}
+    members = []
+    for seed in range(3):
+        ensemble = tasks[f"train sarl ensemble s{seed}"]
+        assert f"train sarl policy s{seed}" in ensemble.deps
+        assert f"--policy {tmp_path / 'models' / f's{seed}' / 'sarl' / 'policy.safetensors'}" in ensemble.command
+        first = int(ensemble.command.split("--seed ")[1].split()[0])
+        members.append({("policy", seed), *(("member", first + k) for k in range(3))})  # the policy + 3 trained
+    assert all(len(a & b) == 0 for i, a in enumerate(members) for b in members[i + 1 :])
+    assert sorted(m for group in members for kind, m in group if kind == "member") == list(range(100, 109))
+    # without reuse every member trains: 4 per ensemble, still disjoint
+    fresh = Pipeline(dataclasses.replace(PipelineConfig(), ensemble_reuses_policy=False), tmp_path / "fresh").tasks()
+    commands = [t.command for t in fresh if t.name.startswith("train sarl ensemble")]
+    assert [int(c.split("--seed ")[1].split()[0]) for c in commands] == [100, 104, 108] and not any("--policy" in c for c in commands)

@@ -36,9 +36,16 @@ class PipelineConfig:
     "paper setting" rows, the k sweeps of Figs. 4–5 and the ablation (only when a cell needs it)."""
     train: TrainSettings = field(default_factory=TrainSettings)
     """Encoder-independent training settings (seeds, ensemble size, threads)."""
+    ensemble_reuses_policy: bool = True
+    """Each training seed's ensemble takes that seed's policy as member 0 and trains the other
+    ``train.ensemble_members`` − 1 (``crowdlens train ensemble --policy``). Every member is an
+    independent draw of the same CQL training, so the ensemble is a fair one, and the policy is
+    not trained twice: a quarter of the ensemble's training time, ≈ 150 s of one core per seed
+    [MEAS]. False trains every member afresh."""
     training_seeds: int = 3
     """Every learned model is trained with this many seeds: ``train.seed + i`` for i < training_seeds
-    (ensemble i: members from ``train.ensemble_seed + i·ensemble_members``), and every learned cell
+    (ensemble i: the policy of seed i and trained members from ``train.ensemble_seed + i·(ensemble_members − 1)``,
+    or ``+ i·ensemble_members`` without ``ensemble_reuses_policy``), and every learned cell
     is evaluated once per seed; the report shows the mean ± std over the seeds."""
     detectors: DetectorConfig | None = field(default_factory=DetectorConfig)
     """The detector benchmark of each seed's SARL models (``crowdlens detectors``); None skips it."""

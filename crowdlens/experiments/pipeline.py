@@ -248,9 +248,10 @@ class Pipeline:
         return self.root / "models" / f"s{seed}" / "calibration" / f"{name}.json"
 
     def ensemble_seed(self, seed: int) -> int:
-        """The first member seed of training seed ``seed``'s ensemble (members never share a seed)."""
+        """The first trained member seed of training seed ``seed``'s ensemble (members never share a seed)."""
         train = self.cfg.train
-        return train.ensemble_seed + (seed - train.seed) * train.ensemble_members
+        trained = train.ensemble_members - self.cfg.ensemble_reuses_policy
+        return train.ensemble_seed + (seed - train.seed) * trained
 
     def cell_dir(self, cell: Cell, seed: int) -> Path:
         """``eval/<cell>_s<seed>`` for a learned cell, ``eval/<cell>`` for a rule-based one."""
@@ -324,8 +325,14 @@ class Pipeline:
                 f"crowdlens train ensemble --members {train.ensemble_members} --dataset {data} --encoder {enc} "
                 f"--seed {first} --out {out.parent}{cql_set}{threads}"
             )
-            job = TrainJob("ensemble", (data,), out.parent, cfg.cql, settings, first)
-            tasks.append(Task(f"train {enc} ensemble {tag}", out, command, job, deps=("generate",), cpus=cpus))
+            policy: Path | None = None
+            deps: tuple[str, ...] = ("generate",)
+            if cfg.ensemble_reuses_policy:
+                policy = self.model(seed, enc, "policy")
+                command += f" --policy {policy}"
+                deps += (f"train {enc} policy {tag}",)
+            job = TrainJob("ensemble", (data,), out.parent, cfg.cql, settings, first, policy=policy)
+            tasks.append(Task(f"train {enc} ensemble {tag}", out, command, job, deps=deps, cpus=cpus))
         for encoder, variants in self.ldm_variants.items():
             policy, flow = self.model(seed, encoder, "policy"), self.model(seed, f"{encoder}-flow", "flow")
             command = f"crowdlens train flow --policy {policy} --dataset {data} --seed {seed} --out {flow.parent}{flow_set}{threads}"

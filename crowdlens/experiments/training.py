@@ -38,7 +38,10 @@ SeedKind = Literal["policy", "ensemble"]
 
 @dataclass(frozen=True, slots=True)
 class TrainJob:
-    """One training: ``policy``, ``ensemble``, ``flow`` or ``ldm`` into ``out_dir`` (resumable)."""
+    """One training: ``policy``, ``ensemble``, ``flow`` or ``ldm`` into ``out_dir`` (resumable).
+
+    ``policy`` is the policy a flow or LDM is built on, or the one an ensemble reuses as member 0.
+    """
 
     kind: str
     datasets: tuple[Path, ...]
@@ -64,7 +67,8 @@ class TrainJob:
             train_policy(dataset.transitions, self.cfg, encoder=self.settings.encoder, **kw)
         elif self.kind == "ensemble":
             assert isinstance(self.cfg, CQLConfig)
-            train_ensemble(dataset.transitions, self.cfg, encoder=self.settings.encoder, members=self.settings.ensemble_members, **kw)
+            members = self.settings.ensemble_members
+            train_ensemble(dataset.transitions, self.cfg, encoder=self.settings.encoder, members=members, first_member=self.policy, **kw)
         elif self.kind == "flow":
             assert isinstance(self.cfg, FlowConfig) and self.policy is not None
             train_flow(self.policy, dataset.transitions, self.cfg, **kw)

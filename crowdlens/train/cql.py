@@ -33,14 +33,15 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from crowdlens.config import CQLConfig, EncoderKind
+from crowdlens.config import CQLConfig, EncoderKind, config_hash
 from crowdlens.data.transitions import TransitionArrays
+from crowdlens.errors import CrowdlensError
 from crowdlens.models.build import build_q_network
 from crowdlens.models.ensemble import ensemble_choice
 from crowdlens.models.inputs import HUMAN_DIM
 from crowdlens.models.q_network import QNetwork
 from crowdlens.sim.observe import SELF_DIM
-from crowdlens.train.artifacts import Member, ModelDims
+from crowdlens.train.artifacts import LoadedPolicy, Member, ModelDims, load_policy, parent_of
 from crowdlens.train.checkpoint import load_module_tensors, module_tensors
 from crowdlens.train.features import (
     CHUNK_SIZE,
@@ -381,34 +382,43 @@ def train_ensemble(
     members: int,
     out_dir: str | Path,
     dataset_hashes: Mapping[str, str],
+    first_member: str | Path | None = None,
     resume: bool = False,
     progress: bool = True,
     sinks: Sequence[MetricSink] = (),
     threads: int | None = None,
 ) -> TrainResult:
-    """Train ``members`` policies with seeds seed + 0 … seed + members − 1 into ``ensemble.safetensors``.
+    """Train an ensemble of ``members`` policies into ``ensemble.safetensors``.
 
-    The members train together (``CQLTraining``); member k is the policy ``train_policy`` trains
-    with seed + k. The checkpoint holds their weights under the prefixes ``member<k>.`` and the
-    quantiles of the ensemble's novelty over the training states (ESM-NE thresholds).
+    The trained members use seeds seed, seed + 1, …; they train together (``CQLTraining``) and
+    member k is the policy ``train_policy`` trains with its seed. With ``first_member`` (a policy
+    checkpoint trained on the same data with the same encoder and hyperparameters) that policy
+    is member 0 as it is and only the other ``members`` − 1 train: each member is an independent
+    draw of the same training either way, and the trained policy is not trained twice. The
+    checkpoint holds the weights under the prefixes ``member<k>.``, the reused policy as its
+    ``member0`` parent, and the quantiles of the ensemble's novelty over the training states
+    (ESM-NE thresholds).
 
     Args:
         members: ensemble size (the paper: 4).
+        first_member: a trained policy to use as member 0, or None.
         other arguments: as in ``train_policy``.
 
     Raises:
-        CrowdlensError: bad dataset or resume state.
-        ValueError: ``members`` < 1.
+        CrowdlensError: bad dataset or resume state, or a ``first_member`` trained otherwise.
+        ValueError: ``members`` < 1, or < 2 with ``first_member``.
     """
-    if members < 1:
-        raise ValueError("an ensemble needs at least one member")
-    seeds = [seed + k for k in range(members)]
+    if members < (2 if first_member is not None else 1):
+        raise ValueError("an ensemble needs at least one member to train")
+    reused = None if first_member is None else _reusable_policy(first_member, cfg, encoder, dataset_hashes)
+    seeds = [seed + k for k in range(members - (reused is not None))]
     run = TrainingRun(
         kind="ensemble",
         out_dir=out_dir,
         config=cfg,
         seed=seed,
         datasets=dataset_hashes,
+        parents={} if reused is None else {"member0": parent_of(reused.checkpoint)},
         resume=resume,
         progress=progress,
         sinks=sinks,
@@ -424,6 +434,10 @@ def train_ensemble(
         with torch_threads(1), CQLTraining(data, cfg, encoder=encoder, seeds=seeds, timer=run.timer, workers=run.threads) as algo:
             steps = run.fit(algo, Schedule(cfg.n_steps, cfg.log_every, cfg.checkpoint_every))
         nets = [net.eval() for net in algo.nets]
+        member_seeds = list(seeds)
+        if reused is not None:
+            nets.insert(0, reused.net)
+            member_seeds.insert(0, reused.meta.seed)
         with run.phase("final_eval"):
             per_member = [final_diagnostics(net, data) for net in nets]
             novelty = dataset_novelty(nets, data).numpy()
@@ -434,10 +448,27 @@ def train_ensemble(
             steps=steps,
             dataset_episode_seeds=episode_ranges(data.episode),
             final_metrics={**run.log.last, **final},
-            members=tuple(Member(seed=s, final_metrics=m) for s, m in zip(seeds, per_member, strict=True)),
+            members=tuple(Member(seed=s, final_metrics=m) for s, m in zip(member_seeds, per_member, strict=True)),
             novelty_quantiles=quantiles,
         )
         tensors: dict[str, Tensor] = {}
         for k, net in enumerate(nets):
             tensors.update(module_tensors(net, f"member{k}."))
         return run.finish(tensors, meta, summary_keys=("final/agreement", "final/q_data"))
+
+
+def _reusable_policy(path: str | Path, cfg: CQLConfig, encoder: str, dataset_hashes: Mapping[str, str]) -> LoadedPolicy:
+    """The policy at ``path`` if it is what this ensemble would train (encoder, hyperparameters, data).
+
+    Raises:
+        CrowdlensError: it was trained otherwise.
+    """
+    policy = load_policy(path)
+    where = policy.checkpoint.path
+    if policy.encoder != encoder:
+        raise CrowdlensError(f"{where} is a {policy.encoder} policy, the ensemble is {encoder}; give a {encoder} policy")
+    if config_hash(policy.config) != config_hash(cfg):
+        raise CrowdlensError(f"{where} was trained with other CQL hyperparameters than this ensemble; give the same --set options")
+    if dict(policy.meta.datasets) != dict(dataset_hashes):
+        raise CrowdlensError(f"{where} was trained on other data than this ensemble's --dataset; give the policy of this dataset")
+    return policy
