@@ -36,8 +36,10 @@ from crowdlens.train.resources import usable_cores
 
 logger = logging.getLogger(__name__)
 
-TASKS_PER_WORKER = 8
-"""A worker process is replaced after this many tasks (bounds what a process accumulates)."""
+TASKS_PER_WORKER = 32
+"""A worker process is replaced after this many tasks (bounds what a process accumulates). Each new
+worker pays its imports (torch, nflows, Rerun, Polars, numba: 3.7 s of CPU), so 8 tasks per
+worker cost a reproduce's 347 tasks ≈ 160 s; 45 evaluation cells in one process peaked at 845 MB [MEAS]."""
 
 
 class Job(Protocol):
