@@ -14,11 +14,11 @@ from crowdlens.config import DetectorConfig, SimConfig
 from crowdlens.errors import CrowdlensError
 from crowdlens.eval.detectors import (
     BOOTSTRAP_CHUNK,
+    EpisodeResamples,
     auroc,
     average_precision,
-    bootstrap,
+    bootstrap_rankings,
     collision_labels,
-    episode_weights,
     roc_curve,
     share_to_catch,
 )
@@ -65,24 +65,29 @@ def test_share_to_catch_and_the_bootstrap() -> None:
     rng = np.random.default_rng(0)
     noisy = rng.normal(size=2000) + 1.5 * (rng.random(2000) < 0.3)
     noisy_labels = noisy > 0.8
-    weights = episode_weights(np.full(100, 20), 200, np.random.default_rng(1))
+    resamples = EpisodeResamples.draw(np.full(100, 20), 200, np.random.default_rng(1))
+    weights = resamples.weights()
     assert weights.shape == (200, 2000) and np.all(weights.sum(axis=1) == 2000)
-    interval = bootstrap(auroc, noisy, noisy_labels, weights)
-    assert interval.lo <= interval.value <= interval.hi and interval.hi - interval.lo < 0.05
+    (found,) = bootstrap_rankings(noisy, [noisy_labels], resamples)
+    assert found.auroc.lo <= found.auroc.value <= found.auroc.hi and found.auroc.hi - found.auroc.lo < 0.05
+    assert found.ap.lo <= found.ap.value <= found.ap.hi
 
 
-@pytest.mark.parametrize("statistic", [auroc, average_precision])
-def test_the_bootstrap_in_chunks_gives_the_draws_of_all_resamples_at_once(statistic) -> None:
-    # 200 resamples are 4 chunks (the last one short); the interval must be the one of one big call
+def test_the_bootstrap_gives_the_draws_of_the_weighted_statistics_exactly() -> None:
+    # Ties (rounded scores), unequal episodes, several label sets and 200 resamples in 4 chunks (the
+    # last one short): each interval is the percentiles of the statistic over resamples.weights(), bit for bit.
     rng = np.random.default_rng(5)
-    scores = np.round(rng.normal(size=1500), 2)
-    labels = scores + rng.normal(size=1500) > 1.0
-    weights = episode_weights(np.full(75, 20), 200, np.random.default_rng(6))
-    assert weights.shape[0] > BOOTSTRAP_CHUNK
-    draws = statistic(scores, labels, weights)
-    lo, hi = np.percentile(draws[np.isfinite(draws)], [2.5, 97.5])
-    interval = bootstrap(statistic, scores, labels, weights)
-    assert (interval.value, interval.lo, interval.hi) == (statistic(scores, labels), lo, hi)
+    lengths = rng.integers(5, 40, size=60)
+    scores = np.round(rng.normal(size=int(lengths.sum())), 2)
+    label_sets = [scores + rng.normal(size=scores.size) > cut for cut in (0.5, 1.0, 2.5)]
+    resamples = EpisodeResamples.draw(lengths, 200, np.random.default_rng(6))
+    assert resamples.counts.shape[0] > BOOTSTRAP_CHUNK
+    found = bootstrap_rankings(scores, label_sets, resamples)
+    for labels, intervals in zip(label_sets, found, strict=True):
+        for statistic, interval in ((auroc, intervals.auroc), (average_precision, intervals.ap)):
+            draws = statistic(scores, labels, resamples.weights())
+            lo, hi = np.percentile(draws[np.isfinite(draws)], [2.5, 97.5])
+            assert (interval.value, interval.lo, interval.hi) == (statistic(scores, labels), lo, hi)
 
 
 def test_time_to_collision_by_hand() -> None:

@@ -22,7 +22,7 @@ the proposed velocity (constant-velocity prediction) and the distance to the nea
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -100,13 +100,7 @@ def auroc(
     labels = np.asarray(labels, dtype=bool)
     rank = ranking or Ranking.of(scores)
     pos, neg = (rank.group_sums(w) for w in _weights(labels, weights))
-    n_pos, n_neg = pos.sum(axis=-1), neg.sum(axis=-1)
-    # negatives strictly below a group = all negatives − those in this and higher groups
-    below = n_neg[..., None] - np.cumsum(neg, axis=-1)
-    wins = np.sum(pos * (below + 0.5 * neg), axis=-1)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        out = np.where((n_pos > 0) & (n_neg > 0), wins / (n_pos * n_neg), np.nan)
-    return float(out) if np.ndim(out) == 0 else out
+    return _scalar(_auroc_of_groups(pos, neg))
 
 
 def average_precision(
@@ -119,13 +113,33 @@ def average_precision(
     labels = np.asarray(labels, dtype=bool)
     rank = ranking or Ranking.of(scores)
     pos, neg = (rank.group_sums(w) for w in _weights(labels, weights))
+    return _scalar(_ap_of_groups(pos, neg))
+
+
+def _scalar(out: FloatArray) -> FloatArray | float:
+    return float(out) if np.ndim(out) == 0 else out
+
+
+def _auroc_of_groups(pos: FloatArray, neg: FloatArray) -> FloatArray:
+    """AUROC from the weighted positives and negatives (…, G) of each tie group, highest score first."""
+    n_pos, n_neg = pos.sum(axis=-1), neg.sum(axis=-1)
+    # negatives strictly below a group = all negatives − those in this and higher groups
+    below = n_neg[..., None] - np.cumsum(neg, axis=-1)
+    wins = np.sum(pos * (below + 0.5 * neg), axis=-1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        out: FloatArray = np.where((n_pos > 0) & (n_neg > 0), wins / (n_pos * n_neg), np.nan)
+    return out
+
+
+def _ap_of_groups(pos: FloatArray, neg: FloatArray) -> FloatArray:
+    """Average precision from the weighted positives and negatives (…, G) of each tie group, highest first."""
     true_pos = np.cumsum(pos, axis=-1)
     seen = true_pos + np.cumsum(neg, axis=-1)
     n_pos = pos.sum(axis=-1)
     with np.errstate(divide="ignore", invalid="ignore"):
         precision = np.where(seen > 0, true_pos / seen, 0.0)
-        out = np.where(n_pos > 0, np.sum(pos * precision, axis=-1) / n_pos, np.nan)
-    return float(out) if np.ndim(out) == 0 else out
+        out: FloatArray = np.where(n_pos > 0, np.sum(pos * precision, axis=-1) / n_pos, np.nan)
+    return out
 
 
 def roc_curve(scores: FloatArray, labels: BoolArray) -> tuple[FloatArray, FloatArray]:
@@ -163,11 +177,32 @@ class Interval:
     hi: float
 
 
-def episode_weights(lengths: NDArray[np.integer], resamples: int, rng: np.random.Generator) -> NDArray[np.float64]:
-    """(R, Σ T) multiplicities of every decision in R resamples of the episodes (with replacement)."""
-    lengths = np.asarray(lengths, dtype=np.int64)
-    counts = np.stack([np.bincount(rng.integers(0, lengths.size, lengths.size), minlength=lengths.size) for _ in range(resamples)])
-    return np.repeat(counts.astype(np.float64), lengths, axis=1)
+@dataclass(frozen=True, slots=True)
+class EpisodeResamples:
+    """R bootstrap resamples of E episodes (with replacement), for decisions stored episode after episode.
+
+    Attributes:
+        counts: (R, E) how often each episode was drawn in each resample (float64; integers).
+        lengths: (E,) decisions per episode.
+    """
+
+    counts: NDArray[np.float64]
+    lengths: NDArray[np.int64]
+
+    @staticmethod
+    def draw(lengths: NDArray[np.integer], resamples: int, rng: np.random.Generator) -> EpisodeResamples:
+        n = np.asarray(lengths, dtype=np.int64)
+        counts = np.stack([np.bincount(rng.integers(0, n.size, n.size), minlength=n.size) for _ in range(resamples)])
+        return EpisodeResamples(counts=counts.astype(np.float64), lengths=n)
+
+    @property
+    def episode(self) -> NDArray[np.int64]:
+        """(Σ T,) the episode of every decision."""
+        return np.repeat(np.arange(self.lengths.size), self.lengths)
+
+    def weights(self) -> NDArray[np.float64]:
+        """(R, Σ T) the multiplicity of every decision in every resample."""
+        return np.repeat(self.counts, self.lengths, axis=1)
 
 
 BOOTSTRAP_CHUNK = 64
@@ -176,23 +211,52 @@ BOOTSTRAP_CHUNK = 64
 alone, so the draws are the same for any chunk size."""
 
 
-def bootstrap(
-    statistic: Callable[..., FloatArray | float],
-    scores: FloatArray,
-    labels: BoolArray,
-    weights: NDArray[np.float64],
-) -> Interval:
-    """``statistic`` over all decisions with the 2.5–97.5 % percentiles over the resamples ``weights``.
+@dataclass(frozen=True, slots=True)
+class RankingIntervals:
+    """AUROC and AP of one detector against one set of labels, with their bootstrap intervals."""
+
+    auroc: Interval
+    ap: Interval
+
+
+def bootstrap_rankings(scores: FloatArray, label_sets: Sequence[BoolArray], resamples: EpisodeResamples) -> list[RankingIntervals]:
+    """AUROC and AP of ``scores`` against each label set (e.g. one per horizon), with 2.5–97.5 % percentiles.
+
+    One score's ranking and each resample's weights in rank order serve every label set and both
+    statistics. The weights are integer counts, so every group sum is exact and the negatives'
+    sums are the totals minus the positives': the draws are those of :func:`auroc` and
+    :func:`average_precision` with ``resamples.weights()``, bit for bit.
 
     Args:
-        statistic: :func:`auroc` or :func:`average_precision`.
-        scores, labels: (N,) per decision.
-        weights: (R, N) from :func:`episode_weights` (the same resamples for every detector).
+        scores: (N,) per decision, episode after episode.
+        label_sets: (N,) bool arrays.
+        resamples: the same resamples for every detector.
     """
     ranking = Ranking.of(scores)
-    value = float(statistic(scores, labels, ranking=ranking))
-    chunks = range(0, weights.shape[0], BOOTSTRAP_CHUNK)
-    draws = np.concatenate([np.asarray(statistic(scores, labels, weights[i : i + BOOTSTRAP_CHUNK], ranking=ranking)) for i in chunks])
+    sorted_labels = [np.asarray(labels, dtype=bool)[ranking.order] for labels in label_sets]
+    sorted_episode = resamples.episode[ranking.order]
+    starts = np.concatenate([[0], ranking.group_ends[:-1]]).astype(np.int64)
+    draws: list[tuple[list[FloatArray], list[FloatArray]]] = [([], []) for _ in label_sets]
+    for first in range(0, resamples.counts.shape[0], BOOTSTRAP_CHUNK):
+        weights = resamples.counts[first : first + BOOTSTRAP_CHUNK][:, sorted_episode]  # (chunk, N), rank order
+        if not weights.shape[-1]:
+            break
+        total = np.add.reduceat(weights, starts, axis=-1)
+        for (aurocs, aps), labels in zip(draws, sorted_labels, strict=True):
+            pos = np.add.reduceat(weights * labels, starts, axis=-1)
+            neg = total - pos
+            aurocs.append(_auroc_of_groups(pos, neg))
+            aps.append(_ap_of_groups(pos, neg))
+    out = []
+    for (aurocs, aps), labels in zip(draws, label_sets, strict=True):
+        a = _interval(float(auroc(scores, labels, ranking=ranking)), aurocs)
+        p = _interval(float(average_precision(scores, labels, ranking=ranking)), aps)
+        out.append(RankingIntervals(auroc=a, ap=p))
+    return out
+
+
+def _interval(value: float, chunks: list[FloatArray]) -> Interval:
+    draws = np.concatenate(chunks) if chunks else np.zeros(0)
     finite = draws[np.isfinite(draws)]
     if finite.size == 0:
         return Interval(value, float("nan"), float("nan"))

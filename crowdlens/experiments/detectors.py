@@ -23,7 +23,7 @@ from matplotlib.figure import Figure
 
 from crowdlens.config import DetectorConfig, config_hash, to_dict
 from crowdlens.errors import CrowdlensError
-from crowdlens.eval.detectors import auroc, average_precision, bootstrap, collision_labels, episode_weights, roc_curve, share_to_catch
+from crowdlens.eval.detectors import EpisodeResamples, auroc, bootstrap_rankings, collision_labels, roc_curve, share_to_catch
 from crowdlens.eval.metrics import MANIFEST_KEY, write_parquet_atomic
 from crowdlens.eval.probe import DetectorProbe
 from crowdlens.experiments.evaluate import check_seed_overlap
@@ -117,13 +117,13 @@ def scores_frame(cfg: DetectorConfig, probe: DetectorProbe, on_episode_end: Call
 def detector_results(cfg: DetectorConfig, scores: pl.DataFrame) -> pl.DataFrame:
     """AUROC, AP (with intervals) and the fallback share at ``recall``, per detector and horizon."""
     lengths = scores.group_by("episode_seed", maintain_order=True).len()["len"].to_numpy()
-    weights = episode_weights(lengths, cfg.bootstrap, named_rng(cfg.seed, "detector-bootstrap"))
+    resamples = EpisodeResamples.draw(lengths, cfg.bootstrap, named_rng(cfg.seed, "detector-bootstrap"))
     rows = []
     for column in [c for c in scores.columns if c.startswith("score:")]:
         values = scores[column].to_numpy()
-        for h in cfg.horizons:
-            labels = scores[f"label_h{h}"].to_numpy()
-            a, p = bootstrap(auroc, values, labels, weights), bootstrap(average_precision, values, labels, weights)
+        label_sets = [scores[f"label_h{h}"].to_numpy() for h in cfg.horizons]
+        for h, labels, found in zip(cfg.horizons, label_sets, bootstrap_rankings(values, label_sets, resamples), strict=True):
+            a, p = found.auroc, found.ap
             rows.append(
                 {
                     "detector": column.removeprefix("score:"),
