@@ -159,14 +159,14 @@ def median_of(fn: Any, rounds: int) -> tuple[float, list[float]]:
 
 
 def reproduce_trainings(root: Path, training_seeds: int) -> dict[str, Any]:
-    """Run every training task of the paper's pipeline (no evaluation, no detector benchmark) on
-    all cores; wall time and peak memory."""
+    """Run the dataset and every training task of the paper's pipeline (no detector benchmark,
+    calibration or evaluation) on all cores; wall time and peak memory."""
     from crowdlens.experiments.pipeline import Pipeline
     from crowdlens.experiments.tasks import run_tasks
     from crowdlens.train.resources import usable_cores
 
     pipeline = Pipeline(PipelineConfig(training_seeds=training_seeds), root)
-    tasks = [t for t in pipeline.tasks() if not t.name.startswith(("evaluate", "detectors"))]
+    tasks = [t for t in pipeline.tasks() if t.name.startswith(("generate", "train "))]
     start = time.perf_counter()
     seconds = run_tasks(tasks, workers=usable_cores())
     wall = time.perf_counter() - start
