@@ -9,7 +9,7 @@ import torch
 
 from crowdlens.config import LDMConfig
 from crowdlens.models.ldm import LDMNetwork
-from crowdlens.train.ldm import LDMBatch, LDMTraining, energy_labels, ldm_loss, ldm_targets, next_data_actions
+from crowdlens.train.ldm import LDMBatch, LDMTraining, energy_labels, ldm_loss, ldm_targets, needs_argmin, next_data_actions
 from crowdlens.train.resources import torch_threads
 from crowdlens.train.sinks import PhaseTimer
 
@@ -26,6 +26,17 @@ def test_ldm_targets_by_hand() -> None:
     # SARSA-style: the data's next action (−1: none in the data, the argmin instead)
     sarsa = ldm_targets(energy, terminal, online, target, gamma=1.0, next_action=torch.tensor([1, 0, 0, -1]))
     torch.testing.assert_close(sarsa, torch.tensor([1.0, 7.0, 2.0, 6.0]))
+    # Where every non-terminal row has a data next action (the terminal one need not), the online G
+    # is not read: leaving it out gives the same targets; a row that needs the argmin refuses.
+    complete = torch.tensor([1, 0, -1, 0])
+    assert not needs_argmin(terminal, complete) and needs_argmin(terminal, torch.tensor([1, 0, 0, -1])) and needs_argmin(terminal, None)
+    for gamma in (1.0, 0.5):
+        assert torch.equal(
+            ldm_targets(energy, terminal, None, target, gamma=gamma, next_action=complete),
+            ldm_targets(energy, terminal, online, target, gamma=gamma, next_action=complete),
+        )
+    with pytest.raises(ValueError, match="next_g_online is needed"):
+        ldm_targets(energy, terminal, None, target, gamma=1.0, next_action=torch.tensor([1, 0, 0, -1]))
 
 
 def test_next_data_actions_follow_each_episode() -> None:

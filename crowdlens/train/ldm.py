@@ -60,7 +60,7 @@ from crowdlens.train.sinks import MetricSink, PhaseTimer
 def ldm_targets(
     energy: Tensor,
     terminal: Tensor,
-    next_g_online: Tensor,
+    next_g_online: Tensor | None,
     next_g_target: Tensor,
     gamma: float,
     next_action: Tensor | None = None,
@@ -70,19 +70,31 @@ def ldm_targets(
     Args:
         energy: (B,) labels E(h, a), nats.
         terminal: (B,) bool; terminal rows back up E alone.
-        next_g_online: (B, A) online G at h' (selects a* = argmin).
+        next_g_online: (B, A) online G at h' (selects a* = argmin); None when no row needs the
+            argmin (every non-terminal row has a data next action: see :func:`needs_argmin`).
         next_g_target: (B, A) target G at h' (evaluates a*).
         gamma: 1 for the paper's undiscounted backup; < 1 for Fisac's discounted form.
         next_action: (B,) int64 the dataset's next action (SARSA-style backup), −1 where the
             data has none (those rows take the argmin); None: the argmin everywhere (eq. 11).
     """
-    best = next_g_online.argmin(dim=1)  # (B,)
+    if next_g_online is None:
+        if next_action is None or needs_argmin(terminal, next_action):
+            raise ValueError("next_g_online is needed where a non-terminal row has no data next action")
+        best = next_action.clamp(min=0)  # terminal rows' choice is discarded below
+    else:
+        best = next_g_online.argmin(dim=1)  # (B,)
     if next_action is not None:
         best = torch.where(next_action >= 0, next_action, best)
     backup = torch.maximum(energy, next_g_target.gather(1, best.unsqueeze(1)).squeeze(1))  # (B,)
     if gamma < 1.0:
         backup = (1.0 - gamma) * energy + gamma * backup
     return torch.where(terminal, energy, backup)
+
+
+def needs_argmin(terminal: Tensor, next_action: Tensor | None) -> bool:
+    """Whether a backup of this batch reads argmin_a' G(h', a'): with the min backup always, with
+    the data backup only for a non-terminal row without a data next action (a timeout's last step)."""
+    return next_action is None or bool(((next_action < 0) & ~terminal).any())
 
 
 class LDMTerms(NamedTuple):
@@ -195,15 +207,12 @@ def ldm_update(
         if warm_start:
             target = batch.energy
         else:
+            next_action = batch.next_action if cfg.backup == "data" else None
             with torch.no_grad():
-                target = ldm_targets(
-                    batch.energy,
-                    batch.terminal,
-                    net(batch.next_latent),
-                    target_net(batch.next_latent),
-                    cfg.gamma,
-                    batch.next_action if cfg.backup == "data" else None,
-                )
+                # The online forward at h' only serves the argmin; most data-backup batches have no
+                # row that reads it, and skipping it there leaves every target as it was.
+                next_online = net(batch.next_latent) if needs_argmin(batch.terminal, next_action) else None
+                target = ldm_targets(batch.energy, batch.terminal, next_online, target_net(batch.next_latent), cfg.gamma, next_action)
         g = net(batch.latent)
         terms = ldm_loss(g, batch.action, target, beta=cfg.beta)
     with timer("backward"):
