@@ -102,12 +102,18 @@ def remove_stale_staging(directory: str | os.PathLike[str], final_name: str | No
     removed: list[Path] = []
     if not root.is_dir():
         return removed
-    for path in root.iterdir():
-        match = _STAGING.match(path.name)
+    # Every staging name starts with this; testing it first keeps a large directory (a run's
+    # recordings, one atomic write each) from costing a regex and a Path per entry per write.
+    prefix = "." if final_name is None else f".{final_name}."
+    with os.scandir(root) as entries:
+        names = [entry.name for entry in entries if entry.name.startswith(prefix)]
+    for name in names:
+        match = _STAGING.match(name)
         if match is None or (final_name is not None and match.group("name") != final_name):
             continue
         if int(match.group("pid")) == os.getpid() or pid_alive(int(match.group("pid"))):
             continue
+        path = root / name
         if path.is_dir() and not path.is_symlink():
             shutil.rmtree(path, ignore_errors=True)
         else:
@@ -117,15 +123,18 @@ def remove_stale_staging(directory: str | os.PathLike[str], final_name: str | No
 
 
 @contextlib.contextmanager
-def atomic_path(final_path: str | os.PathLike[str]) -> Iterator[Path]:
+def atomic_path(final_path: str | os.PathLike[str], *, private_directory: bool = False) -> Iterator[Path]:
     """Yield a temporary path beside ``final_path``; rename it into place only on success.
 
     An interrupted or failed write leaves no file at ``final_path`` (and removes the
-    temporary), so a file that exists under its final name is always complete.
+    temporary), so a file that exists under its final name is always complete. What a killed
+    earlier writer of the file left is removed first, unless ``private_directory`` says the
+    directory is this process's own staging (no other writer can have left anything there).
     """
     final = Path(final_path)
     final.parent.mkdir(parents=True, exist_ok=True)
-    remove_stale_staging(final.parent, final.name)  # what a killed earlier writer of this file left
+    if not private_directory:
+        remove_stale_staging(final.parent, final.name)
     fd, tmp_name = tempfile.mkstemp(prefix=staging_prefix(final.name), suffix=".part", dir=final.parent)
     os.close(fd)
     tmp = Path(tmp_name)

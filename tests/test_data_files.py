@@ -28,6 +28,7 @@ from crowdlens.data.schema import (
     TRANSITION_TOPIC,
 )
 from crowdlens.errors import CrowdlensError
+from crowdlens.provenance import atomic_path, remove_stale_staging
 from crowdlens.seeding import episode_seeds
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -178,6 +179,29 @@ CASES = {
     "foreign.mcap": "expected protobuf crowdlens.v1.Transition",
     "edited_dt.mcap": "does not match its metadata_sha256",
 }
+
+
+def test_stale_staging_of_dead_writers_goes_and_a_private_directory_is_not_swept(tmp_path):
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    names = [
+        f".a.rrd.{dead.pid}.x1.part",  # a dead writer of a.rrd: removed
+        f".a.rrd.{os.getpid()}.x2.part",  # this process's own: kept
+        f".b.rrd.{dead.pid}.x3.part",  # a dead writer of another file: kept when sweeping for a.rrd
+        "a.rrd",
+        ".hidden",
+    ]
+    for name in names:
+        (tmp_path / name).write_bytes(b"")
+    assert remove_stale_staging(tmp_path, "a.rrd") == [tmp_path / names[0]]
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(names[1:])
+    # a private directory (an evaluation's own staging) is not listed on each write
+    with atomic_path(tmp_path / "b.rrd", private_directory=True) as tmp:
+        tmp.write_bytes(b"done")
+    assert (tmp_path / names[2]).exists() and (tmp_path / "b.rrd").read_bytes() == b"done"
+    with atomic_path(tmp_path / "b.rrd") as tmp:
+        tmp.write_bytes(b"again")
+    assert not (tmp_path / names[2]).exists()
 
 
 def test_a_killed_generate_leaves_a_temporary_the_next_run_removes(tmp_path):

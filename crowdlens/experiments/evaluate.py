@@ -227,6 +227,7 @@ def evaluate(
                     "delta": thresholds.delta,
                     "calibration": None if calibration is None else calibration.name,
                 },
+                private_directory=True,
             )
             recording_paths.append(relative)
             if on_recording is not None:

@@ -116,6 +116,7 @@ def write_episode_recording(
     properties: Mapping[str, Any] | None = None,
     application_id: str = APPLICATION_ID,
     blueprint: rrb.Blueprint | None = None,
+    private_directory: bool = False,
 ) -> Path:
     """Write one episode as a Rerun .rrd file (atomically: a complete file or none).
 
@@ -136,13 +137,15 @@ def write_episode_recording(
             +57 KiB) and adds ~4 ms, so the default None embeds nothing and the run directory
             gets one shared ``crowdlens.rbl`` (``crowdlens.viz.blueprints.save_blueprint``),
             which the viewer applies when it opens the directory.
+        private_directory: the directory is this process's own staging (an evaluation's run
+            directory before its rename): no stale temporaries to look for on each write.
 
     Returns:
         The final path.
     """
     final = Path(path)
     props = {**episode_properties(ep), **(properties or {})}
-    with atomic_path(final) as tmp:
+    with atomic_path(final, private_directory=private_directory) as tmp:
         # send_properties=False drops the automatic RecordingInfo with its wall-clock start time;
         # the name is sent explicitly below.
         with rr.RecordingStream(application_id, recording_id=recording_id, send_properties=False) as rec:
