@@ -224,11 +224,11 @@ def test_an_ensemble_takes_a_trained_policy_as_member_0_and_trains_the_rest(tmp_
                 assert torch.equal(ours[name.replace(f"member{k}.", f"member{k + 1}.", 1)], tensor)
     assert ensemble.meta.parents["member0"].sha256 == policy.sha256
     # A policy trained otherwise is refused in one line: other hyperparameters, data or encoder.
-    with pytest.raises(CrowdlensError, match="other CQL hyperparameters"):
+    with pytest.raises(CrowdlensError, match="other hyperparameters than this ensemble"):
         train_ensemble(data, dataclasses.replace(cfg, alpha=0.5), seed=7, out_dir=tmp_path / "a", first_member=policy.checkpoint, **kw)
-    with pytest.raises(CrowdlensError, match="other data"):
+    with pytest.raises(CrowdlensError, match="other datasets than this ensemble"):
         train_ensemble(data, cfg, seed=7, out_dir=tmp_path / "b", first_member=policy.checkpoint, **{**kw, "dataset_hashes": {}})
-    with pytest.raises(CrowdlensError, match="sarl policy, the ensemble is gcn"):
+    with pytest.raises(CrowdlensError, match="other encoder than this ensemble .a sarl policy"):
         train_ensemble(data, cfg, seed=7, out_dir=tmp_path / "c", first_member=policy.checkpoint, **{**kw, "encoder": "gcn"})
 
 

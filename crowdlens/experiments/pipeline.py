@@ -250,7 +250,7 @@ class Pipeline:
     def ensemble_seed(self, seed: int) -> int:
         """The first trained member seed of training seed ``seed``'s ensemble (members never share a seed)."""
         train = self.cfg.train
-        trained = train.ensemble_members - self.cfg.ensemble_reuses_policy
+        trained = train.ensemble_members - (1 if self.cfg.ensemble_reuses_policy else 0)
         return train.ensemble_seed + (seed - train.seed) * trained
 
     def cell_dir(self, cell: Cell, seed: int) -> Path:

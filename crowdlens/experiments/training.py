@@ -20,12 +20,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
-from crowdlens.config import Backend, CQLConfig, FlowConfig, LDMConfig, TrainSettings, config_hash
+from crowdlens.config import Backend, CQLConfig, FlowConfig, LDMConfig, TrainSettings
 from crowdlens.data.loader import dataset_inputs, expand_paths, load_dataset, read_info
 from crowdlens.errors import CrowdlensError
 from crowdlens.experiments.locks import owned_directory
 from crowdlens.experiments.tasks import Task, TaskEvent, run_tasks
-from crowdlens.train.artifacts import describe
+from crowdlens.train.artifacts import describe, trained_otherwise
 from crowdlens.train.checkpoint import read_checkpoint
 from crowdlens.train.cql import train_ensemble, train_policy
 from crowdlens.train.flow import train_flow
@@ -98,14 +98,13 @@ def seed_dir(out: Path, seed: int) -> Path:
 def _differs(checkpoint: Path, kind: SeedKind, cfg: CQLConfig, settings: TrainSettings, seed: int, data: dict[str, str]) -> str | None:
     """Why a finished checkpoint is not the training asked for (None: it is)."""
     meta = describe(read_checkpoint(checkpoint, kind=kind))
-    if meta.config_hash != config_hash(cfg):
-        return "hyperparameters"
-    if meta.seed != seed or meta.model.encoder != settings.encoder:
-        return "seed or encoder"
+    reason = trained_otherwise(meta, cfg, encoder=settings.encoder, datasets=data)
+    if reason is not None:
+        return reason
+    if meta.seed != seed:
+        return "seed"
     if kind == "ensemble" and len(meta.members) != settings.ensemble_members:
         return "ensemble size"
-    if dict(meta.datasets) != data:
-        return "datasets"
     return None
 
 

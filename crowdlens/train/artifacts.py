@@ -23,7 +23,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from crowdlens.config import CQLConfig, FlowConfig, LDMConfig, from_dict
+from crowdlens.config import CQLConfig, FlowConfig, LDMConfig, config_hash, from_dict
 from crowdlens.errors import CrowdlensError
 from crowdlens.models.build import build_flow, build_ldm, build_q_network
 from crowdlens.models.flow import LatentFlow
@@ -200,6 +200,18 @@ def parent_of(ckpt: Checkpoint) -> Parent:
 def describe(ckpt: Checkpoint) -> CheckpointMeta:
     """The typed description of a checkpoint read from disk."""
     return CheckpointMeta.from_json(ckpt.meta, ckpt.path)
+
+
+def trained_otherwise(meta: CheckpointMeta, cfg: Any, *, encoder: str, datasets: Mapping[str, str]) -> str | None:
+    """What a checkpoint's training did otherwise than ``cfg`` on ``datasets`` with ``encoder``:
+    ``hyperparameters``, ``encoder`` or ``datasets``; None if nothing."""
+    if meta.config_hash != config_hash(cfg):
+        return "hyperparameters"
+    if meta.model.encoder != encoder:
+        return "encoder"
+    if dict(meta.datasets) != dict(datasets):
+        return "datasets"
+    return None
 
 
 def require_parent(child: Checkpoint, role: str, parent: Checkpoint) -> None:

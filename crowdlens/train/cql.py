@@ -33,7 +33,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from crowdlens.config import CQLConfig, EncoderKind, config_hash
+from crowdlens.config import CQLConfig, EncoderKind
 from crowdlens.data.transitions import TransitionArrays
 from crowdlens.errors import CrowdlensError
 from crowdlens.models.build import build_q_network
@@ -41,7 +41,7 @@ from crowdlens.models.ensemble import ensemble_choice
 from crowdlens.models.inputs import HUMAN_DIM
 from crowdlens.models.q_network import QNetwork
 from crowdlens.sim.observe import SELF_DIM
-from crowdlens.train.artifacts import LoadedPolicy, Member, ModelDims, load_policy, parent_of
+from crowdlens.train.artifacts import LoadedPolicy, Member, ModelDims, load_policy, parent_of, trained_otherwise
 from crowdlens.train.checkpoint import load_module_tensors, module_tensors
 from crowdlens.train.features import (
     CHUNK_SIZE,
@@ -464,11 +464,10 @@ def _reusable_policy(path: str | Path, cfg: CQLConfig, encoder: str, dataset_has
         CrowdlensError: it was trained otherwise.
     """
     policy = load_policy(path)
-    where = policy.checkpoint.path
-    if policy.encoder != encoder:
-        raise CrowdlensError(f"{where} is a {policy.encoder} policy, the ensemble is {encoder}; give a {encoder} policy")
-    if config_hash(policy.config) != config_hash(cfg):
-        raise CrowdlensError(f"{where} was trained with other CQL hyperparameters than this ensemble; give the same --set options")
-    if dict(policy.meta.datasets) != dict(dataset_hashes):
-        raise CrowdlensError(f"{where} was trained on other data than this ensemble's --dataset; give the policy of this dataset")
+    reason = trained_otherwise(policy.meta, cfg, encoder=encoder, datasets=dataset_hashes)
+    if reason is not None:
+        raise CrowdlensError(
+            f"{policy.checkpoint.path} was trained with other {reason} than this ensemble "
+            f"(a {policy.encoder} policy); give the policy trained on this --dataset with the same --encoder and --set options"
+        )
     return policy
