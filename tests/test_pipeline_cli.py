@@ -232,3 +232,11 @@ def test_calibrate_then_evaluate_and_sweep_the_filter_at_the_chosen_threshold(qu
         lines = [line for line in proc.stderr.splitlines() if line.strip()]
         assert proc.returncode == 2 and len(lines) == 1 and needle in lines[0], (args, proc.stderr)
         assert not (tmp_path / "refused").exists()
+
+
+def test_reproduce_into_a_run_of_another_config_refuses_and_adds_nothing(tmp_path):
+    (tmp_path / "reproduce.json").write_text(json.dumps({"config_hash": "not-this-one", "stages": []}))
+    proc = _cli("reproduce", "--out", str(tmp_path))
+    lines = [line for line in proc.stderr.splitlines() if line.strip()]
+    assert proc.returncode == 2 and len(lines) == 1 and "holds a run of another config" in lines[0], proc.stderr
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["reproduce.json"]

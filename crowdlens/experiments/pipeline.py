@@ -467,9 +467,9 @@ class Pipeline:
     ) -> Path:
         # The code and machine at the start: the commit a run was made from, not one checked out while it ran.
         environment = {**environment_facts(), "training_threads": self.cfg.train.threads or 1}
+        ledger = Ledger.open(self.root / "reproduce.json", self.cfg)  # first: a refused --out gains nothing
         (self.root / "eval").mkdir(exist_ok=True)
         remove_stale_staging(self.root / "eval")
-        ledger = Ledger.open(self.root / "reproduce.json", self.cfg)
         tasks = self.tasks()
         by_name = {t.name: t for t in tasks}
         ledger.order = [t.name for t in tasks]
