@@ -971,7 +971,7 @@ def _train(
     cfg = override(hyperparameters, parse_assignments(type(hyperparameters), sets or []))
     for path in expand_paths(list(datasets)):
         read_info(path)
-    from crowdlens.train.loop import claim_out_dir
+    from crowdlens.train.loop import claim_out_dir, remove_replaced_outputs
 
     claim_out_dir(out, resume=resume, overwrite=overwrite)
     data = load_dataset(list(datasets))
@@ -982,6 +982,8 @@ def _train(
         extras["sinks"] = [TensorBoardSink(tensorboard)]
     with _resumable(f"the last resumable state in {out} is kept: rerun the same command with --resume to continue"):
         result = run(cfg, data.transitions, extras)
+    if overwrite:
+        remove_replaced_outputs(result)
     summary = result.summary()
     if json_output:
         typer.echo(json.dumps(summary, default=str))

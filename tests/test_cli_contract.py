@@ -247,6 +247,17 @@ def test_train_overwrite_replaces_only_training_files(files, tmp_path):
     missing[missing.index(str(files["dataset"]))] = str(tmp_path / "missing.mcap")
     assert runner.invoke(app, missing).exit_code == 2
     assert stale.read_bytes() == kept
+    # An ensemble that refuses its --policy (another encoder) once training has begun keeps the
+    # earlier training's files; one that trains replaces them and removes the policy's.
+    gcn = tmp_path / "gcn"
+    gcn_args = ["train", "policy", "--dataset", str(files["dataset"]), "--encoder", "gcn", "--out", str(gcn), "--threads", "1"]
+    assert runner.invoke(app, [*gcn_args, *args[args.index("--set") :]]).exit_code == 0
+    ensemble = ["train", "ensemble", "--members", "2", *args[2:], "--overwrite"]
+    refused = runner.invoke(app, [*ensemble, "--policy", str(gcn / "policy.safetensors")])
+    assert refused.exit_code == 2 and "other encoder" in refused.stderr, refused.stderr
+    assert stale.read_bytes() == kept and (out / "metrics.parquet").is_file()
+    assert runner.invoke(app, ensemble).exit_code == 0
+    assert (out / "ensemble.safetensors").is_file() and not stale.exists() and (out / "notes.md").is_file()
 
 
 def test_the_losing_one_of_two_concurrent_evaluations_says_so_and_keeps_the_winner(tmp_path):

@@ -30,7 +30,7 @@ from crowdlens.train.checkpoint import read_checkpoint
 from crowdlens.train.cql import train_ensemble, train_policy
 from crowdlens.train.flow import train_flow
 from crowdlens.train.ldm import train_ldm
-from crowdlens.train.loop import claim_out_dir
+from crowdlens.train.loop import remove_training_outputs
 
 SeedKind = Literal["policy", "ensemble"]
 """The trainings a seed list runs: policies, or whole ensembles (each seed an ensemble's first member's)."""
@@ -161,7 +161,7 @@ def train_seeds(
                         f"{run_dir} was trained with other {reason}; pass --overwrite to retrain it, or choose another --out"
                     )
                 if reason is not None:
-                    claim_out_dir(run_dir, resume=False, overwrite=True)
+                    remove_training_outputs(run_dir)
             members = f" --members {fixed.ensemble_members}" if kind == "ensemble" else ""
             command = (
                 f"crowdlens train {kind} --dataset {' --dataset '.join(str(p) for p in datasets)} --encoder {fixed.encoder}"

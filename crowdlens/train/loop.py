@@ -160,12 +160,15 @@ TRAINING_OUTPUTS = ("*.safetensors", "metrics.parquet", "train.rrd", RESUME_DIR)
 
 
 def claim_out_dir(out_dir: str | Path, *, resume: bool, overwrite: bool) -> Path:
-    """Make ``out_dir`` ready for a training, before any work, without touching what it did not write.
+    """Check that ``out_dir`` can take a training, before any work, without touching what it holds.
 
     An existing non-empty directory is refused unless ``resume`` (continue the training in it)
-    or ``overwrite`` (remove the files a training writes, :data:`TRAINING_OUTPUTS`, and keep
-    everything else). The nearest existing directory on the path is checked for writing (nothing
-    is created here), so an unwritable path fails now rather than at the final save.
+    or ``overwrite`` (replace the files a training writes, :data:`TRAINING_OUTPUTS`, and keep
+    everything else). Nothing is removed here: the new training's files replace the old ones
+    atomically when it finishes, and :func:`remove_replaced_outputs` then removes the earlier
+    training's other files, so a training refused or failed later (a mismatched ``--policy``, an
+    interrupt) loses nothing. The nearest existing directory on the path is checked for writing
+    (nothing is created here), so an unwritable path fails now rather than at the final save.
 
     Raises:
         CrowdlensError: the path is a file, the directory holds files and neither flag is
@@ -174,15 +177,11 @@ def claim_out_dir(out_dir: str | Path, *, resume: bool, overwrite: bool) -> Path
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
         raise CrowdlensError(f"{out} exists and is not a directory; choose another --out")
-    if out.is_dir() and any(out.iterdir()) and not resume:
-        if not overwrite:
-            raise CrowdlensError(
-                f"{out} is not empty; pass --resume to continue the training in it, --overwrite to replace its "
-                "training files, or choose another --out"
-            )
-        for pattern in TRAINING_OUTPUTS:
-            for path in out.glob(pattern):
-                shutil.rmtree(path) if path.is_dir() else path.unlink()
+    if out.is_dir() and any(out.iterdir()) and not resume and not overwrite:
+        raise CrowdlensError(
+            f"{out} is not empty; pass --resume to continue the training in it, --overwrite to replace its "
+            "training files, or choose another --out"
+        )
     # Probe without creating anything: a command that fails later leaves no empty directory behind.
     ancestor = out
     while not ancestor.exists() and ancestor != ancestor.parent:
@@ -193,6 +192,22 @@ def claim_out_dir(out_dir: str | Path, *, resume: bool, overwrite: bool) -> Path
     if read_only or not os.access(ancestor, os.W_OK | os.X_OK):
         raise CrowdlensError(f"cannot write to {out}: {ancestor} is not writable")
     return out
+
+
+def remove_training_outputs(out_dir: str | Path, *, keep: Sequence[Path] = ()) -> list[Path]:
+    """Remove the files a training wrote into ``out_dir`` (:data:`TRAINING_OUTPUTS`) but ``keep``; returns them."""
+    kept = set(keep)
+    removed = [path for pattern in TRAINING_OUTPUTS for path in Path(out_dir).glob(pattern) if path not in kept]
+    for path in removed:
+        shutil.rmtree(path) if path.is_dir() else path.unlink()
+    return removed
+
+
+def remove_replaced_outputs(result: TrainResult) -> list[Path]:
+    """After an ``overwrite`` training: remove the earlier training's files that ``result`` did not
+    rewrite (e.g. its ``ensemble.safetensors`` when a policy replaced it); returns them."""
+    written = (result.checkpoint, result.metrics_path, result.recording_path)
+    return remove_training_outputs(result.checkpoint.parent, keep=written)
 
 
 class TrainingRun:
