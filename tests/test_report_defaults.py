@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import re
+
 import pytest
 
 from crowdlens.protocol.cells import paper_cells
@@ -89,3 +91,25 @@ def test_calibrated_thresholds_come_from_each_seeds_manifest():
     }
     manifests["force_circle4"] = {"config": {"method": {"name": "force"}}}
     assert calibrated_thresholds(manifests, CELLS) == {cell.name: [-70.25, -60.5]}  # in seed order
+
+
+def test_the_protocol_times_ct_in_exactly_the_cells_whose_tables_show_it(tmp_path):
+    from crowdlens.config import EvalConfig, PipelineConfig
+    from crowdlens.experiments.pipeline import Pipeline
+    from crowdlens.protocol import paper
+    from crowdlens.protocol.cells import table_cells
+    from crowdlens.report.ablation import GCN_DEFAULT
+    from crowdlens.report.load import find_cell
+
+    shown = [row.key for row in (*paper.TABLE_I, *paper.TABLE_II)] + [key for _, key in (*TABLE_I_DEFAULTS, GCN_DEFAULT)]
+    shown_cells = {cell.name for cell in (find_cell(CELLS, key) for key in shown) if cell is not None}
+    assert shown_cells == {c.name for c in table_cells()}
+    timed = set()
+    for task in Pipeline(PipelineConfig(), tmp_path).tasks():
+        if task.name.startswith("evaluate "):
+            samples = task.job.cfg.ct_samples  # type: ignore[attr-defined]
+            assert samples in (0, PipelineConfig().eval.ct_samples) and f"--ct-samples {samples}" in task.command
+            if samples:
+                timed.add(re.sub(r"_s\d+$", "", task.output.name))  # eval/<cell>[_s<seed>]
+    assert PipelineConfig().eval.ct_samples != EvalConfig().ct_samples != 0
+    assert timed == shown_cells

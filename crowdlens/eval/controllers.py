@@ -144,7 +144,7 @@ class LearnedController:
     gate: LDMGate | LDMFilter | NoveltyGate | None = None
     keep_latents: bool = False
     decide: DecisionModule = field(init=False, repr=False)
-    traced: torch.jit.ScriptModule = field(init=False, repr=False)
+    _traced: torch.jit.ScriptModule | None = field(init=False, repr=False, default=None)
 
     def __post_init__(self) -> None:
         if self.gate is not None and self.fallback is None:
@@ -155,7 +155,15 @@ class LearnedController:
             raise ValueError("the novelty gate needs an ensemble")
         decide = DecisionModule(self.policies, self.gate)
         object.__setattr__(self, "decide", decide)  # derived once; the dataclass stays frozen
-        object.__setattr__(self, "traced", trace_unpadded(decide))
+
+    @property
+    def traced(self) -> torch.jit.ScriptModule:
+        """The frozen trace of ``decide``, built at the first single-state decision: it takes 50–160 ms
+        (one policy to an ensemble), which a batched rollout or a calibration point never needs."""
+        if self._traced is None:
+            object.__setattr__(self, "_traced", trace_unpadded(self.decide))
+        assert self._traced is not None
+        return self._traced
 
     @torch.inference_mode()
     def __call__(self, obs: JointObservation) -> Command:

@@ -65,7 +65,7 @@ from crowdlens.experiments.evaluate import EvaluateJob, evaluate
 from crowdlens.experiments.locks import owned_directory
 from crowdlens.experiments.tasks import Task, TaskEvent, run_tasks
 from crowdlens.experiments.training import TrainJob, set_args
-from crowdlens.protocol.cells import LDM_VARIANTS, NOVELTY_QUANTILES, Cell, LDMVariant, protocol_cells, table3_cells
+from crowdlens.protocol.cells import LDM_VARIANTS, NOVELTY_QUANTILES, Cell, LDMVariant, protocol_cells, table3_cells, table_cells
 from crowdlens.provenance import atomic_write_bytes, environment_facts, file_sha256, remove_stale_staging
 from crowdlens.report.build import build_report
 from crowdlens.seeding import named_rng
@@ -389,6 +389,9 @@ class Pipeline:
         out = self.cell_dir(cell, seed)
         # Table III draws the first seed's episodes: only those record every step and latent.
         table3 = cell.name in {c.name for c in table3_cells()} and seed == self.seeds[0]
+        # CT is timed only where a table shows it (Tables I–II): elsewhere it would cost ~0.4 s of a
+        # 500-episode cell's ~4 s and appear nowhere.
+        timed = cell.name in {c.name for c in table_cells()}
         base = self.cfg.eval
         cfg = dataclasses.replace(
             base,
@@ -396,6 +399,7 @@ class Pipeline:
             record="all" if table3 else base.record,
             save_steps=table3 or base.save_steps,
             save_latents=table3 or base.save_latents,
+            ct_samples=base.ct_samples if timed else 0,
         )
         paths = self.cell_paths(cell, seed)
         command = (

@@ -129,21 +129,26 @@ def detector_cells(humans: int) -> list[Cell]:
     ]
 
 
-def paper_cells() -> list[Cell]:
-    """Every cell of Tables I–II and Figs. 3–5 (duplicates removed, in a stable order)."""
-    cells: list[Cell] = [
-        # Table I (4-human circle crossing): the paper's setting (its LDM at δ = m − 0.5σ) and the defaults
+def table_cells() -> list[Cell]:
+    """The cells of Tables I and II (4-human circle crossing), the only ones whose CT the report shows."""
+    return [
+        # Table I: the paper's setting (its LDM at δ = m − 0.5σ) and the defaults
         cell(CQL(), "sarl", "circle", 4),
         cell(CQLESM(), "sarl", "circle", 4),
         cell(CQLLDM(k=-0.5), "sarl", "circle", 4, ldm="paper"),
         cell(Force(), None, "circle", 4),
-        *detector_cells(4),
+        *[c for c in detector_cells(4) if c.ldm != "paper"],  # the paper's LDM calibrated is the ablation's
         # Table II (GCN encoder)
         cell(CQL(), "gcn", "circle", 4),
         cell(CQLLDM(k=-0.5), "gcn", "circle", 4, ldm="paper"),
         cell(CQLLDM(k=-3.5), "gcn", "circle", 4, ldm="paper"),
         cell(CQLLDM(), "gcn", "circle", 4, calibrated=True),
     ]
+
+
+def paper_cells() -> list[Cell]:
+    """Every cell of Tables I–II and Figs. 3–5 (duplicates removed, in a stable order)."""
+    cells = table_cells()
     for scenario in SCENARIOS:  # Fig. 3: the 9 settings, with the default detector
         for humans in HUMAN_COUNTS:
             cells += [
