@@ -13,7 +13,7 @@ from crowdlens.sim.dynamics import Event
 from crowdlens.sim.env import CrowdEnv, sample_inits
 from crowdlens.sim.observe import ego_rows
 from crowdlens.sim.policies import OrcaExpert, SocialForcePolicy
-from crowdlens.sim.rollout import policy_controller, run_batch, run_episodes
+from crowdlens.sim.rollout import policy_controller, run_batch, run_batch_traced, run_episodes
 from crowdlens.sim.scenarios import EpisodeInit, sample_episode
 
 
@@ -177,6 +177,28 @@ def test_episode_regenerated_alone_equals_its_row_in_a_batch():
     batch = run_episodes(cfg, controller, episode_seeds(100, 12), batch_size=5)
     alone = run_batch(cfg, controller, [107])[0]
     _assert_same_episode(batch[7], alone)
+
+
+def test_the_controller_decides_for_running_episodes_only():
+    cfg, orca = _orca()
+    seen: list[np.ndarray] = []
+
+    def controller(obs):
+        seen.append(obs.robot.copy())
+        command = orca(obs)
+        command.trace["speed"] = np.hypot(command.velocity[:, 0], command.velocity[:, 1])
+        command.trace["row"] = np.arange(obs.batch_size)
+        return command
+
+    traced = run_batch_traced(cfg, controller, episode_seeds(100, 12))
+    lengths = np.array([record.length for record, _ in traced])
+    assert lengths.min() < lengths.max()  # some episodes end before others
+    assert [len(robots) for robots in seen] == [int((lengths > t).sum()) for t in range(lengths.max())]
+    for (record, trace), seed in zip(traced, episode_seeds(100, 12), strict=True):
+        _assert_same_episode(record, run_batch(cfg, orca, [seed])[0])  # a batch of one never drops a row
+        # the traces are the episode's own rows, whatever its place among the running ones
+        np.testing.assert_array_equal(trace["speed"], np.hypot(record.velocities[:, 0], record.velocities[:, 1]))
+        assert trace["row"].shape == (record.length,) and (trace["row"] >= 0).all()
 
 
 def test_mixed_human_counts_in_one_batch_equal_separate_runs():

@@ -178,7 +178,7 @@ class LearnedController:
         velocity = goal_frame_velocities(action, v_pref(obs.robot), goal_heading(obs.robot))
         if fallback_mask.any():
             assert self.fallback is not None
-            velocity[fallback_mask] = self.fallback(obs)[fallback_mask]
+            velocity[fallback_mask] = self.fallback(obs.rows(fallback_mask))  # its rows do not depend on the others
             action[fallback_mask] = -1
         trace: dict[str, NDArray[np.generic]] = {
             "controller": np.where(fallback_mask, _FALLBACK, _POLICY),

@@ -109,6 +109,10 @@ class JointObservation:
     def batch_size(self) -> int:
         return int(self.robot.shape[0])
 
+    def rows(self, keep: NDArray[np.bool_]) -> JointObservation:
+        """The observation of the episodes where ``keep`` (B,) is True."""
+        return JointObservation(robot=self.robot[keep], humans=self.humans[keep], human_mask=self.human_mask[keep])
+
 
 def goal_heading(robot: NDArray[np.floating]) -> NDArray[np.float64]:
     """(…,) world angle (rad) of the robot→goal direction: the ego frame's x axis."""

@@ -119,6 +119,29 @@ def policy_controller(policy: RobotPolicy, *, quantize: bool) -> Controller:
     return control
 
 
+def _placeholder(like: NDArray[Any], batch: int) -> NDArray[Any]:
+    """(batch, …) of ``like``'s dtype holding a value no real entry has: NaN, −1, or False / 0."""
+    kind = like.dtype.kind
+    fill: Any = np.nan if kind in "fc" else -1 if kind == "i" else 0
+    return np.full((batch, *like.shape[1:]), fill, dtype=like.dtype)
+
+
+def _scatter(command: Command, rows: NDArray[np.bool_]) -> Command:
+    """A command of the running ``rows`` spread onto the whole batch; ended episodes get placeholders
+    (the environment ignores their velocities, and their traces are cut away)."""
+    batch = rows.shape[0]
+    velocity = np.zeros((batch, *command.velocity.shape[1:]), dtype=command.velocity.dtype)
+    velocity[rows] = command.velocity
+    action = np.full(batch, -1, dtype=command.action.dtype)
+    action[rows] = command.action
+    trace = {}
+    for name, values in command.trace.items():
+        full = _placeholder(values, batch)
+        full[rows] = values
+        trace[name] = full
+    return Command(velocity, action, trace)
+
+
 def run_batch_traced(
     cfg: SimConfig,
     controller: Controller,
@@ -140,7 +163,9 @@ def run_batch_traced(
     lengths = np.zeros(batch, dtype=np.int64)
     while not env.done.all():
         running = ~env.done
-        command = controller(obs)
+        # The controller decides for the running episodes only: by the last steps most have ended,
+        # and a network's rows, like the force policy's, do not depend on the other rows.
+        command = controller(obs) if running.all() else _scatter(controller(obs.rows(running)), running)
         obs, result = env.step(command.velocity)
         lengths += running
         robots.append(obs.robot)
