@@ -120,7 +120,7 @@ def policy_controller(policy: RobotPolicy, *, quantize: bool) -> Controller:
 
 
 def _placeholder(like: NDArray[Any], batch: int) -> NDArray[Any]:
-    """(batch, …) of ``like``'s dtype holding a value no real entry has: NaN, −1, or False / 0."""
+    """(batch, …) of ``like``'s dtype filled with a placeholder: NaN, −1, or False / 0 (never read)."""
     kind = like.dtype.kind
     fill: Any = np.nan if kind in "fc" else -1 if kind == "i" else 0
     return np.full((batch, *like.shape[1:]), fill, dtype=like.dtype)
