@@ -111,5 +111,6 @@ def test_the_protocol_times_ct_in_exactly_the_cells_whose_tables_show_it(tmp_pat
             assert samples in (0, PipelineConfig().eval.ct_samples) and f"--ct-samples {samples}" in task.command
             if samples:
                 timed.add(re.sub(r"_s\d+$", "", task.output.name))  # eval/<cell>[_s<seed>]
-    assert PipelineConfig().eval.ct_samples != EvalConfig().ct_samples != 0
+    # the protocol times some states (> 0), and not EvalConfig's default, so every command names its count
+    assert 0 < PipelineConfig().eval.ct_samples != EvalConfig().ct_samples
     assert timed == shown_cells

@@ -227,6 +227,10 @@ class Pipeline:
             if used:
                 self.ldm_variants[enc] = [v for v in LDM_VARIANTS if v in used]
         self.ldm_encoders = list(self.ldm_variants)
+        self.table3_names = {c.name for c in table3_cells()}
+        """Cells whose first seed records every step and latent (Table III)."""
+        self.timed_names = {c.name for c in table_cells()}
+        """Cells whose CT is timed: Tables I–II show it, and no other table does."""
         self._dataset: LoadedDataset | None = None
 
     # ---- paths
@@ -388,10 +392,9 @@ class Pipeline:
     def _cell_task(self, cell: Cell, seed: int) -> Task:
         out = self.cell_dir(cell, seed)
         # Table III draws the first seed's episodes: only those record every step and latent.
-        table3 = cell.name in {c.name for c in table3_cells()} and seed == self.seeds[0]
-        # CT is timed only where a table shows it (Tables I–II): elsewhere it would cost ~0.4 s of a
-        # 500-episode cell's ~4 s and appear nowhere.
-        timed = cell.name in {c.name for c in table_cells()}
+        table3 = cell.name in self.table3_names and seed == self.seeds[0]
+        # CT timed elsewhere would cost ~0.4 s of a 500-episode cell's ~3 s and appear in no table.
+        timed = cell.name in self.timed_names
         base = self.cfg.eval
         cfg = dataclasses.replace(
             base,
