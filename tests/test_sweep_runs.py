@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 import subprocess
@@ -9,6 +10,7 @@ import sys
 from pathlib import Path
 
 import polars as pl
+import pytest
 from fakes import console
 from typer.testing import CliRunner
 
@@ -17,6 +19,7 @@ from crowdlens.config import EvalConfig
 from crowdlens.eval.methods import method_spec
 from crowdlens.experiments.locks import LOCK_NAME, owned_directory
 from crowdlens.experiments.sweep import estimated_cost, grid
+from crowdlens.experiments.tasks import Task, run_tasks
 
 ROOT = Path(__file__).resolve().parents[1]
 runner = CliRunner()
@@ -39,6 +42,37 @@ def test_two_workers_give_the_tables_of_one(tmp_path):
         assert a[name].equals(b[name]), name
     record = json.loads((two / "sweep.json").read_text())
     assert len(record["runs"]) == 1 and len(record["runs"][0]["cells"]) == 4 and not (two / LOCK_NAME).exists()
+
+
+def _cores_probe(out: Path) -> functools.partial[subprocess.CompletedProcess[bytes]]:
+    """A picklable job whose output lists the cores it may run on (a child inherits its thread's affinity)."""
+    script = f'sleep 0.5; grep Cpus_allowed_list /proc/self/status | cut -f2 > "{out}.tmp" && mv "{out}.tmp" "{out}"'
+    return functools.partial(subprocess.run, ["sh", "-c", script], check=True)
+
+
+def _cores(text: str) -> set[int]:
+    cores: set[int] = set()
+    for part in text.strip().split(","):
+        first, _, last = part.partition("-")
+        cores.update(range(int(first), int(last or first) + 1))
+    return cores
+
+
+@pytest.mark.skipif(not hasattr(os, "sched_setaffinity") or len(os.sched_getaffinity(0)) < 2, reason="needs core affinity and 2 cores")
+@pytest.mark.parametrize("short_tasks", [True, False])
+def test_tasks_that_fill_every_core_run_on_cores_of_their_own(tmp_path, short_tasks):
+    cores = os.sched_getaffinity(0)
+    outs = [tmp_path / f"task{i}" for i in range(len(cores))]
+    run_tasks([Task(f"probe {i}", out, "", _cores_probe(out)) for i, out in enumerate(outs)], workers=len(cores), short_tasks=short_tasks)
+    seen = [_cores(out.read_text()) for out in outs]
+    # The tasks started together, one per core: each ran on one core, no two on the same one.
+    assert all(len(s) == 1 for s in seen) and set().union(*seen) == cores, seen
+    assert os.sched_getaffinity(0) == cores  # the driver's thread was never bound
+    # A task of two cores gets two; fewer workers than cores leave the kernel to place the tasks.
+    wide, unbound = tmp_path / "wide", tmp_path / "unbound"
+    run_tasks([Task("wide", wide, "", _cores_probe(wide), cpus=2)], workers=len(cores), short_tasks=short_tasks)
+    run_tasks([Task("unbound", unbound, "", _cores_probe(unbound))], workers=len(cores) - 1, short_tasks=short_tasks)
+    assert len(_cores(wide.read_text())) == 2 and _cores(unbound.read_text()) == cores
 
 
 def test_a_second_writer_is_refused_in_one_line_and_a_dead_owner_is_taken_over(monkeypatch, capsys, tmp_path):

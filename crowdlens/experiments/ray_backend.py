@@ -22,7 +22,7 @@ from pathlib import Path
 from typing import Any
 
 from crowdlens.errors import CrowdlensError
-from crowdlens.experiments.tasks import TASKS_PER_WORKER, Job, Task
+from crowdlens.experiments.tasks import TASKS_PER_WORKER, CoreBinder, Job, OnCores, Task
 from crowdlens.train.resources import usable_cores
 
 logger = logging.getLogger(__name__)
@@ -83,6 +83,7 @@ class RayExecutor:
         self._remote: Any = None
         self._owned = False
         self._refs: dict[concurrent.futures.Future[Any], Any] = {}
+        self._binder = CoreBinder(0)
 
     def __enter__(self) -> RayExecutor:
         ray = self._ray = _import_ray()
@@ -94,6 +95,9 @@ class RayExecutor:
             if cluster_cpus < 1:
                 raise CrowdlensError(f"the Ray cluster at {self.address or 'this machine'} has no CPU; start workers with `ray start`")
             self.cores = self.workers or cluster_cpus
+            if self._owned and self.address is None:
+                # The instance is this machine's: its tasks are bound to cores as local workers are.
+                self._binder = CoreBinder(self.cores)
             # max_calls: a Ray worker is replaced after as many tasks as a local worker process is
             # (bounds what a long run accumulates; 0: never). Retries stay Ray's default: a task whose
             # node died runs again elsewhere, which is safe because every task writes atomically.
@@ -146,9 +150,12 @@ class RayExecutor:
             self._owned = False
 
     def submit(self, task: Task, cpus: int) -> concurrent.futures.Future[Any]:
-        ref = self._remote.options(num_cpus=cpus, name=task.name).remote(task.job, os.getcwd())
+        cores = self._binder.take(cpus)
+        job = task.job if cores is None else OnCores(task.job, cores)
+        ref = self._remote.options(num_cpus=cpus, name=task.name).remote(job, os.getcwd())
         future: concurrent.futures.Future[Any] = ref.future()
         self._refs[future] = ref
+        self._binder.hold(future, cores)
         return future
 
     def error(self, future: concurrent.futures.Future[Any]) -> BaseException | None:

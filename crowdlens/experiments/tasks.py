@@ -4,10 +4,11 @@ A :class:`Task` is done when its output exists, runs after the tasks it depends 
 declares how many cores it occupies. :func:`run_tasks` starts each task whose dependencies are
 done as soon as enough cores are free, in worker processes (``spawn``) that are replaced after
 a few tasks. Separate processes let two single-threaded trainings or evaluations use both
-cores, and bound what a long run accumulates (allocators keep what a task freed; a worker is
-replaced after ``TASKS_PER_WORKER`` tasks). The same driver loop can send the tasks to Ray
-instead (``crowdlens.experiments.ray_backend``): one Ray task per task, on a Ray instance
-started for the run or on a cluster.
+cores (when the tasks fill every core, each runs bound to cores of its own), and bound what a
+long run accumulates (allocators keep what a task freed; a worker is replaced after
+``TASKS_PER_WORKER`` tasks). The same driver loop can send the tasks to Ray instead
+(``crowdlens.experiments.ray_backend``): one Ray task per task, on a Ray instance started for
+the run or on a cluster.
 
 Results do not depend on the number of workers or the order tasks run in: every task reads
 only its inputs from disk and writes its own output atomically, with a thread count fixed by
@@ -112,6 +113,57 @@ def _execute(job: Job) -> Any:
     return job()
 
 
+@dataclass(frozen=True, slots=True)
+class OnCores:
+    """A job run with the calling thread (and the threads it starts) bound to ``cores``.
+
+    When the tasks fill every core, a task's helper threads (Rerun's encoder and file sink, which
+    each recording waits for) otherwise get woken on the core of another task's busy process and
+    wait out its time slice: 12.4 ms instead of 7.5 ms per episode recording beside a busy
+    process, 6.4–7.1 ms bound to one core (benchmarks/sweep.py, issue 12). Binding changes where
+    a task runs, never what it computes.
+    """
+
+    job: Job
+    cores: tuple[int, ...]
+
+    def __call__(self) -> Any:
+        before = os.sched_getaffinity(0)
+        os.sched_setaffinity(0, self.cores)  # pid 0: this thread only, on Linux
+        try:
+            return self.job()
+        finally:
+            os.sched_setaffinity(0, before)
+
+
+class CoreBinder:
+    """Hands each started task cores of its own when the tasks fill every core this process may use.
+
+    With fewer workers than cores, or without affinity (not Linux), tasks run unbound: the
+    kernel's balancing then has idle cores to use.
+    """
+
+    def __init__(self, workers: int) -> None:
+        cores = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_setaffinity") else []
+        self._free = cores if cores and workers == len(cores) else []
+        self._held: dict[concurrent.futures.Future[Any], tuple[int, ...]] = {}
+
+    def take(self, cpus: int) -> tuple[int, ...] | None:
+        """``cpus`` free cores (those of finished tasks are free again), or None: run unbound."""
+        for future in [f for f in self._held if f.done()]:
+            self._free.extend(self._held.pop(future))
+        if not self._free or len(self._free) < cpus:
+            return None
+        self._free.sort()
+        cores, self._free = tuple(self._free[:cpus]), self._free[cpus:]
+        return cores
+
+    def hold(self, future: concurrent.futures.Future[Any], cores: tuple[int, ...] | None) -> None:
+        """The task of ``future`` holds ``cores`` until it is done."""
+        if cores is not None:
+            self._held[future] = cores
+
+
 def _exit_without_teardown() -> None:
     sys.stdout.flush()
     sys.stderr.flush()
@@ -177,6 +229,7 @@ class _ProcessExecutor:
 
     def __init__(self, workers: int, *, short_tasks: bool = False) -> None:
         self.cores = workers
+        self._binder = CoreBinder(workers)
         self._driver_slot = short_tasks
         self._in_driver: concurrent.futures.Future[Any] | None = None
         processes = workers - 1 if short_tasks else workers
@@ -200,11 +253,15 @@ class _ProcessExecutor:
             self._pool.shutdown()
 
     def submit(self, task: Task, cpus: int) -> concurrent.futures.Future[Any]:
+        cores = self._binder.take(cpus)
+        job = task.job if cores is None else OnCores(task.job, cores)
         if self._driver_slot and (self._in_driver is None or self._in_driver.done()):
-            self._in_driver = _in_thread(task.job)
-            return self._in_driver
-        assert self._pool is not None, "more tasks submitted than the driver loop's budget allows"
-        return self._pool.submit(_execute, task.job)
+            self._in_driver = future = _in_thread(job)
+        else:
+            assert self._pool is not None, "more tasks submitted than the driver loop's budget allows"
+            future = self._pool.submit(_execute, job)
+        self._binder.hold(future, cores)
+        return future
 
     def error(self, future: concurrent.futures.Future[Any]) -> BaseException | None:
         return future.exception()
