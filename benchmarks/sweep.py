@@ -4,8 +4,10 @@
 
 A 12-cell grid of 500-episode evaluations, recordings of the failures, runs once with
 ``--workers 1`` (in this process), once with ``--workers 2`` (this process and one spawned worker,
-one torch thread each) and, with ``--backend ray``, once on a Ray instance of 2 CPUs that the sweep
-starts and stops itself (its start-up and shutdown are in the figure), each into a fresh directory.
+one torch thread each) and, with ``--backend ray``, twice more on a 2-CPU Ray instance: one that
+the sweep starts and stops itself (its start-up and shutdown are in the figure), and one already
+running, started by ``ray start --head --num-cpus 2`` outside the timing and joined with
+``--address auto``, as on a cluster. Each run writes into a fresh directory.
 The grid:
 
 * ``detectors`` (default; a researcher's grid of detectors × crowd sizes): cql, cql-ldm,
@@ -17,7 +19,8 @@ The grid:
 Bars (2-core machine):
 
 * ``--workers 2`` and the Ray instance take at most 0.6× the ``--workers 1`` wall time;
-* Ray's start-up and task overhead, its wall time minus ``--workers 2``'s, is at most 10 s.
+* Ray's start-up and task overhead, the started instance's wall time minus ``--workers 2``'s, is
+  at most 10 s.
 
 The tables of every run are compared with the first (equal but for the timing columns). The
 1-minute load average before and after each run is reported beside the figures: another job on
@@ -27,10 +30,14 @@ the machine invalidates them.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
+import subprocess
+import sys
 import tempfile
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import polars as pl
@@ -55,6 +62,18 @@ def benchmark_grid(name: str, episodes: int) -> tuple[list[SweepCell], Checkpoin
     return grid(base, methods=methods, scenarios=["circle"], humans=[4, 6, 8]), paths
 
 
+@contextlib.contextmanager
+def running_ray(cpus: int) -> Iterator[None]:
+    """A Ray head on this machine for the block (``ray start``; its start and stop are not timed)."""
+    ray = str(Path(sys.executable).with_name("ray"))
+    start = [ray, "start", "--head", f"--num-cpus={cpus}", "--include-dashboard=false", "--disable-usage-stats"]
+    subprocess.run(start, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, check=True)
+    try:
+        yield
+    finally:
+        subprocess.run([ray, "stop"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, check=True)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--grid", choices=("detectors", "rules"), default="detectors")
@@ -66,21 +85,24 @@ def main() -> None:
     runs = {"workers_1": Backend(workers=1), "workers_2": Backend(workers=2)}
     if args.backend == "ray":
         runs["ray_2cpu"] = Backend(kind="ray", workers=2)
+        runs["ray_running_2cpu"] = Backend(kind="ray", address="auto", workers=2)
     report: dict[str, object] = {"grid": args.grid, "cells": len(cells), "episodes_per_cell": args.episodes}
     tables = {}
     with tempfile.TemporaryDirectory() as tmp:
         for name, backend in runs.items():
             out = Path(tmp) / name
-            load_before = os.getloadavg()[0]
-            start = time.perf_counter()
-            run_sweep(cells, paths, out, backend=backend)
-            report[f"wall_s_{name}"] = round(time.perf_counter() - start, 2)
+            with running_ray(2) if backend.address == "auto" else contextlib.nullcontext():
+                load_before = os.getloadavg()[0]
+                start = time.perf_counter()
+                run_sweep(cells, paths, out, backend=backend)
+                report[f"wall_s_{name}"] = round(time.perf_counter() - start, 2)
             report[f"load_1min_{name}"] = [round(load_before, 2), round(os.getloadavg()[0], 2)]
             tables[name] = {c.name: pl.read_parquet(out / c.name / "episodes.parquet").drop(TIMING) for c in cells}
     one = float(report["wall_s_workers_1"])  # type: ignore[arg-type]
     report["ratio_workers_2"] = round(float(report["wall_s_workers_2"]) / one, 3)  # type: ignore[arg-type]
     if "ray_2cpu" in runs:
-        report["ratio_ray_2cpu"] = round(float(report["wall_s_ray_2cpu"]) / one, 3)  # type: ignore[arg-type]
+        for name in ("ray_2cpu", "ray_running_2cpu"):
+            report[f"ratio_{name}"] = round(float(report[f"wall_s_{name}"]) / one, 3)  # type: ignore[arg-type]
         report["ray_overhead_s"] = round(float(report["wall_s_ray_2cpu"]) - float(report["wall_s_workers_2"]), 2)  # type: ignore[arg-type]
     report["tables_equal"] = all(tables[name][cell].equals(tables["workers_1"][cell]) for name in tables for cell in tables[name])
     if args.json:
@@ -93,7 +115,8 @@ def main() -> None:
     if "ray_2cpu" in runs:
         line += (
             f", Ray 2 CPUs {report['wall_s_ray_2cpu']} s (ratio {report['ratio_ray_2cpu']}; bar ≤ 0.6; "
-            f"overhead over workers 2 {report['ray_overhead_s']} s, bar ≤ 10 s)"
+            f"overhead over workers 2 {report['ray_overhead_s']} s, bar ≤ 10 s), "
+            f"a running 2-CPU Ray instance {report['wall_s_ray_running_2cpu']} s (ratio {report['ratio_ray_running_2cpu']})"
         )
     print(
         f"{line}; tables equal: {report['tables_equal']}; load (1 min, before/after): "

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import functools
+import subprocess
 import sys
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -189,3 +191,18 @@ def console(monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str],
     code = exited.value.code
     captured = capsys.readouterr()
     return code if isinstance(code, int) else 0, [line for line in captured.err.splitlines() if line.strip()], captured.out
+
+
+def cores_probe(out: Path) -> functools.partial[subprocess.CompletedProcess[bytes]]:
+    """A picklable task job (local or Ray) whose output lists the cores it may use (a child inherits its thread's affinity)."""
+    script = f'sleep 0.5; grep Cpus_allowed_list /proc/self/status | cut -f2 > "{out}.tmp" && mv "{out}.tmp" "{out}"'
+    return functools.partial(subprocess.run, ["sh", "-c", script], check=True)
+
+
+def probed_cores(text: str) -> set[int]:
+    """The cores of a ``Cpus_allowed_list`` (``0-2,5``)."""
+    cores: set[int] = set()
+    for part in text.strip().split(","):
+        first, _, last = part.partition("-")
+        cores.update(range(int(first), int(last or first) + 1))
+    return cores

@@ -12,7 +12,7 @@ from pathlib import Path
 import polars as pl
 import pytest
 import torch
-from fakes import console
+from fakes import console, cores_probe, probed_cores
 from typer.testing import CliRunner
 
 from crowdlens.cli import app
@@ -149,6 +149,16 @@ def test_ray_tasks_run_after_their_dependencies_and_report_progress(ray_instance
     ]
     assert set(seconds) == {"evaluate first", "evaluate second"} and events[-1].finished == 2
     assert first.is_dir() and second.is_dir()
+
+
+@pytest.mark.skipif(
+    not hasattr(os, "sched_setaffinity") or len(os.sched_getaffinity(0)) != 2, reason="the module's instance has 2 CPUs: needs 2 cores"
+)
+def test_ray_tasks_on_this_machine_alone_run_on_cores_of_their_own(ray_instance, tmp_path):
+    outs = [tmp_path / "a", tmp_path / "b"]
+    run_tasks([Task(f"probe {out.name}", out, "", cores_probe(out)) for out in outs], workers=2, backend="ray")
+    seen = [probed_cores(out.read_text()) for out in outs]
+    assert all(len(s) == 1 for s in seen) and seen[0] != seen[1], seen
 
 
 def test_a_user_error_in_a_ray_task_is_the_local_one(ray_instance, tmp_path):

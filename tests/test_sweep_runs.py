@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import functools
 import json
 import os
 import subprocess
@@ -11,7 +10,7 @@ from pathlib import Path
 
 import polars as pl
 import pytest
-from fakes import console
+from fakes import console, cores_probe, probed_cores
 from typer.testing import CliRunner
 
 from crowdlens.cli import app
@@ -44,35 +43,21 @@ def test_two_workers_give_the_tables_of_one(tmp_path):
     assert len(record["runs"]) == 1 and len(record["runs"][0]["cells"]) == 4 and not (two / LOCK_NAME).exists()
 
 
-def _cores_probe(out: Path) -> functools.partial[subprocess.CompletedProcess[bytes]]:
-    """A picklable job whose output lists the cores it may run on (a child inherits its thread's affinity)."""
-    script = f'sleep 0.5; grep Cpus_allowed_list /proc/self/status | cut -f2 > "{out}.tmp" && mv "{out}.tmp" "{out}"'
-    return functools.partial(subprocess.run, ["sh", "-c", script], check=True)
-
-
-def _cores(text: str) -> set[int]:
-    cores: set[int] = set()
-    for part in text.strip().split(","):
-        first, _, last = part.partition("-")
-        cores.update(range(int(first), int(last or first) + 1))
-    return cores
-
-
 @pytest.mark.skipif(not hasattr(os, "sched_setaffinity") or len(os.sched_getaffinity(0)) < 2, reason="needs core affinity and 2 cores")
 @pytest.mark.parametrize("short_tasks", [True, False])
 def test_tasks_that_fill_every_core_run_on_cores_of_their_own(tmp_path, short_tasks):
     cores = os.sched_getaffinity(0)
     outs = [tmp_path / f"task{i}" for i in range(len(cores))]
-    run_tasks([Task(f"probe {i}", out, "", _cores_probe(out)) for i, out in enumerate(outs)], workers=len(cores), short_tasks=short_tasks)
-    seen = [_cores(out.read_text()) for out in outs]
+    run_tasks([Task(f"probe {i}", out, "", cores_probe(out)) for i, out in enumerate(outs)], workers=len(cores), short_tasks=short_tasks)
+    seen = [probed_cores(out.read_text()) for out in outs]
     # The tasks started together, one per core: each ran on one core, no two on the same one.
     assert all(len(s) == 1 for s in seen) and set().union(*seen) == cores, seen
     assert os.sched_getaffinity(0) == cores  # the driver's thread was never bound
     # A task of two cores gets two; fewer workers than cores leave the kernel to place the tasks.
     wide, unbound = tmp_path / "wide", tmp_path / "unbound"
-    run_tasks([Task("wide", wide, "", _cores_probe(wide), cpus=2)], workers=len(cores), short_tasks=short_tasks)
-    run_tasks([Task("unbound", unbound, "", _cores_probe(unbound))], workers=len(cores) - 1, short_tasks=short_tasks)
-    assert len(_cores(wide.read_text())) == 2 and _cores(unbound.read_text()) == cores
+    run_tasks([Task("wide", wide, "", cores_probe(wide), cpus=2)], workers=len(cores), short_tasks=short_tasks)
+    run_tasks([Task("unbound", unbound, "", cores_probe(unbound))], workers=len(cores) - 1, short_tasks=short_tasks)
+    assert len(probed_cores(wide.read_text())) == 2 and probed_cores(unbound.read_text()) == cores
 
 
 def test_a_second_writer_is_refused_in_one_line_and_a_dead_owner_is_taken_over(monkeypatch, capsys, tmp_path):

@@ -61,6 +61,14 @@ def _run_job(job: Job, cwd: str) -> None:
     job()
 
 
+def _this_machine_only(ray: Any, address: str | None) -> bool:
+    """Whether the cluster is one node and that node is this driver's (a local instance, a one-machine ``ray start``)."""
+    if address is not None and address.startswith("ray://"):
+        return False  # a Ray client: the driver is not on a node of the cluster
+    nodes = [node for node in ray.nodes() if node.get("Alive")]
+    return len(nodes) == 1 and nodes[0].get("NodeID") == ray.get_runtime_context().get_node_id()
+
+
 class RayExecutor:
     """Start tasks as Ray tasks, on a Ray instance started here or on a running cluster.
 
@@ -95,8 +103,8 @@ class RayExecutor:
             if cluster_cpus < 1:
                 raise CrowdlensError(f"the Ray cluster at {self.address or 'this machine'} has no CPU; start workers with `ray start`")
             self.cores = self.workers or cluster_cpus
-            if self._owned and self.address is None:
-                # The instance is this machine's: its tasks are bound to cores as local workers are.
+            if _this_machine_only(ray, self.address):
+                # Every task runs on this machine: bound to cores as the local backend's are.
                 self._binder = CoreBinder(self.cores)
             # max_calls: a Ray worker is replaced after as many tasks as a local worker process is
             # (bounds what a long run accumulates; 0: never). Retries stay Ray's default: a task whose
