@@ -119,9 +119,9 @@ class OnCores:
 
     When the tasks fill every core, a task's helper threads (Rerun's encoder and file sink, which
     each recording waits for) otherwise get woken on the core of another task's busy process and
-    wait out its time slice: 12.4 ms instead of 7.5 ms per episode recording beside a busy
-    process, 6.4–7.1 ms bound to one core (benchmarks/sweep.py, issue 12). Binding changes where
-    a task runs, never what it computes.
+    wait out its time slice: an episode recording took 12.1–14.0 ms beside a busy process against
+    7.0–7.6 ms beside an idle core, and 6.4–7.1 ms with both bound to a core each (issue 12,
+    benchmarks/README.md). Binding changes where a task runs, never what it computes.
     """
 
     job: Job
