@@ -6,8 +6,8 @@ A 12-cell grid of 500-episode evaluations, recordings of the failures, runs once
 ``--workers 1`` (in this process), once with ``--workers 2`` (this process and one spawned worker,
 one torch thread each) and, with ``--backend ray``, twice more on a 2-CPU Ray instance: one that
 the sweep starts and stops itself (its start-up and shutdown are in the figure), and one already
-running, started by ``ray start --head --num-cpus 2`` outside the timing and joined with
-``--address auto``, as on a cluster. Each run writes into a fresh directory.
+running and idle, started by ``ray start --head --num-cpus 2`` outside the timing and joined
+with ``--address auto``, as on a cluster. Each run writes into a fresh directory.
 The grid:
 
 * ``detectors`` (default; a researcher's grid of detectors × crowd sizes): cql, cql-ldm,
@@ -48,6 +48,8 @@ from crowdlens.experiments.sweep import SweepCell, grid, run_sweep
 from crowdlens.shipped import shipped_models
 
 TIMING = ("decision_ms_mean", "decision_ms_p95")
+RAY_SETTLE_S = 10.0
+"""Seconds a fresh ``ray start`` is left alone before the timing: its agents use both cores for about 5 s."""
 
 
 def benchmark_grid(name: str, episodes: int) -> tuple[list[SweepCell], CheckpointPaths]:
@@ -64,10 +66,11 @@ def benchmark_grid(name: str, episodes: int) -> tuple[list[SweepCell], Checkpoin
 
 @contextlib.contextmanager
 def running_ray(cpus: int) -> Iterator[None]:
-    """A Ray head on this machine for the block (``ray start``; its start and stop are not timed)."""
+    """An idle Ray head on this machine for the block (``ray start``; its start, settling and stop are not timed)."""
     ray = str(Path(sys.executable).with_name("ray"))
     start = [ray, "start", "--head", f"--num-cpus={cpus}", "--include-dashboard=false", "--disable-usage-stats"]
     subprocess.run(start, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, check=True)
+    time.sleep(RAY_SETTLE_S)
     try:
         yield
     finally:
