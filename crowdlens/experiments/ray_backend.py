@@ -22,7 +22,7 @@ from pathlib import Path
 from typing import Any
 
 from crowdlens.errors import CrowdlensError
-from crowdlens.experiments.tasks import TASKS_PER_WORKER, CoreBinder, Job, OnCores, Task
+from crowdlens.experiments.tasks import TASKS_PER_WORKER, CoreBinder, Job, Task
 from crowdlens.train.resources import usable_cores
 
 logger = logging.getLogger(__name__)
@@ -158,13 +158,13 @@ class RayExecutor:
             self._owned = False
 
     def submit(self, task: Task, cpus: int) -> concurrent.futures.Future[Any]:
-        cores = self._binder.take(cpus)
-        job = task.job if cores is None else OnCores(task.job, cores)
-        ref = self._remote.options(num_cpus=cpus, name=task.name).remote(job, os.getcwd())
-        future: concurrent.futures.Future[Any] = ref.future()
-        self._refs[future] = ref
-        self._binder.hold(future, cores)
-        return future
+        def launch(job: Job) -> concurrent.futures.Future[Any]:
+            ref = self._remote.options(num_cpus=cpus, name=task.name).remote(job, os.getcwd())
+            future: concurrent.futures.Future[Any] = ref.future()
+            self._refs[future] = ref
+            return future
+
+        return self._binder.start(task.job, cpus, launch)
 
     def error(self, future: concurrent.futures.Future[Any]) -> BaseException | None:
         self._refs.pop(future, None)

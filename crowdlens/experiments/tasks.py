@@ -129,7 +129,10 @@ class OnCores:
 
     def __call__(self) -> Any:
         before = os.sched_getaffinity(0)
-        os.sched_setaffinity(0, self.cores)  # pid 0: this thread only, on Linux
+        try:
+            os.sched_setaffinity(0, self.cores)  # pid 0: this thread only, on Linux
+        except OSError:  # the cores were taken from this process since the run started: run unbound
+            return self.job()
         try:
             return self.job()
         finally:
@@ -148,20 +151,17 @@ class CoreBinder:
         self._free = cores if cores and workers == len(cores) else []
         self._held: dict[concurrent.futures.Future[Any], tuple[int, ...]] = {}
 
-    def take(self, cpus: int) -> tuple[int, ...] | None:
-        """``cpus`` free cores (those of finished tasks are free again), or None: run unbound."""
+    def start(self, job: Job, cpus: int, launch: Callable[[Job], concurrent.futures.Future[Any]]) -> concurrent.futures.Future[Any]:
+        """``launch(job)``, the job bound to ``cpus`` free cores that its future holds until it is done."""
         for future in [f for f in self._held if f.done()]:
             self._free.extend(self._held.pop(future))
-        if not self._free or len(self._free) < cpus:
-            return None
+        if len(self._free) < max(cpus, 1):
+            return launch(job)
         self._free.sort()
         cores, self._free = tuple(self._free[:cpus]), self._free[cpus:]
-        return cores
-
-    def hold(self, future: concurrent.futures.Future[Any], cores: tuple[int, ...] | None) -> None:
-        """The task of ``future`` holds ``cores`` until it is done."""
-        if cores is not None:
-            self._held[future] = cores
+        future = launch(OnCores(job, cores))
+        self._held[future] = cores
+        return future
 
 
 def _exit_without_teardown() -> None:
@@ -253,15 +253,12 @@ class _ProcessExecutor:
             self._pool.shutdown()
 
     def submit(self, task: Task, cpus: int) -> concurrent.futures.Future[Any]:
-        cores = self._binder.take(cpus)
-        job = task.job if cores is None else OnCores(task.job, cores)
         if self._driver_slot and (self._in_driver is None or self._in_driver.done()):
-            self._in_driver = future = _in_thread(job)
-        else:
-            assert self._pool is not None, "more tasks submitted than the driver loop's budget allows"
-            future = self._pool.submit(_execute, job)
-        self._binder.hold(future, cores)
-        return future
+            self._in_driver = self._binder.start(task.job, cpus, _in_thread)
+            return self._in_driver
+        pool = self._pool
+        assert pool is not None, "more tasks submitted than the driver loop's budget allows"
+        return self._binder.start(task.job, cpus, lambda job: pool.submit(_execute, job))
 
     def error(self, future: concurrent.futures.Future[Any]) -> BaseException | None:
         return future.exception()
