@@ -121,7 +121,7 @@ class OnCores:
     each recording waits for) otherwise get woken on the core of another task's busy process and
     wait out its time slice: an episode recording took 12.1–14.0 ms beside a busy process against
     7.0–7.6 ms beside an idle core, and 6.4–7.1 ms with both bound to a core each (issue 12,
-    benchmarks/README.md). Binding changes where a task runs, never what it computes.
+    benchmarks/HISTORY.md). Binding changes where a task runs, never what it computes.
     """
 
     job: Job
