@@ -139,20 +139,20 @@ def main() -> None:
         print(json.dumps(report))
         return
 
-    def figure(key: str) -> str:
+    def figure(key: str, unit: str = "") -> str:
         spread = report[f"{key}_rounds"]
-        return f"{report[key]}" + (f" (rounds {spread})" if args.rounds > 1 else "")
+        return f"{report[key]}{unit}" + (f" (rounds {spread})" if args.rounds > 1 else "")
 
     line = (
         f"{args.grid}: {report['cells']} cells × {args.episodes} episodes, {args.rounds} round(s), medians: "
-        f"workers 1 {figure('wall_s_workers_1')} s, workers 2 {figure('wall_s_workers_2')} s "
+        f"workers 1 {figure('wall_s_workers_1', ' s')}, workers 2 {figure('wall_s_workers_2', ' s')} "
         f"(ratio {figure('ratio_workers_2')}; bar ≤ 0.6)"
     )
     if "ray_2cpu" in runs:
         line += (
-            f", Ray 2 CPUs {figure('wall_s_ray_2cpu')} s (ratio {figure('ratio_ray_2cpu')}; bar ≤ 0.6; "
-            f"overhead over workers 2 {figure('ray_overhead_s')} s, bar ≤ 10 s), "
-            f"a running 2-CPU Ray instance {figure('wall_s_ray_running_2cpu')} s (ratio {figure('ratio_ray_running_2cpu')})"
+            f", Ray 2 CPUs {figure('wall_s_ray_2cpu', ' s')} (ratio {figure('ratio_ray_2cpu')}; bar ≤ 0.6; "
+            f"overhead over workers 2 {figure('ray_overhead_s', ' s')}, bar ≤ 10 s), "
+            f"a running 2-CPU Ray instance {figure('wall_s_ray_running_2cpu', ' s')} (ratio {figure('ratio_ray_running_2cpu')})"
         )
     print(f"{line}; tables equal: {report['tables_equal']}; load (1 min, before/after): " + ", ".join(f"{n} {loads[n]}" for n in runs))
 
