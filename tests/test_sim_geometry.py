@@ -4,9 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 
+from crowdlens.sim.actions import unit_action_table
 from crowdlens.sim.geometry import dot2, time_to_collision
 from crowdlens.sim.observe import JointObservation
-from crowdlens.sim.social_force import lookahead_filter, nearest_safe_candidate
+from crowdlens.sim.social_force import lookahead_filter
 
 
 def test_time_to_collision_known_answers():
@@ -58,11 +59,25 @@ def test_lookahead_with_no_safe_candidate_takes_the_latest_contact():
     np.testing.assert_array_equal(chosen, preferred)
 
 
-def test_the_preferred_first_shortcut_is_the_full_scoring_bit_for_bit():
-    # lookahead_filter scores all 82 candidates only for rows whose preferred velocity is unsafe;
-    # every row (safe, vetoed, none safe, padded humans) must equal the full scoring exactly.
-    rng = np.random.default_rng(7)
-    batch, humans = 400, 5
+def _scored_in_numpy(obs: JointObservation, preferred: np.ndarray, speed: np.ndarray, horizon: float, clearance: float) -> np.ndarray:
+    """The look-ahead's rule written with numpy arrays, every row scored over all 82 candidates (the reference)."""
+    rel_position = obs.humans[..., :2] - obs.robot[:, None, :2]
+    radius_sum = obs.humans[..., 4] + obs.robot[:, None, 4] + clearance
+    candidates = np.concatenate([preferred[:, None, :], unit_action_table()[None] * speed[:, None, None]], axis=1)  # (B, 82, 2)
+    rel_velocity = obs.humans[:, None, :, 2:4] - candidates[:, :, None]  # (B, 82, N, 2)
+    ttc = np.where(obs.human_mask[:, None], time_to_collision(rel_position[:, None], rel_velocity, radius_sum[:, None]), np.inf)
+    first_contact = ttc.min(axis=2)
+    safe = first_contact >= horizon
+    offset = candidates - preferred[:, None]
+    deviation = dot2(offset, offset)
+    best = np.argmin(np.where(safe, deviation, np.inf), axis=1)
+    latest = first_contact == first_contact.max(axis=1, keepdims=True)
+    best = np.where(safe.any(axis=1), best, np.argmin(np.where(latest, deviation, np.inf), axis=1))
+    chosen: np.ndarray = candidates[np.arange(len(best)), best]
+    return chosen
+
+
+def _random_scene(rng: np.random.Generator, batch: int, humans: int) -> JointObservation:
     robot = np.concatenate(
         [
             rng.uniform(-3, 3, (batch, 2)),
@@ -76,12 +91,23 @@ def test_the_preferred_first_shortcut_is_the_full_scoring_bit_for_bit():
     crowd = np.concatenate(
         [rng.uniform(-3, 3, (batch, humans, 2)), rng.uniform(-1, 1, (batch, humans, 2)), np.full((batch, humans, 1), 0.3)], axis=-1
     )
-    mask = rng.random((batch, humans)) < 0.8
-    obs = JointObservation(robot=robot, humans=crowd, human_mask=mask)
-    preferred, speed = rng.uniform(-0.6, 0.6, (batch, 2)), np.full(batch, 0.6)
-    chosen = lookahead_filter(obs, preferred, speed, horizon=4.0, clearance=0.05)
-    rel_position = crowd[..., :2] - robot[:, None, :2]
-    full = nearest_safe_candidate(rel_position, crowd[..., 2:4], crowd[..., 4] + 0.3 + 0.05, mask, preferred, speed, 4.0)
-    kept = np.all(chosen == preferred, axis=1)
-    assert 0.2 < kept.mean() < 0.9  # both branches exercised
-    assert chosen.tobytes() == full.tobytes()
+    return JointObservation(robot=robot, humans=crowd, human_mask=rng.random((batch, humans)) < 0.8)
+
+
+def test_the_lookahead_kernel_is_the_numpy_rule_bit_for_bit():
+    # Every kind of row (safe, vetoed, none safe, padded humans, ties on a grid) must equal the
+    # reference exactly: the kernel replaced it and the evaluations may not move.
+    rng = np.random.default_rng(7)
+    for batch, humans, scale in ((400, 5, 1.0), (300, 1, 1.0), (300, 10, 1.0), (200, 4, 0.5)):
+        obs = _random_scene(rng, batch, humans)
+        preferred = rng.uniform(-0.6, 0.6, (batch, 2))
+        if scale != 1.0:  # a coarse grid: equal contact times and equal deviations occur
+            obs = JointObservation(
+                robot=np.round(obs.robot / scale) * scale, humans=np.round(obs.humans / scale) * scale, human_mask=obs.human_mask
+            )
+            preferred = np.round(preferred / 0.3) * 0.3
+        speed = rng.uniform(0.3, 1.0, batch)
+        chosen = lookahead_filter(obs, preferred, speed, horizon=4.0, clearance=0.05)
+        kept = np.all(chosen == preferred, axis=1)
+        assert 0.05 < kept.mean() < 0.95  # both branches exercised
+        assert chosen.tobytes() == _scored_in_numpy(obs, preferred, speed, 4.0, 0.05).tobytes()

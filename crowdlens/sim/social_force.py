@@ -19,12 +19,12 @@ filter to where they are going.
 
 from __future__ import annotations
 
+import numba
 import numpy as np
 from numpy.typing import NDArray
 
 from crowdlens.config import SocialForceParams
 from crowdlens.sim.actions import unit_action_table
-from crowdlens.sim.geometry import dot2, time_to_collision
 from crowdlens.sim.observe import JointObservation, goal, position, radius, v_pref, velocity
 
 _UNIT_ACTIONS = unit_action_table()  # (81, 2), v_pref = 1
@@ -82,51 +82,99 @@ def lookahead_filter(
         actions scaled to ``max_speed``); else the candidate whose first contact is latest.
     """
     rel_position = position(obs.humans) - position(obs.robot)[:, None]  # (B, N, 2)
-    humans_velocity = velocity(obs.humans)
     radius_sum = radius(obs.humans) + radius(obs.robot)[:, None] + clearance  # (B, N)
-    # The preferred velocity alone first: where it is safe (most rows) it is the answer and the 81
-    # candidates need no scoring. The same elementwise arithmetic as there, so the same bits.
-    ttc = np.where(obs.human_mask, time_to_collision(rel_position, humans_velocity - preferred[:, None], radius_sum), np.inf)
-    chosen = preferred.copy()
-    unsafe = ~(ttc.min(axis=1) >= horizon)
-    if unsafe.any():
-        chosen[unsafe] = nearest_safe_candidate(
-            rel_position[unsafe],
-            humans_velocity[unsafe],
-            radius_sum[unsafe],
-            obs.human_mask[unsafe],
-            preferred[unsafe],
-            max_speed[unsafe],
-            horizon,
-        )
+    chosen = np.empty_like(preferred, dtype=np.float64)
+    _lookahead_rows(
+        rel_position,
+        np.asarray(velocity(obs.humans), dtype=np.float64),
+        np.asarray(radius_sum, dtype=np.float64),
+        np.asarray(obs.human_mask, dtype=np.bool_),
+        np.asarray(preferred, dtype=np.float64),
+        np.asarray(max_speed, dtype=np.float64),
+        float(horizon),
+        _UNIT_ACTIONS,
+        chosen,
+    )
     return chosen
 
 
-def nearest_safe_candidate(
+@numba.njit(cache=True, error_model="numpy", nogil=True, inline="always")
+def _first_contact(
     rel_position: NDArray[np.float64],
     humans_velocity: NDArray[np.float64],
     radius_sum: NDArray[np.float64],
-    human_mask: NDArray[np.bool_],
+    mask: NDArray[np.bool_],
+    vx: float,
+    vy: float,
+) -> float:
+    """The earliest ``time_to_collision`` (s) of a robot moving at (vx, vy) with any real human of one row.
+
+    The arithmetic of ``crowdlens.sim.geometry.time_to_collision`` operation for operation (no
+    fused multiply-adds: numba keeps IEEE order without ``fastmath``), so the same bits.
+    """
+    first = np.inf
+    for j in range(mask.shape[0]):
+        if not mask[j]:
+            continue
+        px, py = rel_position[j, 0], rel_position[j, 1]
+        rx, ry = humans_velocity[j, 0] - vx, humans_velocity[j, 1] - vy
+        c = (px * px + py * py) - radius_sum[j] * radius_sum[j]
+        b = px * rx + py * ry
+        a = rx * rx + ry * ry
+        disc = b * b - a * c
+        if c <= 0.0:
+            t = 0.0
+        elif b < 0.0 and disc >= 0.0 and a > 0.0:
+            t = (-b - np.sqrt(max(disc, 0.0))) / a
+        else:
+            t = np.inf
+        if t < first:
+            first = t
+    return first
+
+
+@numba.njit(cache=True, error_model="numpy", nogil=True)
+def _lookahead_rows(
+    rel_position: NDArray[np.float64],
+    humans_velocity: NDArray[np.float64],
+    radius_sum: NDArray[np.float64],
+    mask: NDArray[np.bool_],
     preferred: NDArray[np.float64],
     max_speed: NDArray[np.float64],
     horizon: float,
-) -> NDArray[np.float64]:
-    """``lookahead_filter``'s choice scored over every candidate: the preferred velocity and the 81
-    actions at ``max_speed``. Arguments per row: (b, N, 2) human − robot positions (m), (b, N, 2)
-    human velocities (m/s), (b, N) radius sums with the clearance (m), (b, N) mask, (b, 2), (b,)."""
-    candidates = np.concatenate([preferred[:, None, :], _UNIT_ACTIONS[None] * max_speed[:, None, None]], axis=1)  # (b, K, 2)
-    rel_velocity = humans_velocity[:, None] - candidates[:, :, None]  # (b, K, N, 2)
-    ttc = np.where(human_mask[:, None], time_to_collision(rel_position[:, None], rel_velocity, radius_sum[:, None]), np.inf)
-    first_contact = ttc.min(axis=2)  # (b, K)
-    safe = first_contact >= horizon
-    offset = candidates - preferred[:, None]
-    deviation = dot2(offset, offset)  # (b, K); 0 for the preferred one
-    # Safe candidates rank by deviation; if none is safe, the latest contact wins (deviation breaks ties).
-    cost = np.where(safe, deviation, np.inf)
-    best = np.argmin(cost, axis=1)
-    none_safe = ~safe.any(axis=1)
-    if none_safe.any():
-        latest = first_contact == first_contact.max(axis=1, keepdims=True)
-        best = np.where(none_safe, np.argmin(np.where(latest, deviation, np.inf), axis=1), best)
-    chosen: NDArray[np.float64] = candidates[np.arange(candidates.shape[0]), best]
-    return chosen
+    unit_actions: NDArray[np.float64],
+    chosen: NDArray[np.float64],
+) -> None:
+    """``lookahead_filter`` row by row into ``chosen`` (B, 2). Arguments per row: (B, N, 2) human − robot
+    positions (m), (B, N, 2) human velocities (m/s), (B, N) radius sums with the clearance (m), (B, N)
+    mask, (B, 2) preferred velocities, (B,) candidate speeds, the horizon (s), the (81, 2) unit actions.
+
+    A row whose preferred velocity is safe keeps it. Otherwise the 82 candidates (the preferred
+    velocity, then the 81 actions at the row's speed) are scored: the safe one with the smallest
+    squared deviation from the preferred velocity wins, the first on ties; if none is safe, the one
+    whose first contact is latest, the smallest deviation (then the first) among those.
+    """
+    for row in range(preferred.shape[0]):
+        px, py = preferred[row, 0], preferred[row, 1]
+        if _first_contact(rel_position[row], humans_velocity[row], radius_sum[row], mask[row], px, py) >= horizon:
+            chosen[row, 0], chosen[row, 1] = px, py
+            continue
+        speed = max_speed[row]
+        safe_k, safe_deviation = -1, np.inf
+        latest_k, latest_contact, latest_deviation = 0, -np.inf, np.inf
+        for k in range(unit_actions.shape[0] + 1):
+            cx, cy = (px, py) if k == 0 else (unit_actions[k - 1, 0] * speed, unit_actions[k - 1, 1] * speed)
+            contact = _first_contact(rel_position[row], humans_velocity[row], radius_sum[row], mask[row], cx, cy)
+            ox, oy = cx - px, cy - py
+            deviation = ox * ox + oy * oy
+            if contact >= horizon:
+                if deviation < safe_deviation:
+                    safe_k, safe_deviation = k, deviation
+            elif safe_k < 0:
+                if contact > latest_contact or (contact == latest_contact and deviation < latest_deviation):
+                    latest_k, latest_contact, latest_deviation = k, contact, deviation
+        best = safe_k if safe_k >= 0 else latest_k
+        if best == 0:
+            chosen[row, 0], chosen[row, 1] = px, py
+        else:
+            chosen[row, 0], chosen[row, 1] = unit_actions[best - 1, 0] * speed, unit_actions[best - 1, 1] * speed
