@@ -1,13 +1,17 @@
-"""Constant-velocity geometry: time to collision, and the force fallback's look-ahead filter."""
+"""Constant-velocity geometry: time to collision, and the force policy's field and look-ahead filter."""
 
 from __future__ import annotations
 
+import dataclasses
+import math
+
 import numpy as np
 
+from crowdlens.config import SocialForceParams
 from crowdlens.sim.actions import unit_action_table
 from crowdlens.sim.geometry import dot2, time_to_collision
 from crowdlens.sim.observe import JointObservation
-from crowdlens.sim.social_force import lookahead_filter
+from crowdlens.sim.social_force import lookahead_filter, social_force_velocities
 
 
 def test_time_to_collision_known_answers():
@@ -111,3 +115,51 @@ def test_the_lookahead_kernel_is_the_numpy_rule_bit_for_bit():
         kept = np.all(chosen == preferred, axis=1)
         assert 0.05 < kept.mean() < 0.95  # both branches exercised
         assert chosen.tobytes() == _scored_in_numpy(obs, preferred, speed, 4.0, 0.05).tobytes()
+
+
+def _field_in_numpy(obs: JointObservation, params: SocialForceParams, dt: float) -> np.ndarray:
+    """The force field and guard of the module docstring written with numpy arrays (the reference).
+
+    exp is the C library's (``math.exp``), which the kernel calls too; numpy's own float64 exp is
+    that one on AVX2 CPUs (checked on 1e8 values) but has a SIMD version of its own on AVX-512 ones.
+    """
+    robot, humans = obs.robot, obs.humans
+    to_goal = robot[:, 5:7] - robot[:, :2]
+    goal_dist = np.linalg.norm(to_goal, axis=1)
+    v_des = params.speed_fraction * robot[:, 7]
+    force = params.goal_gain * (v_des[:, None] * (to_goal / np.maximum(goal_dist, 1e-6)[:, None]) - robot[:, 2:4])
+    away = robot[:, None, :2] - humans[..., :2]
+    centre_dist = np.maximum(np.linalg.norm(away, axis=2), 1e-6)
+    normal = away / centre_dist[..., None]
+    surface = centre_dist - robot[:, None, 4] - humans[..., 4]
+    near = obs.human_mask & (surface < params.cutoff)
+    magnitude = np.where(near, params.repulsion_strength * np.vectorize(math.exp, otypes=[float])(-surface / params.repulsion_range), 0.0)
+    new_velocity = robot[:, 2:4] + dt * (force + np.sum(magnitude[..., None] * normal, axis=1))
+    new_velocity *= np.minimum(1.0, v_des / np.maximum(np.linalg.norm(new_velocity, axis=1), 1e-12))[:, None]
+    too_close = obs.human_mask & (surface < params.stop_distance)
+    for j in np.flatnonzero(too_close.any(axis=0)):
+        toward = np.sum(new_velocity * normal[:, j], axis=1)
+        cut = too_close[:, j] & (toward < 0.0)
+        new_velocity[cut] -= toward[cut, None] * normal[cut, j]
+    field: np.ndarray = np.where((goal_dist < 1e-6)[:, None], 0.0, new_velocity)
+    return field
+
+
+def test_the_force_field_kernel_is_the_numpy_rule_bit_for_bit():
+    # Rows near and far from humans, within the guard's stop distance, padded humans and rows at
+    # their goal: the kernel must give the reference's bits (the evaluations may not move).
+    rng = np.random.default_rng(11)
+    params = dataclasses.replace(SocialForceParams(), lookahead=0.0)
+    for batch, humans, spread in ((500, 5, 3.0), (300, 1, 1.0), (300, 10, 1.5), (200, 0, 1.0)):
+        obs = _random_scene(rng, batch, humans)
+        crowd = obs.humans.copy()
+        crowd[..., :2] *= spread / 3.0  # crowd the robot: the repulsion and the guard act
+        robot = obs.robot.copy()
+        robot[: batch // 10, 5:7] = robot[: batch // 10, :2]  # at the goal
+        obs = JointObservation(robot=robot, humans=crowd, human_mask=obs.human_mask)
+        got = social_force_velocities(obs, params, 0.25)
+        assert got.tobytes() == _field_in_numpy(obs, params, 0.25).tobytes()
+        if humans:  # the branches were exercised: humans in range, inside the guard's distance, padded
+            surface = np.linalg.norm(robot[:, None, :2] - crowd[..., :2], axis=2) - 0.6
+            real = obs.human_mask
+            assert (real & (surface < params.cutoff)).any() and (real & (surface < params.stop_distance)).any() and (~real).any()

@@ -32,37 +32,97 @@ _UNIT_ACTIONS = unit_action_table()  # (81, 2), v_pref = 1
 
 def social_force_velocities(obs: JointObservation, params: SocialForceParams, dt: float) -> NDArray[np.float64]:
     """(B, 2) robot velocities (m/s, world frame) from the joint observation."""
-    robot = obs.robot
-    robot_position, robot_velocity = position(robot), velocity(robot)
-    to_goal = goal(robot) - robot_position
-    goal_dist = np.linalg.norm(to_goal, axis=1)
-    v_des = params.speed_fraction * v_pref(robot)
-    e_goal = to_goal / np.maximum(goal_dist, 1e-6)[:, None]
-    force = params.goal_gain * (v_des[:, None] * e_goal - robot_velocity)  # (B, 2)
-
-    away = robot_position[:, None, :] - position(obs.humans)  # (B, N, 2) human → robot
-    centre_dist = np.maximum(np.linalg.norm(away, axis=2), 1e-6)
-    normal = away / centre_dist[..., None]
-    surface = centre_dist - radius(robot)[:, None] - radius(obs.humans)
-    near = obs.human_mask & (surface < params.cutoff)
-    magnitude = np.where(near, params.repulsion_strength * np.exp(-surface / params.repulsion_range), 0.0)
-    force = force + np.sum(magnitude[..., None] * normal, axis=1)
-
-    new_velocity = robot_velocity + dt * force
-    speed = np.linalg.norm(new_velocity, axis=1)
-    new_velocity *= np.minimum(1.0, v_des / np.maximum(speed, 1e-12))[:, None]
-
-    # Guard: drop the approaching component toward humans already within stop_distance.
-    too_close = obs.human_mask & (surface < params.stop_distance)
-    for j in np.flatnonzero(too_close.any(axis=0)):
-        toward = np.sum(new_velocity * normal[:, j], axis=1)  # < 0: moving toward human j
-        cut = too_close[:, j] & (toward < 0.0)
-        new_velocity[cut] -= toward[cut, None] * normal[cut, j]
-    at_goal = (goal_dist < 1e-6)[:, None]
-    result: NDArray[np.float64] = np.where(at_goal, 0.0, new_velocity)
+    robot = np.asarray(obs.robot, dtype=np.float64)
+    humans = np.asarray(obs.humans, dtype=np.float64)
+    result = np.empty((robot.shape[0], 2), dtype=np.float64)
+    v_des = params.speed_fraction * v_pref(robot)  # (B,) m/s
+    _force_rows(
+        position(robot),
+        velocity(robot),
+        goal(robot),
+        radius(robot),
+        v_des,
+        position(humans),
+        radius(humans),
+        np.asarray(obs.human_mask, dtype=np.bool_),
+        params.goal_gain,
+        params.repulsion_strength,
+        params.repulsion_range,
+        params.stop_distance,
+        params.cutoff,
+        float(dt),
+        result,
+    )
     if params.lookahead > 0:
         result = lookahead_filter(obs, result, v_des, params.lookahead, params.clearance)
     return result
+
+
+@numba.njit(cache=True, error_model="numpy", nogil=True)
+def _force_rows(
+    robot_position: NDArray[np.float64],
+    robot_velocity: NDArray[np.float64],
+    robot_goal: NDArray[np.float64],
+    robot_radius: NDArray[np.float64],
+    v_des: NDArray[np.float64],
+    human_position: NDArray[np.float64],
+    human_radius: NDArray[np.float64],
+    mask: NDArray[np.bool_],
+    goal_gain: float,
+    repulsion_strength: float,
+    repulsion_range: float,
+    stop_distance: float,
+    cutoff: float,
+    dt: float,
+    out: NDArray[np.float64],
+) -> None:
+    """The force field and its guard (module docstring) row by row into ``out`` (B, 2), m/s.
+
+    Per row: (B, 2) robot position, velocity and goal (m, m/s), (B,) radius and desired speed
+    v_des, (B, N, 2) human positions, (B, N) radii and mask. Every operation is the IEEE one the
+    formulas name, in their order (numba keeps it: no ``fastmath``), so the velocities are the
+    same bits on every call, whatever the batch; padded humans take part with zero force, as
+    masked terms of a sum do.
+    """
+    for row in range(out.shape[0]):
+        px, py = robot_position[row, 0], robot_position[row, 1]
+        vx, vy = robot_velocity[row, 0], robot_velocity[row, 1]
+        tx, ty = robot_goal[row, 0] - px, robot_goal[row, 1] - py
+        goal_dist = np.sqrt(tx * tx + ty * ty)
+        if goal_dist < 1e-6:  # at the goal: stand still
+            out[row, 0], out[row, 1] = 0.0, 0.0
+            continue
+        desired = v_des[row]
+        fx = goal_gain * (desired * (tx / max(goal_dist, 1e-6)) - vx)
+        fy = goal_gain * (desired * (ty / max(goal_dist, 1e-6)) - vy)
+        # Σ_j F_j, summed in human order from the first term (as a reduction over humans is).
+        sx, sy = 0.0, 0.0
+        for j in range(mask.shape[1]):
+            ax, ay = px - human_position[row, j, 0], py - human_position[row, j, 1]
+            centre_dist = max(np.sqrt(ax * ax + ay * ay), 1e-6)
+            surface = centre_dist - robot_radius[row] - human_radius[row, j]
+            magnitude = repulsion_strength * np.exp(-surface / repulsion_range) if mask[row, j] and surface < cutoff else 0.0
+            term_x, term_y = magnitude * (ax / centre_dist), magnitude * (ay / centre_dist)
+            if j == 0:
+                sx, sy = term_x, term_y
+            else:
+                sx, sy = sx + term_x, sy + term_y
+        nx = vx + dt * (fx + sx)
+        ny = vy + dt * (fy + sy)
+        speed = np.sqrt(nx * nx + ny * ny)
+        scale = min(1.0, desired / max(speed, 1e-12))
+        nx, ny = nx * scale, ny * scale
+        # Guard: drop the approaching component toward humans already within stop_distance.
+        for j in range(mask.shape[1]):
+            ax, ay = px - human_position[row, j, 0], py - human_position[row, j, 1]
+            centre_dist = max(np.sqrt(ax * ax + ay * ay), 1e-6)
+            surface = centre_dist - robot_radius[row] - human_radius[row, j]
+            if mask[row, j] and surface < stop_distance:
+                normal_x, normal_y = ax / centre_dist, ay / centre_dist
+                toward = nx * normal_x + ny * normal_y  # < 0: moving toward human j
+                if toward < 0.0:
+                    nx, ny = nx - toward * normal_x, ny - toward * normal_y
+        out[row, 0], out[row, 1] = nx, ny
 
 
 def lookahead_filter(
