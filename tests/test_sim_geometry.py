@@ -30,7 +30,7 @@ def test_dot2_is_the_two_term_sum_bit_for_bit():
     rng = np.random.default_rng(3)
     x, y = rng.normal(size=(2, 500, 82, 8, 2)) * rng.uniform(0.0, 1e3, size=(2, 500, 82, 8, 1))
     np.testing.assert_array_equal(dot2(x, y), np.sum(x * y, axis=-1))
-    # on a non-contiguous view too (the look-ahead passes broadcast slices)
+    # on a non-contiguous view too (time_to_collision gets broadcast slices)
     np.testing.assert_array_equal(dot2(x[:, ::3], y[:, ::3]), np.sum(x[:, ::3] * y[:, ::3], axis=-1))
 
 
