@@ -84,6 +84,9 @@ def _force_rows(
     same bits on every call, whatever the batch; padded humans take part with zero force, as
     masked terms of a sum do.
     """
+    humans = mask.shape[1]
+    surface = np.empty(humans)  # of the row's humans: surface distance (m) and unit normal human → robot
+    normal = np.empty((humans, 2))
     for row in range(out.shape[0]):
         px, py = robot_position[row, 0], robot_position[row, 1]
         vx, vy = robot_velocity[row, 0], robot_velocity[row, 1]
@@ -93,16 +96,17 @@ def _force_rows(
             out[row, 0], out[row, 1] = 0.0, 0.0
             continue
         desired = v_des[row]
-        fx = goal_gain * (desired * (tx / max(goal_dist, 1e-6)) - vx)
-        fy = goal_gain * (desired * (ty / max(goal_dist, 1e-6)) - vy)
+        fx = goal_gain * (desired * (tx / goal_dist) - vx)
+        fy = goal_gain * (desired * (ty / goal_dist) - vy)
         # Σ_j F_j, summed in human order from the first term (as a reduction over humans is).
         sx, sy = 0.0, 0.0
-        for j in range(mask.shape[1]):
+        for j in range(humans):
             ax, ay = px - human_position[row, j, 0], py - human_position[row, j, 1]
             centre_dist = max(np.sqrt(ax * ax + ay * ay), 1e-6)
-            surface = centre_dist - robot_radius[row] - human_radius[row, j]
-            magnitude = repulsion_strength * np.exp(-surface / repulsion_range) if mask[row, j] and surface < cutoff else 0.0
-            term_x, term_y = magnitude * (ax / centre_dist), magnitude * (ay / centre_dist)
+            surface[j] = centre_dist - robot_radius[row] - human_radius[row, j]
+            normal[j, 0], normal[j, 1] = ax / centre_dist, ay / centre_dist
+            magnitude = repulsion_strength * np.exp(-surface[j] / repulsion_range) if mask[row, j] and surface[j] < cutoff else 0.0
+            term_x, term_y = magnitude * normal[j, 0], magnitude * normal[j, 1]
             if j == 0:
                 sx, sy = term_x, term_y
             else:
@@ -113,15 +117,11 @@ def _force_rows(
         scale = min(1.0, desired / max(speed, 1e-12))
         nx, ny = nx * scale, ny * scale
         # Guard: drop the approaching component toward humans already within stop_distance.
-        for j in range(mask.shape[1]):
-            ax, ay = px - human_position[row, j, 0], py - human_position[row, j, 1]
-            centre_dist = max(np.sqrt(ax * ax + ay * ay), 1e-6)
-            surface = centre_dist - robot_radius[row] - human_radius[row, j]
-            if mask[row, j] and surface < stop_distance:
-                normal_x, normal_y = ax / centre_dist, ay / centre_dist
-                toward = nx * normal_x + ny * normal_y  # < 0: moving toward human j
+        for j in range(humans):
+            if mask[row, j] and surface[j] < stop_distance:
+                toward = nx * normal[j, 0] + ny * normal[j, 1]  # < 0: moving toward human j
                 if toward < 0.0:
-                    nx, ny = nx - toward * normal_x, ny - toward * normal_y
+                    nx, ny = nx - toward * normal[j, 0], ny - toward * normal[j, 1]
         out[row, 0], out[row, 1] = nx, ny
 
 
@@ -216,14 +216,16 @@ def _lookahead_rows(
     """
     for row in range(preferred.shape[0]):
         px, py = preferred[row, 0], preferred[row, 1]
-        if _first_contact(rel_position[row], humans_velocity[row], radius_sum[row], mask[row], px, py) >= horizon:
+        contact = _first_contact(rel_position[row], humans_velocity[row], radius_sum[row], mask[row], px, py)
+        if contact >= horizon:
             chosen[row, 0], chosen[row, 1] = px, py
             continue
+        # The preferred velocity (candidate -1: deviation 0) is unsafe, and the latest contact so far.
         speed = max_speed[row]
         safe_k, safe_deviation = -1, np.inf
-        latest_k, latest_contact, latest_deviation = 0, -np.inf, np.inf
-        for k in range(unit_actions.shape[0] + 1):
-            cx, cy = (px, py) if k == 0 else (unit_actions[k - 1, 0] * speed, unit_actions[k - 1, 1] * speed)
+        latest_k, latest_contact, latest_deviation = -1, contact, 0.0
+        for k in range(unit_actions.shape[0]):
+            cx, cy = unit_actions[k, 0] * speed, unit_actions[k, 1] * speed
             contact = _first_contact(rel_position[row], humans_velocity[row], radius_sum[row], mask[row], cx, cy)
             ox, oy = cx - px, cy - py
             deviation = ox * ox + oy * oy
@@ -234,7 +236,7 @@ def _lookahead_rows(
                 if contact > latest_contact or (contact == latest_contact and deviation < latest_deviation):
                     latest_k, latest_contact, latest_deviation = k, contact, deviation
         best = safe_k if safe_k >= 0 else latest_k
-        if best == 0:
+        if best < 0:
             chosen[row, 0], chosen[row, 1] = px, py
         else:
-            chosen[row, 0], chosen[row, 1] = unit_actions[best - 1, 0] * speed, unit_actions[best - 1, 1] * speed
+            chosen[row, 0], chosen[row, 1] = unit_actions[best, 0] * speed, unit_actions[best, 1] * speed
