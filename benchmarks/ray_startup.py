@@ -10,8 +10,8 @@ reports the wall time of each phase, the CPU time the whole machine spent during
 (``/proc/<pid>/stat``): how much of the start-up is work that overlapping cannot hide. Linux only.
 
 These are the seconds a sweep on a Ray instance it starts pays on top of ``--workers 2``; the
-sweep bar (``sweep.py``: ≤ 0.6× of ``--workers 1``) leaves Ray about 2.5 s over ``--workers 2``
-on the 12-cell detector grid.
+sweep bar (``sweep.py``: ≤ 0.6× of ``--workers 1``) leaves Ray 0.6 × (``--workers 1``) −
+(``--workers 2``) of them on the 12-cell detector grid (benchmarks/README.md has the figures).
 """
 
 from __future__ import annotations
