@@ -119,8 +119,7 @@ def main() -> None:
                 for cell in cells:
                     table = pl.read_parquet(out / cell.name / "episodes.parquet").drop(TIMING)
                     tables_equal &= reference.setdefault(cell.name, table).equals(table)
-    # Each ratio is taken within a round (runs minutes apart), since this VM's speed drifts by
-    # 10-30 % within an hour; the figure is the median over the rounds.
+    # Within a round, not across rounds (the module docstring says why).
     ratios = {name: [w / one for w, one in zip(walls[name], walls["workers_1"], strict=True)] for name in runs if name != "workers_1"}
     report: dict[str, object] = {"grid": args.grid, "cells": len(cells), "episodes_per_cell": args.episodes, "rounds": args.rounds}
     for name in runs:

@@ -10,7 +10,7 @@ import numpy as np
 from crowdlens.config import SocialForceParams
 from crowdlens.sim.actions import unit_action_table
 from crowdlens.sim.geometry import dot2, time_to_collision
-from crowdlens.sim.observe import JointObservation
+from crowdlens.sim.observe import JointObservation, goal, position, radius, v_pref, velocity
 from crowdlens.sim.social_force import lookahead_filter, social_force_velocities
 
 
@@ -65,10 +65,10 @@ def test_lookahead_with_no_safe_candidate_takes_the_latest_contact():
 
 def _scored_in_numpy(obs: JointObservation, preferred: np.ndarray, speed: np.ndarray, horizon: float, clearance: float) -> np.ndarray:
     """The look-ahead's rule written with numpy arrays, every row scored over all 82 candidates (the reference)."""
-    rel_position = obs.humans[..., :2] - obs.robot[:, None, :2]
-    radius_sum = obs.humans[..., 4] + obs.robot[:, None, 4] + clearance
+    rel_position = position(obs.humans) - position(obs.robot)[:, None]
+    radius_sum = radius(obs.humans) + radius(obs.robot)[:, None] + clearance
     candidates = np.concatenate([preferred[:, None, :], unit_action_table()[None] * speed[:, None, None]], axis=1)  # (B, 82, 2)
-    rel_velocity = obs.humans[:, None, :, 2:4] - candidates[:, :, None]  # (B, 82, N, 2)
+    rel_velocity = velocity(obs.humans)[:, None] - candidates[:, :, None]  # (B, 82, N, 2)
     ttc = np.where(obs.human_mask[:, None], time_to_collision(rel_position[:, None], rel_velocity, radius_sum[:, None]), np.inf)
     first_contact = ttc.min(axis=2)
     safe = first_contact >= horizon
@@ -124,17 +124,17 @@ def _field_in_numpy(obs: JointObservation, params: SocialForceParams, dt: float)
     that one on AVX2 CPUs (checked on 1e8 values) but has a SIMD version of its own on AVX-512 ones.
     """
     robot, humans = obs.robot, obs.humans
-    to_goal = robot[:, 5:7] - robot[:, :2]
+    to_goal = goal(robot) - position(robot)
     goal_dist = np.linalg.norm(to_goal, axis=1)
-    v_des = params.speed_fraction * robot[:, 7]
-    force = params.goal_gain * (v_des[:, None] * (to_goal / np.maximum(goal_dist, 1e-6)[:, None]) - robot[:, 2:4])
-    away = robot[:, None, :2] - humans[..., :2]
+    v_des = params.speed_fraction * v_pref(robot)
+    force = params.goal_gain * (v_des[:, None] * (to_goal / np.maximum(goal_dist, 1e-6)[:, None]) - velocity(robot))
+    away = position(robot)[:, None] - position(humans)
     centre_dist = np.maximum(np.linalg.norm(away, axis=2), 1e-6)
     normal = away / centre_dist[..., None]
-    surface = centre_dist - robot[:, None, 4] - humans[..., 4]
+    surface = centre_dist - radius(robot)[:, None] - radius(humans)
     near = obs.human_mask & (surface < params.cutoff)
     magnitude = np.where(near, params.repulsion_strength * np.vectorize(math.exp, otypes=[float])(-surface / params.repulsion_range), 0.0)
-    new_velocity = robot[:, 2:4] + dt * (force + np.sum(magnitude[..., None] * normal, axis=1))
+    new_velocity = velocity(robot) + dt * (force + np.sum(magnitude[..., None] * normal, axis=1))
     new_velocity *= np.minimum(1.0, v_des / np.maximum(np.linalg.norm(new_velocity, axis=1), 1e-12))[:, None]
     too_close = obs.human_mask & (surface < params.stop_distance)
     for j in np.flatnonzero(too_close.any(axis=0)):
@@ -153,13 +153,13 @@ def test_the_force_field_kernel_is_the_numpy_rule_bit_for_bit():
     for batch, humans, spread in ((500, 5, 3.0), (300, 1, 1.0), (300, 10, 1.5), (200, 0, 1.0)):
         obs = _random_scene(rng, batch, humans)
         crowd = obs.humans.copy()
-        crowd[..., :2] *= spread / 3.0  # crowd the robot: the repulsion and the guard act
+        position(crowd)[...] *= spread / 3.0  # crowd the robot: the repulsion and the guard act
         robot = obs.robot.copy()
-        robot[: batch // 10, 5:7] = robot[: batch // 10, :2]  # at the goal
+        goal(robot)[: batch // 10] = position(robot)[: batch // 10]  # at the goal
         obs = JointObservation(robot=robot, humans=crowd, human_mask=obs.human_mask)
         got = social_force_velocities(obs, params, 0.25)
         assert got.tobytes() == _field_in_numpy(obs, params, 0.25).tobytes()
         if humans:  # the branches were exercised: humans in range, inside the guard's distance, padded
-            surface = np.linalg.norm(robot[:, None, :2] - crowd[..., :2], axis=2) - 0.6
+            surface = np.linalg.norm(position(robot)[:, None] - position(crowd), axis=2) - radius(robot)[:, None] - radius(crowd)
             real = obs.human_mask
             assert (real & (surface < params.cutoff)).any() and (real & (surface < params.stop_distance)).any() and (~real).any()

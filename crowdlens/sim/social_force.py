@@ -141,13 +141,13 @@ def lookahead_filter(
         (B, 2): ``preferred`` where it is safe; else the safe candidate nearest to it (the 81
         actions scaled to ``max_speed``); else the candidate whose first contact is latest.
     """
-    rel_position = position(obs.humans) - position(obs.robot)[:, None]  # (B, N, 2)
-    radius_sum = radius(obs.humans) + radius(obs.robot)[:, None] + clearance  # (B, N)
+    robot = np.asarray(obs.robot, dtype=np.float64)
+    humans = np.asarray(obs.humans, dtype=np.float64)
     chosen = np.empty_like(preferred, dtype=np.float64)
     _lookahead_rows(
-        rel_position,
-        np.asarray(velocity(obs.humans), dtype=np.float64),
-        np.asarray(radius_sum, dtype=np.float64),
+        position(humans) - position(robot)[:, None],  # (B, N, 2)
+        velocity(humans),
+        radius(humans) + radius(robot)[:, None] + clearance,  # (B, N)
         np.asarray(obs.human_mask, dtype=np.bool_),
         np.asarray(preferred, dtype=np.float64),
         np.asarray(max_speed, dtype=np.float64),
