@@ -35,6 +35,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from crowdlens.errors import CrowdlensError
 from crowdlens.experiments.ray_backend import RayExecutor
 from crowdlens.experiments.tasks import Task
 
@@ -111,14 +112,20 @@ def main() -> None:
     parser.add_argument("--one-round", action="store_true", help=argparse.SUPPRESS)  # a round's own process
     args = parser.parse_args()
     if args.one_round:
-        print(json.dumps(one_round(args.address)))
+        try:
+            print(json.dumps(one_round(args.address)))
+        except CrowdlensError as error:  # e.g. no instance at --address
+            sys.exit(f"error: {error}")
         return
     if args.rounds < 1:
         parser.error("--rounds must be at least 1")
     round_command = [sys.executable, __file__, "--one-round"] + ([] if args.address is None else ["--address", args.address])
-    rounds: list[dict[str, Any]] = [
-        json.loads(subprocess.run(round_command, check=True, stdout=subprocess.PIPE, text=True).stdout) for _ in range(args.rounds)
-    ]
+    rounds: list[dict[str, Any]] = []
+    for _ in range(args.rounds):
+        finished = subprocess.run(round_command, stdout=subprocess.PIPE, text=True)
+        if finished.returncode != 0:
+            sys.exit(finished.returncode)  # the round has said why on stderr
+        rounds.append(json.loads(finished.stdout))
     report: dict[str, object] = {"address": args.address, "rounds": rounds}
     for key in ("start_s", "start_cpu_s", "first_two_tasks_s", "shutdown_s"):
         values = [float(r[key]) for r in rounds]
