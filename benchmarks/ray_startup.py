@@ -40,6 +40,8 @@ from crowdlens.experiments.ray_backend import RayExecutor
 from crowdlens.experiments.tasks import Task
 
 TICK_S = 1.0 / os.sysconf("SC_CLK_TCK")
+PHASES = ("start_s", "start_cpu_s", "first_two_tasks_s", "shutdown_s")
+"""The seconds each round reports, summarized over the rounds."""
 
 
 @dataclass(frozen=True)
@@ -126,16 +128,16 @@ def main() -> None:
         if finished.returncode != 0:
             sys.exit(finished.returncode)  # the round has said why on stderr
         rounds.append(json.loads(finished.stdout))
-    report: dict[str, object] = {"address": args.address, "rounds": rounds}
-    for key in ("start_s", "start_cpu_s", "first_two_tasks_s", "shutdown_s"):
+    report: dict[str, Any] = {"address": args.address, "rounds": rounds}
+    for key in PHASES:
         values = [float(r[key]) for r in rounds]
         report[key] = {"median": round(statistics.median(values), 2), "min": min(values), "max": max(values)}
     if args.json:
         print(json.dumps(report))
         return
-    for key in ("start_s", "start_cpu_s", "first_two_tasks_s", "shutdown_s"):
+    for key in PHASES:
         figure = report[key]
-        print(f"{key:18s} median {figure['median']:5.2f}  range {figure['min']:.2f}–{figure['max']:.2f}")  # type: ignore[index]
+        print(f"{key:18s} median {figure['median']:5.2f}  range {figure['min']:.2f}–{figure['max']:.2f}")
     if args.address is not None:
         return
     print("CPU of Ray's processes after the start (last round):")
