@@ -9,7 +9,8 @@ the sweep starts and stops itself (its start-up and shutdown are in the figure),
 running and idle, started by ``ray start --head --num-cpus 2`` outside the timing and joined
 with ``--address auto``, as on a cluster. Each run writes into a fresh directory. ``--rounds R``
 repeats every run R times in turn and reports the medians, each ratio taken within its round:
-this VM's speed drifts by 10–30 % within an hour, which one round cannot tell from a backend's cost.
+this VM's speed drifts within an hour (benchmarks/README.md gives measured examples), which one
+round cannot tell from a backend's cost.
 The grid:
 
 * ``detectors`` (default; a researcher's grid of detectors × crowd sizes): cql, cql-ldm,
