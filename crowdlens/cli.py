@@ -1294,16 +1294,16 @@ def report(
     """A Markdown report with our numbers beside the paper's, the figures as PNG, commands and provenance."""
     from crowdlens.experiments.pipeline import run_cells
     from crowdlens.report.build import build_report
+    from crowdlens.report.load import check_run_dir
 
     root = Path(directory)
-    if not root.is_dir():
-        raise CrowdlensError(f"{root} is not a run directory")
     text = None
     if discussion is not None:
         try:
             text = Path(discussion).read_text()
         except OSError as exc:
             raise CrowdlensError(f"cannot read {discussion}: {exc.strerror or exc}") from None
+    check_run_dir(root)
     readme = build_report(root, out, cells=run_cells(root), discussion=text)
     if json_output:
         typer.echo(json.dumps({"report": str(readme), "directory": str(readme.parent), "numbers": str(readme.parent / "numbers.json")}))

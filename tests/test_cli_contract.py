@@ -57,6 +57,7 @@ def _bad_inputs(root: Path, dataset: Path) -> list[tuple[list[str], str]]:
         (["summary", str(root / "nowhere")], "no episodes.parquet"),
         (["summary", str(root / "bad")], "not a readable Parquet file"),
         (["report", str(root / "nowhere"), "--out", str(root / "r")], "not a run directory"),
+        (["report", str(root / "notes"), "--out", str(root / "r")], "no reproduce.json"),  # exists, but holds no run
         (["report", str(root), "--out", str(root / "r"), "--discussion", str(root / "missing.md")], "missing.md"),
         (["render", str(root), "--episode", "0", "--out", str(root / "v.gif")], "not an evaluation run directory"),
         (["generate", "--episodes", "1", "--out", "/proc/crowdlens.mcap"], "cannot write"),

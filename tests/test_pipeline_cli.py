@@ -145,6 +145,13 @@ def test_report_command_rebuilds_a_report(quick, tmp_path):
     assert "Table I" in text and "Provenance" in text
 
 
+def test_report_of_the_eval_directory_is_refused_and_names_the_run_directory(quick, tmp_path):
+    result = runner.invoke(app, ["report", str(quick / "eval"), "--out", str(tmp_path / "rep")])
+    assert result.exit_code == 2
+    assert result.output.strip().endswith(f"pass its parent, {quick.resolve()}")
+    assert not (tmp_path / "rep").exists()
+
+
 def test_calibrate_then_evaluate_and_sweep_the_filter_at_the_chosen_threshold(quick, tmp_path):
     from crowdlens.viz.rerun_log import read_episode_steps
 

@@ -213,6 +213,25 @@ def _cell_dirs(eval_dir: Path) -> list[Path]:
     return sorted(d for d in eval_dir.iterdir() if d.is_dir() and not d.name.startswith(".") and (d / "episodes.parquet").is_file())
 
 
+def check_run_dir(run_dir: Path) -> None:
+    """Refuse a directory that is no run of ``reproduce`` or ``quickstart``: it holds neither an evaluated
+    cell under ``eval/`` nor a ``reproduce.json``, so its report would be empty (a mistyped path, or the
+    ``eval`` directory itself).
+
+    Raises:
+        CrowdlensError: with what the directory lacks and what to pass instead.
+    """
+    if not run_dir.is_dir():
+        raise CrowdlensError(f"{run_dir} is not a run directory")
+    if (run_dir / "reproduce.json").is_file() or _cell_dirs(run_dir / "eval"):
+        return
+    if _cell_dirs(run_dir):
+        advice = f"it holds evaluated cells itself: pass its parent, {run_dir.resolve().parent}"
+    else:
+        advice = "pass the --out of `crowdlens reproduce` or `crowdlens quickstart`"
+    raise CrowdlensError(f"{run_dir} is not a run directory (no eval/<cell>/episodes.parquet, no reproduce.json); {advice}")
+
+
 def load_run(run_dir: str | Path) -> RunData:
     """Read the summary of every cell under ``run_dir/eval``, reproduce.json and the cells' manifests."""
     run = Path(run_dir)
