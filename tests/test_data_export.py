@@ -107,6 +107,18 @@ def test_minari_export_round_trips_and_recovers_the_env(dataset, tmp_path, monke
     assert again.exit_code == 2 and "exists" in again.output
 
 
+def test_minari_export_takes_a_relative_out_directory(dataset, tmp_path, monkeypatch):
+    minari = pytest.importorskip("minari")
+    path, _ = dataset
+    monkeypatch.chdir(tmp_path)
+    result = runner.invoke(app, ["data", "export", str(path), "--format", "minari", "--out", "exports", "--json"])
+    assert result.exit_code == 0, result.output
+    assert json.loads(result.stdout)["path"] == "exports/crowdlens/mixed-v0"
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "exports"))
+    assert minari.load_dataset("crowdlens/mixed-v0").total_episodes == 8
+    assert [p.name for p in (tmp_path / "exports").iterdir()] == ["crowdlens"]  # no staging directory left behind
+
+
 def test_d3rlpy_export_round_trips(dataset, tmp_path):
     d3rlpy = pytest.importorskip("d3rlpy")
     path, arrays = dataset

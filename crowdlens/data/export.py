@@ -94,7 +94,8 @@ def _require(package: str, fmt: str) -> Any:
 def _minari_root(root: Path) -> Iterator[None]:
     """Point Minari at ``root`` for the duration of the block (it reads the variable at call time)."""
     before = os.environ.get("MINARI_DATASETS_PATH")
-    os.environ["MINARI_DATASETS_PATH"] = str(root)
+    # Absolute: Minari joins a relative root onto paths already under it (out/.minari-x/.../out/.minari-x/...).
+    os.environ["MINARI_DATASETS_PATH"] = str(root.absolute())
     try:
         yield
     finally:
