@@ -631,18 +631,18 @@ def sweep(
     from crowdlens.experiments.summary import summary_by_run
     from crowdlens.experiments.sweep import grid, method_grid, run_sweep
 
-    scenario_list = _csv(scenarios, str, "--scenarios") if scenarios else [default(EvalConfig, "sim.scenario")]
+    scenario_list = _csv(scenarios, str, "--scenarios") if scenarios is not None else [default(EvalConfig, "sim.scenario")]
     bad = [s for s in scenario_list if s not in SCENARIOS]
     if bad:
         raise typer.BadParameter(f"unknown scenario {bad[0]!r}; choose from {', '.join(SCENARIOS)}", param_hint="--scenarios")
-    human_list = _csv(humans, int, "--humans") if humans else [default(EvalConfig, "sim.n_humans")]
+    human_list = _csv(humans, int, "--humans") if humans is not None else [default(EvalConfig, "sim.n_humans")]
     if any(n < 1 for n in human_list):
         raise typer.BadParameter("crowd sizes must be at least 1", param_hint="--humans")
     params = {
-        "k": _csv(k, float, "--k") if k else [],
-        "delta": _csv(delta, float, "--delta") if delta else [],
-        "novelty_threshold": _csv(novelty, float, "--novelty") if novelty else [],
-        "novelty_quantile": _csv(novelty_quantile, float, "--novelty-quantile") if novelty_quantile else [],
+        "k": _csv(k, float, "--k") if k is not None else [],
+        "delta": _csv(delta, float, "--delta") if delta is not None else [],
+        "novelty_threshold": _csv(novelty, float, "--novelty") if novelty is not None else [],
+        "novelty_quantile": _csv(novelty_quantile, float, "--novelty-quantile") if novelty_quantile is not None else [],
     }
     specs = method_grid(_csv(methods, str, "--methods"), params, OPTION_NAMES)
     files = [path for text in calibration or [] for path in (_shipped_calibrations() if text == "shipped" else [Path(text)])]
@@ -708,7 +708,7 @@ def detectors(
     from crowdlens.experiments.detectors import DetectorModels, benchmark_detectors, format_results
 
     changes: dict[str, Any] = {"episodes": episodes, "seed": seed}
-    if horizons:
+    if horizons is not None:
         changes["horizons"] = tuple(_csv(horizons, int, "--horizons"))
     cfg = override(DetectorConfig(sim=_sim(preset, scenario, humans, robot_visible, human_quantization)), changes)
     models = DetectorModels(

@@ -54,6 +54,8 @@ def _bad_inputs(root: Path, dataset: Path) -> list[tuple[list[str], str]]:
         (["evaluate", "--method", "cql-ldm", "--ldm", str(root / "l.safetensors"), "--out", str(root / "e")], "needs --policy"),
         (["evaluate", "--method", "force", "--episodes", "1", "--out", "/proc/crowdlens-eval"], "/proc"),  # unwritable output
         (["sweep", "--out", str(root / "s"), "--scenarios", "mars"], "mars"),
+        (["sweep", "--out", str(root / "s"), "--scenarios", ""], "at least one value"),  # not the default grid
+        (["sweep", "--out", str(root / "s"), "--k", " , "], "at least one value"),
         (["summary", str(root / "nowhere")], "no episodes.parquet"),
         (["summary", str(root / "bad")], "not a readable Parquet file"),
         (["report", str(root / "nowhere"), "--out", str(root / "r")], "not a run directory"),
