@@ -72,6 +72,7 @@ def _bad_inputs(root: Path, dataset: Path) -> list[tuple[list[str], str]]:
         (["sweep", "--out", str(root / "s"), "--methods", "cql-esm-ne", "--novelty", "nan"], "finite"),
         (["train", "ensemble", "--dataset", str(dataset), "--out", str(root / "t"), "--seed", str(2**63 - 2)], "largest seed"),
         (["train", "policy", "--dataset", str(dataset), "--out", str(root / "notes")], "not empty"),
+        (["train", "flow", "--policy", "p", "--dataset", str(dataset), "--out", str(root / "f"), "--resume", "--overwrite"], "not both"),
         (["train", "flow", "--policy", "p.safetensors", "--dataset", str(dataset), "--out", str(root / "user.txt")], "not a directory"),
         (
             ["train", "ldm", "--policy", "p", "--flow", "f", "--dataset", str(dataset), "--out", str(root / "user.txt" / "x")],

@@ -171,9 +171,11 @@ def claim_out_dir(out_dir: str | Path, *, resume: bool, overwrite: bool) -> Path
     (nothing is created here), so an unwritable path fails now rather than at the final save.
 
     Raises:
-        CrowdlensError: the path is a file, the directory holds files and neither flag is
-            given, or it cannot be written.
+        CrowdlensError: both flags are given, the path is a file, the directory holds files and
+            neither flag is given, or it cannot be written.
     """
+    if resume and overwrite:
+        raise CrowdlensError("pass --resume (continue the training in --out) or --overwrite (replace it), not both")
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
         raise CrowdlensError(f"{out} exists and is not a directory; choose another --out")
