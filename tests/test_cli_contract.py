@@ -70,6 +70,8 @@ def _bad_inputs(root: Path, dataset: Path) -> list[tuple[list[str], str]]:
         (["evaluate", "--method", "cql-ldm", "--k", "nan", "--out", str(root / "e")], "finite"),
         (["sweep", "--out", str(root / "s"), "--methods", "cql-ldm", "--k", "-0.5,inf"], "finite"),
         (["sweep", "--out", str(root / "s"), "--methods", "cql-esm-ne", "--novelty", "nan"], "finite"),
+        (["evaluate", "--method", "cql-ldm", "--k", "1", "--delta", "2", "--out", str(root / "e")], "--k or --delta, not both"),
+        (["sweep", "--out", str(root / "s"), "--methods", "cql-esm-ne", "--novelty", "0.1", "--novelty-quantile", "0.9"], "not both"),
         (["train", "ensemble", "--dataset", str(dataset), "--out", str(root / "t"), "--seed", str(2**63 - 2)], "largest seed"),
         (["train", "policy", "--dataset", str(dataset), "--out", str(root / "notes")], "not empty"),
         (["train", "flow", "--policy", "p", "--dataset", str(dataset), "--out", str(root / "f"), "--resume", "--overwrite"], "not both"),

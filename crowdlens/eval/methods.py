@@ -97,6 +97,8 @@ class MethodSpec:
     relative_cost: ClassVar[float] = 1.0
     """Evaluation time per episode relative to ``cql``'s, for ordering a sweep's cells only
     (longest first); measured with the shipped models on 4-8 human circle crossing, 2-core VM."""
+    alternatives: ClassVar[tuple[tuple[str, str], ...]] = ()
+    """Pairs of parameters that set the same thing two ways (``k`` or an absolute ``delta``): a caller gives one."""
 
     def controller(self, models: Models, sim: SimConfig, *, keep_latents: bool = False) -> Controller:
         """The batched controller of the method over its loaded models."""
@@ -148,6 +150,7 @@ class CQLLDM(MethodSpec):
 
     name: ClassVar[str] = "cql-ldm"
     needs: ClassVar[tuple[Role, ...]] = ("policy", "ldm")
+    alternatives: ClassVar[tuple[tuple[str, str], ...]] = (("k", "delta"),)
     k: float = -0.5
     """δ = m + kσ with m, σ the mean and std of E over the flow's training pairs [P Table I: −0.5]."""
     delta: float | None = None
@@ -224,6 +227,7 @@ class CQLESMNE(MethodSpec):
     name: ClassVar[str] = "cql-esm-ne"
     relative_cost: ClassVar[float] = 1.7
     needs: ClassVar[tuple[Role, ...]] = ("ensemble",)
+    alternatives: ClassVar[tuple[tuple[str, str], ...]] = (("novelty_quantile", "novelty_threshold"),)
     novelty_quantile: float = 0.9
     """The threshold as a quantile of the ensemble's novelty over its training states
     (ThriftyDAgger's calibration; the checkpoint stores the quantiles). Not tuned."""
@@ -316,7 +320,8 @@ def method_spec(name: str, params: Mapping[str, Any] | None = None, *, option_na
         option_names: field name → how the caller spells it (``k`` → ``--k``), for messages.
 
     Raises:
-        CrowdlensError: an unknown method, a parameter the method does not have, or a value it refuses.
+        CrowdlensError: an unknown method, a parameter the method does not have, both parameters of
+            one of its ``alternatives``, or a value it refuses.
     """
     cls = method_class(name)
     given = {key: value for key, value in (params or {}).items() if value is not None}
@@ -326,6 +331,9 @@ def method_spec(name: str, params: Mapping[str, Any] | None = None, *, option_na
         if key not in fields:
             takes = ", ".join(spell.get(f, f) for f in sorted(fields)) or "no parameters"
             raise CrowdlensError(f"method {name} takes no {spell.get(key, key)} (it takes: {takes})")
+    for first, second in cls.alternatives:
+        if first in given and second in given:
+            raise CrowdlensError(f"method {name}: give {spell.get(first, first)} or {spell.get(second, second)}, not both")
     try:
         return cls(**given)
     except (TypeError, ValueError) as exc:
