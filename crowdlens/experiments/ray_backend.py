@@ -18,6 +18,7 @@ import os
 import signal
 import threading
 import time
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -133,7 +134,10 @@ class RayExecutor:
                     **quiet,
                 )
             else:
-                ray.init(address=self.address, **quiet)
+                with warnings.catch_warnings():
+                    # Ray Client's advice on an unreachable ray:// head; the error below says the same in one line.
+                    warnings.filterwarnings("ignore", message="Ray Client connection timed out", category=UserWarning)
+                    ray.init(address=self.address, **quiet)
         except (ConnectionError, RuntimeError, ValueError) as exc:
             first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
             raise CrowdlensError(
