@@ -253,6 +253,21 @@ def test_validate_accepts_a_good_file_and_the_loader_reads_it(bad_files, records
     assert len(load_transitions(bad_files / "good.mcap")) == sum(r.length for r in records)
 
 
+def test_a_dataset_given_twice_or_copied_is_refused_and_two_different_ones_load(bad_files, tmp_path):
+    good = bad_files / "good.mcap"
+    shards = tmp_path / "shards"
+    shards.mkdir()
+    (shards / "a.mcap").write_bytes(good.read_bytes())
+    cases = {"given twice": ([good, good], [shards, shards / "a.mcap"]), f"holds the same bytes as {good}": ([good, shards / "a.mcap"],)}
+    for message, given in cases.items():
+        for paths in given:
+            with pytest.raises(CrowdlensError, match=message):
+                load_transitions(paths)
+    other = tmp_path / "other.mcap"
+    generate_dataset(other, generate_cfg(episodes=2, seed=50, viz_topics=False))
+    assert len(load_transitions([good, other])) == len(load_transitions(good)) + len(load_transitions(other))
+
+
 def test_a_file_without_crowdlens_metadata_is_refused(bad_files):
     result = runner.invoke(app, ["data", "validate", str(bad_files / "no_meta.mcap")])
     assert result.exit_code == 2 and f"no '{METADATA_NAME}' metadata" in result.output

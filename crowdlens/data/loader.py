@@ -348,8 +348,8 @@ def load_dataset(paths: PathsLike) -> LoadedDataset:
         and each file's provenance.
 
     Raises:
-        CrowdlensError: a file is unreadable, of a foreign or newer schema, malformed, or the
-            files disagree on dt.
+        CrowdlensError: a file is unreadable, of a foreign or newer schema, malformed, given
+            twice (the same bytes under one or two names), or the files disagree on dt.
     """
     files = expand_paths(paths)
     infos: list[DatasetInfo] = []
@@ -358,6 +358,12 @@ def load_dataset(paths: PathsLike) -> LoadedDataset:
         with open_dataset(path) as dataset:
             info = _info(dataset)
             cols = decode_steps(dataset)
+        # The same file twice (a directory and one of its files, or a copy) would weigh its
+        # transitions double in every batch without a word.
+        twin = next((earlier for earlier in infos if earlier.file_sha256 == info.file_sha256), None)
+        if twin is not None:
+            same = "is given twice" if twin.path.resolve() == path.resolve() else f"holds the same bytes as {twin.path}"
+            raise CrowdlensError(f"{path} {same}; pass each dataset once")
         if infos and info.dt != infos[0].dt:
             raise CrowdlensError(f"{path}: dt {info.dt} s differs from {infos[0].path}'s {infos[0].dt} s")
         infos.append(info)
