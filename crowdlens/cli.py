@@ -557,7 +557,10 @@ def evaluate(
         typer.echo(json.dumps(summary_records(outcome.summary)[0]))
         return
     typer.echo(format_summary(outcome.summary))
-    typer.echo(f"wrote {outcome.out_dir}  (open the recordings: rerun {outcome.out_dir}/recordings)", err=True)
+    recordings = outcome.out_dir / "recordings"
+    # --record none, or --record failures with none: there is nothing to open.
+    opened = f"open the recordings: rerun {recordings}" if recordings.is_dir() else "no episode recorded"
+    typer.echo(f"wrote {outcome.out_dir}  ({opened})", err=True)
 
 
 class BackendName(str, enum.Enum):

@@ -34,6 +34,7 @@ def test_every_learned_method_evaluates_on_the_shipped_models(method: str, tmp_p
     result = runner.invoke(app, ["evaluate", "--method", method, "--episodes", "4", "--record", "none", "--out", str(out)])
     assert result.exit_code == 0, result.output
     assert pl.read_parquet(out / "episodes.parquet").height == 4
+    assert not (out / "recordings").exists() and "(no episode recorded)" in result.output  # no recordings to point at
     manifest = json.loads((out / "manifest.json").read_text())
     shipped = {f.name: f.sha256 for f in shipped_models().files}
     assert manifest["inputs"] and all(shipped[name] == sha for name, sha in manifest["inputs"].items())
