@@ -134,7 +134,7 @@ def test_mismatched_parents_are_refused(run: dict[str, object], data: Transition
 
 def test_wrong_kind_schema_and_non_checkpoints_are_refused(run: dict[str, object], tmp_path: Path) -> None:
     policy = run["policy"]
-    with pytest.raises(CrowdlensError, match="is a policy checkpoint, expected a flow"):
+    with pytest.raises(CrowdlensError, match="expected a checkpoint of kind flow, found kind policy"):
         load_flow(policy.checkpoint, policy=policy.checkpoint)
     ckpt = read_checkpoint(policy.checkpoint)
     meta = dict(ckpt.meta, schema_version=999)

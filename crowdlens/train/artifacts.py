@@ -316,7 +316,7 @@ def _q_network(ckpt: Checkpoint, meta: CheckpointMeta, cfg: CQLConfig, prefix: s
 def policy_from_checkpoint(ckpt: Checkpoint) -> LoadedPolicy:
     """Rebuild the policy of an already read ``policy`` checkpoint."""
     if ckpt.kind != "policy":
-        raise CrowdlensError(f"{ckpt.path} is a {ckpt.kind} checkpoint, expected a policy checkpoint")
+        raise CrowdlensError(f"{ckpt.path}: expected a checkpoint of kind policy, found kind {ckpt.kind}")
     meta = describe(ckpt)
     cfg = _config(CQLConfig, meta, ckpt.path)
     net = _q_network(ckpt, meta, cfg, "q.")

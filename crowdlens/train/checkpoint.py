@@ -145,7 +145,7 @@ def read_checkpoint(path: str | Path, *, kind: str | None = None) -> Checkpoint:
         )
     found = meta.get("kind")
     if kind is not None and found != kind:
-        raise CrowdlensError(f"{file} is a {found} checkpoint, expected a {kind} checkpoint")
+        raise CrowdlensError(f"{file}: expected a checkpoint of kind {kind}, found kind {found}")
     if meta.get("crowdlens_version") != __version__:
         logger.warning("%s was written by crowdlens %s (this is %s)", file, meta.get("crowdlens_version"), __version__)
     bad = [name for name, tensor in tensors.items() if tensor.is_floating_point() and not bool(torch.isfinite(tensor).all())]
