@@ -74,6 +74,8 @@ def _bad_inputs(root: Path, dataset: Path) -> list[tuple[list[str], str]]:
         (["sweep", "--out", str(root / "s"), "--methods", "cql-esm-ne", "--novelty", "0.1", "--novelty-quantile", "0.9"], "not both"),
         (["train", "ensemble", "--dataset", str(dataset), "--out", str(root / "t"), "--seed", str(2**63 - 2)], "largest seed"),
         (["train", "policy", "--dataset", str(dataset), "--out", str(root / "notes")], "not empty"),
+        (["sweep", "--methods", "force", "--out", str(root / "user.txt")], "not a directory"),
+        (["reproduce", "--out", str(root / "user.txt")], "not a directory"),
         (["train", "policy", "--dataset", str(dataset), "--dataset", str(dataset), "--out", str(root / "t")], "given twice"),
         (["data", "export", str(dataset), str(root / "d.mcap"), "--format", "minari", "--out", str(root / "x")], "given twice"),
         (["train", "flow", "--policy", "p", "--dataset", str(dataset), "--out", str(root / "f"), "--resume", "--overwrite"], "not both"),

@@ -54,9 +54,12 @@ def owned_directory(directory: str | os.PathLike[str]) -> Iterator[Path]:
     """Hold ``directory`` (created) for this process until the block ends.
 
     Raises:
-        CrowdlensError: another live run holds it (or a run of another host, or an unreadable lock).
+        CrowdlensError: the path is a file, or another live run holds it (or a run of another
+            host, or an unreadable lock).
     """
     root = Path(directory)
+    if root.exists() and not root.is_dir():
+        raise CrowdlensError(f"{root} exists and is not a directory; choose another --out")
     root.mkdir(parents=True, exist_ok=True)
     lock = root / LOCK_NAME
     owner = _owner()
