@@ -217,9 +217,16 @@ def test_calibrate_then_evaluate_and_sweep_the_filter_at_the_chosen_threshold(qu
         ["cql-ldm_circle3_k-0.50", f"cql-ldm-filter_circle3_d{chosen['threshold']:.4g}"]
     )
 
-    # a threshold given beside the file, and a file made for other checkpoints, are refused in one line
+    # test seeds inside the calibration's own episodes are refused before any cell runs
+    reused = ["--seed", str(record["seed"] + 1), "--calibration", str(cal), "--out", str(tmp_path / "leak")]
+    leaked = runner.invoke(app, ["sweep", "--methods", "cql-ldm", *models, *small, *reused])
+    assert leaked.exit_code == 2 and "overlap the calibration episodes" in leaked.output and not (tmp_path / "leak").exists()
+
+    # a threshold given beside the file, a file made for other checkpoints, and test seeds it chose
+    # its threshold on are refused in one line
     for args, needle in (
         (["--method", "cql-ldm-filter", *models, "--calibration", str(cal), "--k", "0"], "drop --k"),
+        (["--method", "cql-ldm-filter", *models, "--calibration", str(cal), "--seed", str(record["seed"])], "overlap the calibration"),
         (["--method", "cql-ldm", *models, "--calibration", str(cal)], "is for cql-ldm-filter"),
         (
             [

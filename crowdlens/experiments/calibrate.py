@@ -57,6 +57,8 @@ class Calibration:
         target: what was asked.
         points: every measured point, sorted by threshold.
         checkpoints: role → sha256 of the checkpoints it was made with.
+        seeds: the episode seeds ``(first, stop)`` it used, its episodes and its
+            in-distribution states both: test episodes must lie outside them.
     """
 
     method: MethodSpec
@@ -66,6 +68,7 @@ class Calibration:
     target: CalibrationTarget
     points: list[CalibrationPoint]
     checkpoints: dict[str, str]
+    seeds: tuple[int, int]
 
 
 def point_of(threshold: float, episodes: Sequence[EvalEpisode]) -> CalibrationPoint:
@@ -134,7 +137,8 @@ def calibrate(
     if out.exists():
         raise CrowdlensError(f"{out} already exists; choose another --out or remove it")
     models = load_models(method, paths)
-    check_seed_overlap(cfg.seed, max(cfg.episodes, cfg.state_episodes), models.checkpoints)
+    first, stop = calibration_seeds(cfg)
+    check_seed_overlap(first, stop - first, models.checkpoints)
     seeds = episode_seeds(cfg.seed, cfg.episodes)
 
     def measure(threshold: float) -> CalibrationPoint:
@@ -175,9 +179,15 @@ def calibrate(
         target=target,
         points=sorted(points, key=lambda p: p.threshold),
         checkpoints=checkpoints,
+        seeds=(first, stop),
     )
     write_calibration(result, cfg, scores, out)
     return result
+
+
+def calibration_seeds(cfg: CalibrateConfig) -> tuple[int, int]:
+    """The episode seeds ``(first, stop)`` a calibration uses: its episodes and its state episodes start at one seed."""
+    return cfg.seed, cfg.seed + max(cfg.episodes, cfg.state_episodes)
 
 
 def write_calibration(result: Calibration, cfg: CalibrateConfig, scores: NDArray[np.float64], out: Path) -> None:
@@ -217,6 +227,7 @@ def read_calibration(path: str | Path) -> Calibration:
         if data.get("kind") != CALIBRATION_KIND:
             raise CrowdlensError(f"{path} is not a crowdlens calibration file (run crowdlens calibrate)")
         config = data["config"]
+        made_with = from_dict(CalibrateConfig, config["calibrate"])
         return Calibration(
             method=method_from_dict(config["method"]),
             parameter=str(data["parameter"]),
@@ -225,6 +236,7 @@ def read_calibration(path: str | Path) -> Calibration:
             target=from_dict(CalibrationTarget, config["target"]),
             points=[from_dict(CalibrationPoint, p) for p in data["points"]],
             checkpoints={str(k): str(v) for k, v in data["checkpoints"].items()},
+            seeds=calibration_seeds(made_with),
         )
     except CrowdlensError:
         raise

@@ -74,6 +74,20 @@ def check_seed_overlap(first: int, episodes: int, checkpoints: Sequence[Checkpoi
                 )
 
 
+def check_calibration_overlap(first: int, episodes: int, calibration: Path) -> None:
+    """Refuse episode seeds ``first`` … ``first + episodes − 1`` that ``calibration`` chose its threshold on."""
+    # Imported here: calibrate runs its episodes through this module.
+    from crowdlens.experiments.calibrate import read_calibration
+
+    start, stop = read_calibration(calibration).seeds
+    last = first + episodes
+    if start < last and first < stop:
+        raise CrowdlensError(
+            f"test seeds {first}..{last - 1} overlap the calibration episodes {start}..{stop - 1} of {calibration.name}, "
+            "so its threshold was chosen on the test episodes; choose another --seed or calibrate on other seeds"
+        )
+
+
 def _recorded(episodes: Sequence[EvalEpisode], mode: RecordMode) -> list[bool]:
     if mode == "none":
         return [False] * len(episodes)
@@ -152,7 +166,7 @@ def evaluate(
 
     Raises:
         CrowdlensError: the out directory exists, a checkpoint is missing, superfluous or
-            mismatched, or the test seeds overlap the training data.
+            mismatched, or the test seeds overlap the training data or the calibration episodes.
     """
     final = Path(out_dir)
     if final.exists():
@@ -161,6 +175,8 @@ def evaluate(
     start = time.perf_counter()
     models: Models = load_models(method, paths)
     check_seed_overlap(cfg.seed, cfg.episodes, models.checkpoints)
+    if calibration is not None:
+        check_calibration_overlap(cfg.seed, cfg.episodes, calibration)
     controller = method.controller(models, cfg.sim, keep_latents=cfg.save_latents)
     thresholds = method.thresholds(models)
     timings["load_s"] = time.perf_counter() - start

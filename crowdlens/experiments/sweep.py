@@ -30,7 +30,7 @@ from crowdlens import __version__
 from crowdlens.config import SCENARIOS, SWEEP_LOCAL_WORKERS, Backend, EvalConfig, config_hash, is_scenario
 from crowdlens.errors import CrowdlensError
 from crowdlens.eval.methods import CQLESMNE, CQLLDM, CheckpointPaths, MethodSpec, method_spec
-from crowdlens.experiments.evaluate import EvaluateJob, run_config
+from crowdlens.experiments.evaluate import EvaluateJob, check_calibration_overlap, run_config
 from crowdlens.experiments.locks import owned_directory
 from crowdlens.experiments.tasks import Task, TaskEvent, run_tasks
 from crowdlens.provenance import atomic_write_bytes, bytes_sha256, file_sha256, remove_stale_staging
@@ -158,12 +158,16 @@ def run_sweep(
         on_cell: called after each cell with ``skipped`` (it was already done).
 
     Raises:
-        CrowdlensError: another run holds ``out_dir``, Ray is missing or unreachable, or a finished cell was made with another
+        CrowdlensError: a cell's test seeds overlap its calibration episodes, another run holds
+            ``out_dir``, Ray is missing or unreachable, or a finished cell was made with another
             configuration or other checkpoints (checked for every cell before any work) and
             ``overwrite`` is False.
     """
     root = Path(out_dir)
     backend = backend or Backend()
+    for cell in cells:  # before any cell runs
+        if cell.calibration is not None:
+            check_calibration_overlap(cell.cfg.seed, cell.cfg.episodes, cell.calibration)
     with owned_directory(root):
         finished = [cell for cell in cells if (root / cell.name).exists()]
         # Each given checkpoint is hashed once, not once per finished cell.
