@@ -13,12 +13,15 @@ from __future__ import annotations
 
 import contextlib
 import json
+import logging
 import os
 import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 
 from crowdlens.provenance import pid_alive
+
+logger = logging.getLogger(__name__)
 
 LEASE_DIR_NAME = f"crowdlens-cores-{os.getuid()}"
 
@@ -64,9 +67,18 @@ def thread_lease(threads: int | None, lease_dir: Path | None = None) -> Iterator
     """Run the block with ``threads`` torch threads (None: ``free_threads()``), leased to this process.
 
     Yields the thread count in use; restores torch's previous count and drops the lease after.
+    A ``threads`` above the free cores is kept, with a warning.
     """
     root = lease_dir or _lease_dir()
-    count = threads if threads is not None else free_threads(root)
+    free = free_threads(root)
+    count = threads if threads is not None else free
+    if count > free:
+        # Pinned by the caller: kept (results depend on it), but said, as it costs far more than 2x.
+        logger.warning(
+            "%d torch threads on %d free cores oversubscribe them and slow the training down; leave out --threads to take the free cores",
+            count,
+            free,
+        )
     lease = root / f"{os.getpid()}.json"
     try:
         root.mkdir(parents=True, exist_ok=True)
