@@ -792,7 +792,8 @@ def calibrate(
         mark = " <- chosen" if point.threshold == result.threshold else ""
         typer.echo(f"{point.threshold:12.4f} {point.sr:6.3f} {point.cr:6.3f} {point.rt:7.2f} {point.fallback_share:8.3f}{mark}")
     if not result.reached:
-        typer.echo(f"crowdlens: note: no measured threshold meets the target; the safest one is kept ({out})", err=True)
+        kept = "the safest (lowest)" if target.kind == "cr" else "the fastest (highest)"
+        typer.echo(f"crowdlens: note: no measured threshold meets the target; {kept} one is kept ({out})", err=True)
     typer.echo(f"wrote {out}: {result.parameter} = {result.threshold:.4f}", err=True)
 
 

@@ -52,3 +52,13 @@ def test_the_shipped_calibration_sets_the_threshold(tmp_path) -> None:
     assert result.exit_code == 0, result.output
     manifest = json.loads((out / "manifest.json").read_text())
     assert manifest["delta"] == pytest.approx(chosen) and calibration.name in manifest["inputs"]
+
+
+def test_an_unreachable_rt_target_keeps_the_fastest_threshold_and_says_so(tmp_path) -> None:
+    out = tmp_path / "cal.json"
+    args = ["calibrate", "--method", "cql-ldm", "--target-rt", "0.001", "--episodes", "2", "--iterations", "1", "--out", str(out)]
+    result = runner.invoke(app, args)
+    assert result.exit_code == 0, result.output
+    record = json.loads(out.read_text())
+    assert not record["reached"] and record["threshold"] == max(p["threshold"] for p in record["points"])
+    assert "the fastest (highest) one is kept" in result.output

@@ -53,7 +53,8 @@ class Calibration:
         method: the method with the chosen threshold set.
         parameter: the spec field of the threshold (``delta``, ``novelty_threshold``).
         threshold: the chosen value.
-        reached: whether a measured point meets the target (else the safest end was taken).
+        reached: whether a measured point meets the target (else the measured end nearest to it
+            was taken: the lowest threshold for a CR target, the highest for an RT target).
         target: what was asked.
         points: every measured point, sorted by threshold.
         checkpoints: role → sha256 of the checkpoints it was made with.
@@ -166,7 +167,7 @@ def calibrate(
             points = bisect(measure_quantile, 0.0, 1.0, target, iterations=cfg.iterations)
             chosen = choose(points, target)
     reached = chosen is not None
-    if chosen is None:  # the target is out of reach: the safest measured setting
+    if chosen is None:  # out of reach: the end nearest the target (CR: the safest setting; RT: the fastest)
         chosen = min(points, key=lambda p: p.threshold) if target.kind == "cr" else max(points, key=lambda p: p.threshold)
     spec = with_threshold(method, parameter, chosen.threshold)
     # load_models hashed every checkpoint it read: reuse those hashes rather than reading the files again.
