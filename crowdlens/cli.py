@@ -971,20 +971,24 @@ def _train(
     --set fails in a fraction of a second: each dataset's info is read before that import.
     """
     from crowdlens.data.loader import expand_paths, load_dataset, read_info
+    from crowdlens.experiments.locks import LOCK_NAME, owned_directory
 
     cfg = override(hyperparameters, parse_assignments(type(hyperparameters), sets or []))
     for path in expand_paths(list(datasets)):
         read_info(path)
     from crowdlens.train.loop import claim_out_dir, remove_replaced_outputs
 
-    claim_out_dir(out, resume=resume, overwrite=overwrite)
+    claim_out_dir(out, resume=resume, overwrite=overwrite, ignore={LOCK_NAME})
     data = load_dataset(list(datasets))
     extras: dict[str, Any] = {"dataset_hashes": data.inputs}
     if tensorboard is not None:
         from crowdlens.train.sinks import TensorBoardSink
 
         extras["sinks"] = [TensorBoardSink(tensorboard)]
-    with _resumable(f"the last resumable state in {out} is kept: rerun the same command with --resume to continue"):
+    resumable = f"the last resumable state in {out} is kept: rerun the same command with --resume to continue"
+    with owned_directory(out), _resumable(resumable):
+        # Again under the lock: a training that finished into --out since the first check is not replaced.
+        claim_out_dir(out, resume=resume, overwrite=overwrite, ignore={LOCK_NAME})
         result = run(cfg, data.transitions, extras)
     if overwrite:
         remove_replaced_outputs(result)

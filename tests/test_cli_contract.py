@@ -270,6 +270,26 @@ def test_train_overwrite_replaces_only_training_files(files, tmp_path):
     assert (out / "ensemble.safetensors").is_file() and not stale.exists() and (out / "notes.md").is_file()
 
 
+def test_a_training_holds_its_out_directory_and_takes_over_a_dead_owners_lock(monkeypatch, capsys, files, tmp_path):
+    from crowdlens.experiments.locks import LOCK_NAME, owned_directory
+
+    out = tmp_path / "run"
+    out.mkdir()  # made by the owner below, it would go with its lock (it stays empty)
+    args = ["train", "policy", "--dataset", str(files["dataset"]), "--out", str(out), "--threads", "1"]
+    args += ["--set", "n_steps=2", "--set", "log_every=1", "--set", "checkpoint_every=1", "--set", "batch_size=8"]
+    with owned_directory(out):  # another live run (this process) holds the directory
+        code, lines, _ = console(monkeypatch, capsys, *args)
+        assert code == 2 and len(lines) == 1 and "in use by another crowdlens run" in lines[0], lines
+        assert [p.name for p in out.iterdir()] == [LOCK_NAME]  # nothing written beside the owner's lock
+    dead = int(subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True).stdout)
+    (out / LOCK_NAME).write_text(json.dumps({"pid": dead, "host": os.uname().nodename}))  # a crashed training's lock
+    assert runner.invoke(app, args).exit_code == 0  # the stale lock alone does not make --out "not empty"
+    assert (out / "policy.safetensors").is_file() and not (out / LOCK_NAME).exists()
+    with owned_directory(tmp_path / "unused"):
+        pass
+    assert not (tmp_path / "unused").exists()  # a directory the lock made and nothing filled goes with it
+
+
 def test_the_losing_one_of_two_concurrent_evaluations_says_so_and_keeps_the_winner(tmp_path):
     from crowdlens.config import EvalConfig
     from crowdlens.errors import CrowdlensError

@@ -62,6 +62,7 @@ def test_tasks_that_fill_every_core_run_on_cores_of_their_own(tmp_path, short_ta
 
 def test_a_second_writer_is_refused_in_one_line_and_a_dead_owner_is_taken_over(monkeypatch, capsys, tmp_path):
     out = tmp_path / "grid"
+    out.mkdir()  # made by the owner below, it would go with its lock (it stays empty)
     with owned_directory(out):  # a live run (this process) holds the directory; the lock is not re-entrant
         code, lines, _ = console(monkeypatch, capsys, "sweep", "--out", str(out), *GRID)
         assert code == 2 and len(lines) == 1 and "in use by another crowdlens run" in lines[0] and f"pid {os.getpid()}" in lines[0]

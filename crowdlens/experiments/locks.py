@@ -53,6 +53,9 @@ def _try_create(lock: Path, owner: dict[str, Any]) -> bool:
 def owned_directory(directory: str | os.PathLike[str]) -> Iterator[Path]:
     """Hold ``directory`` (created) for this process until the block ends.
 
+    A directory this call created and the block left empty is removed again, so a run that
+    stops on a user error before writing anything leaves no trace.
+
     Raises:
         CrowdlensError: the path is a file, or another live run holds it (or a run of another
             host, or an unreadable lock).
@@ -60,6 +63,7 @@ def owned_directory(directory: str | os.PathLike[str]) -> Iterator[Path]:
     root = Path(directory)
     if root.exists() and not root.is_dir():
         raise CrowdlensError(f"{root} exists and is not a directory; choose another --out")
+    created = not root.exists()
     root.mkdir(parents=True, exist_ok=True)
     lock = root / LOCK_NAME
     owner = _owner()
@@ -87,3 +91,6 @@ def owned_directory(directory: str | os.PathLike[str]) -> Iterator[Path]:
     finally:
         if (_read(lock) or {}).get("pid") == owner["pid"]:
             lock.unlink(missing_ok=True)
+        if created:
+            with contextlib.suppress(OSError):  # not empty: the run wrote something, which stays
+                root.rmdir()

@@ -25,7 +25,7 @@ import logging
 import os
 import shutil
 import time
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Collection, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
@@ -159,7 +159,7 @@ TRAINING_OUTPUTS = ("*.safetensors", "metrics.parquet", "train.rrd", RESUME_DIR)
 """What a training writes into its run directory (glob patterns): all ``overwrite`` may remove."""
 
 
-def claim_out_dir(out_dir: str | Path, *, resume: bool, overwrite: bool) -> Path:
+def claim_out_dir(out_dir: str | Path, *, resume: bool, overwrite: bool, ignore: Collection[str] = ()) -> Path:
     """Check that ``out_dir`` can take a training, before any work, without touching what it holds.
 
     An existing non-empty directory is refused unless ``resume`` (continue the training in it)
@@ -169,6 +169,7 @@ def claim_out_dir(out_dir: str | Path, *, resume: bool, overwrite: bool) -> Path
     training's other files, so a training refused or failed later (a mismatched ``--policy``, an
     interrupt) loses nothing. The nearest existing directory on the path is checked for writing
     (nothing is created here), so an unwritable path fails now rather than at the final save.
+    Files named in ``ignore`` (a run's lock file) do not make the directory non-empty.
 
     Raises:
         CrowdlensError: both flags are given, the path is a file, the directory holds files and
@@ -179,7 +180,7 @@ def claim_out_dir(out_dir: str | Path, *, resume: bool, overwrite: bool) -> Path
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
         raise CrowdlensError(f"{out} exists and is not a directory; choose another --out")
-    if out.is_dir() and any(out.iterdir()) and not resume and not overwrite:
+    if out.is_dir() and any(p.name not in ignore for p in out.iterdir()) and not resume and not overwrite:
         raise CrowdlensError(
             f"{out} is not empty; pass --resume to continue the training in it, --overwrite to replace its "
             "training files, or choose another --out"
