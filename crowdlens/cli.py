@@ -420,7 +420,10 @@ OPTION_NAMES = {"k": "--k", "delta": "--delta", "novelty_threshold": "--novelty"
 """How the CLI spells the method parameters it sets."""
 
 
-def _csv(text: str, cast: Callable[[str], Any], option: str) -> list[Any]:
+def _csv(text: str | None, cast: Callable[[str], Any], option: str, *, unset: Sequence[Any] = ()) -> list[Any]:
+    """The values of a comma-separated option; ``unset`` when it was not given (an empty text is refused)."""
+    if text is None:
+        return list(unset)
     try:
         values = [cast(item.strip()) for item in text.split(",") if item.strip()]
     except ValueError:
@@ -634,18 +637,18 @@ def sweep(
     from crowdlens.experiments.summary import summary_by_run
     from crowdlens.experiments.sweep import grid, method_grid, run_sweep
 
-    scenario_list = _csv(scenarios, str, "--scenarios") if scenarios is not None else [default(EvalConfig, "sim.scenario")]
+    scenario_list = _csv(scenarios, str, "--scenarios", unset=[default(EvalConfig, "sim.scenario")])
     bad = [s for s in scenario_list if s not in SCENARIOS]
     if bad:
         raise typer.BadParameter(f"unknown scenario {bad[0]!r}; choose from {', '.join(SCENARIOS)}", param_hint="--scenarios")
-    human_list = _csv(humans, int, "--humans") if humans is not None else [default(EvalConfig, "sim.n_humans")]
+    human_list = _csv(humans, int, "--humans", unset=[default(EvalConfig, "sim.n_humans")])
     if any(n < 1 for n in human_list):
         raise typer.BadParameter("crowd sizes must be at least 1", param_hint="--humans")
     params = {
-        "k": _csv(k, float, "--k") if k is not None else [],
-        "delta": _csv(delta, float, "--delta") if delta is not None else [],
-        "novelty_threshold": _csv(novelty, float, "--novelty") if novelty is not None else [],
-        "novelty_quantile": _csv(novelty_quantile, float, "--novelty-quantile") if novelty_quantile is not None else [],
+        "k": _csv(k, float, "--k"),
+        "delta": _csv(delta, float, "--delta"),
+        "novelty_threshold": _csv(novelty, float, "--novelty"),
+        "novelty_quantile": _csv(novelty_quantile, float, "--novelty-quantile"),
     }
     specs = method_grid(_csv(methods, str, "--methods"), params, OPTION_NAMES)
     files = [path for text in calibration or [] for path in (_shipped_calibrations() if text == "shipped" else [Path(text)])]
