@@ -29,7 +29,7 @@ from crowdlens.models.build import build_flow, build_ldm, build_q_network
 from crowdlens.models.flow import LatentFlow
 from crowdlens.models.ldm import LDMNetwork
 from crowdlens.models.q_network import QNetwork
-from crowdlens.train.checkpoint import Checkpoint, load_module_tensors, read_checkpoint
+from crowdlens.train.checkpoint import Checkpoint, check_kind, load_module_tensors, read_checkpoint
 
 MAX_DIM = 4096
 """Largest network width a checkpoint may declare (refused above: a corrupt or hostile file)."""
@@ -315,8 +315,7 @@ def _q_network(ckpt: Checkpoint, meta: CheckpointMeta, cfg: CQLConfig, prefix: s
 
 def policy_from_checkpoint(ckpt: Checkpoint) -> LoadedPolicy:
     """Rebuild the policy of an already read ``policy`` checkpoint."""
-    if ckpt.kind != "policy":
-        raise CrowdlensError(f"{ckpt.path}: expected a checkpoint of kind policy, found kind {ckpt.kind}")
+    check_kind(ckpt.path, expected="policy", found=ckpt.kind)
     meta = describe(ckpt)
     cfg = _config(CQLConfig, meta, ckpt.path)
     net = _q_network(ckpt, meta, cfg, "q.")

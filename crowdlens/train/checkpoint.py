@@ -106,6 +106,12 @@ def save_checkpoint(path: str | Path, *, kind: str, tensors: Mapping[str, Tensor
     return file_sha256(path)
 
 
+def check_kind(path: str | Path, *, expected: str, found: object) -> None:
+    """Refuse a checkpoint of another kind (a flow given as ``--ldm``)."""
+    if found != expected:
+        raise CrowdlensError(f"{path}: expected a checkpoint of kind {expected}, found kind {found}")
+
+
 def read_checkpoint(path: str | Path, *, kind: str | None = None) -> Checkpoint:
     """Read and validate a checkpoint.
 
@@ -144,8 +150,8 @@ def read_checkpoint(path: str | Path, *, kind: str | None = None) -> Checkpoint:
             f"{CHECKPOINT_SCHEMA_VERSION}: retrain it with this version"
         )
     found = meta.get("kind")
-    if kind is not None and found != kind:
-        raise CrowdlensError(f"{file}: expected a checkpoint of kind {kind}, found kind {found}")
+    if kind is not None:
+        check_kind(file, expected=kind, found=found)
     if meta.get("crowdlens_version") != __version__:
         logger.warning("%s was written by crowdlens %s (this is %s)", file, meta.get("crowdlens_version"), __version__)
     bad = [name for name, tensor in tensors.items() if tensor.is_floating_point() and not bool(torch.isfinite(tensor).all())]
