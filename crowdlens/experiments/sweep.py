@@ -165,9 +165,9 @@ def run_sweep(
     """
     root = Path(out_dir)
     backend = backend or Backend()
-    for cell in cells:  # before any cell runs
-        if cell.calibration is not None:
-            check_calibration_overlap(cell.cfg.seed, cell.cfg.episodes, cell.calibration)
+    # Before any cell runs; once per file and seed range (the cells of one file share them).
+    for path, seed, episodes in sorted({(c.calibration, c.cfg.seed, c.cfg.episodes) for c in cells if c.calibration is not None}):
+        check_calibration_overlap(seed, episodes, path)
     with owned_directory(root):
         finished = [cell for cell in cells if (root / cell.name).exists()]
         # Each given checkpoint is hashed once, not once per finished cell.
