@@ -843,12 +843,13 @@ def render(
     run_dir: Annotated[str, typer.Argument(help="An evaluation run directory (the --out of evaluate, or a sweep cell).")],
     episode: Annotated[int, typer.Option(help="Episode seed (the episode_seed column of episodes.parquet).")],
     out: Annotated[str, typer.Option(help="Video file: .gif (Pillow) or .mp4 (extra crowdlens[video]).")],
+    overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace an existing video file at --out.")] = False,
     json_output: JsonOpt = False,
 ) -> None:
     """A video of one recorded episode: robot, humans, goals, the fallback marker."""
     from crowdlens.viz.video import render_episode
 
-    report = render_episode(run_dir, episode, out)
+    report = render_episode(run_dir, episode, out, overwrite=overwrite)
     if json_output:
         typer.echo(json.dumps(report.to_dict()))
         return

@@ -32,6 +32,7 @@ def files(tmp_path_factory) -> dict[str, Path]:
     (root / "bad").mkdir()
     (root / "bad" / "episodes.parquet").write_bytes(b"not parquet")
     (root / "user.txt").write_text("a user's notes\n")
+    (root / "user.gif").write_bytes(b"a user's animation")
     (root / "notes").mkdir()
     (root / "notes" / "plan.md").write_text("a user's plan\n")
     os.mkfifo(root / "fifo.mcap")  # a reader that opened it would block forever
@@ -62,6 +63,7 @@ def _bad_inputs(root: Path, dataset: Path) -> list[tuple[list[str], str]]:
         (["report", str(root / "notes"), "--out", str(root / "r")], "no reproduce.json"),  # exists, but holds no run
         (["report", str(root), "--out", str(root / "r"), "--discussion", str(root / "missing.md")], "missing.md"),
         (["render", str(root), "--episode", "0", "--out", str(root / "v.gif")], "not an evaluation run directory"),
+        (["render", str(root), "--episode", "0", "--out", str(root / "user.gif")], "pass --overwrite"),  # before reading the run
         (["generate", "--episodes", "1", "--out", "/proc/crowdlens.mcap"], "cannot write"),
         (["generate", "--episodes", "1", "--out", str(root / "user.txt")], "not a crowdlens dataset"),
         (["data", "info", str(root / "fifo.mcap")], "not a regular file"),
@@ -104,6 +106,7 @@ def test_every_user_error_exits_2_with_one_line(monkeypatch, capsys, files):
     # nothing created, deleted or rewritten: the user's files are as they were
     assert sorted(p.relative_to(files["root"]) for p in files["root"].rglob("*")) == before
     assert (files["root"] / "user.txt").read_text() == "a user's notes\n"
+    assert (files["root"] / "user.gif").read_bytes() == b"a user's animation"
     assert (files["root"] / "notes" / "plan.md").read_text() == "a user's plan\n"
 
 

@@ -64,3 +64,16 @@ def test_refusals_name_the_problem(run, tmp_path, monkeypatch):
     with pytest.raises(CrowdlensError, match=r"pip install 'crowdlens\[video\]'"):
         render_episode(run, 100_000, tmp_path / "x.mp4")
     assert not list(tmp_path.glob("x.*"))
+
+
+def test_an_existing_file_is_kept_unless_overwrite_is_given(run, tmp_path):
+    target = tmp_path / "episode.gif"
+    target.write_bytes(b"a user's animation")
+    with pytest.raises(CrowdlensError, match="exists; pass --overwrite to replace it"):
+        render_episode(run, 100_000, target)
+    assert target.read_bytes() == b"a user's animation"
+    report = render_episode(run, 100_000, target, overwrite=True)
+    assert report.path == target and target.read_bytes()[:6] == b"GIF89a"
+    (tmp_path / "clip.gif").mkdir()
+    with pytest.raises(CrowdlensError, match="exists and is not a regular file"):
+        render_episode(run, 100_000, tmp_path / "clip.gif", overwrite=True)

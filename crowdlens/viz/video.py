@@ -10,6 +10,7 @@ binary).
 
 from __future__ import annotations
 
+import os
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -153,19 +154,36 @@ def episode_recording(run_dir: str | Path, episode_seed: int) -> Path:
     return run / recording
 
 
-def render_episode(run_dir: str | Path, episode_seed: int, out: str | Path) -> VideoReport:
+def _check_target(path: Path, *, overwrite: bool) -> None:
+    """Refuse to replace what is at ``path`` unless ``overwrite``, and anything but a regular file always.
+
+    A video is a single file with nothing in it to tell ours from a user's, so an existing one is
+    kept unless the user asks for it to be replaced.
+    """
+    if not os.path.lexists(path):
+        return
+    if not path.is_file() or path.is_symlink():
+        raise CrowdlensError(f"{path} exists and is not a regular file; choose another --out")
+    if not overwrite:
+        raise CrowdlensError(f"{path} exists; pass --overwrite to replace it, or choose another --out")
+
+
+def render_episode(run_dir: str | Path, episode_seed: int, out: str | Path, *, overwrite: bool = False) -> VideoReport:
     """Write a video of one recorded episode of an evaluation run (see the module docstring).
 
     Args:
         run_dir: the ``--out`` directory of ``crowdlens evaluate`` (or a sweep / reproduce cell).
         episode_seed: the episode's seed (the ``episode_seed`` column of episodes.parquet).
         out: the video file, ``.gif`` or ``.mp4``.
+        overwrite: replace an existing file at ``out`` (without it, an existing file is refused).
 
     Raises:
-        CrowdlensError: see :func:`episode_recording` and :func:`write_video`.
+        CrowdlensError: an existing ``out`` (see :func:`_check_target`); see also
+            :func:`episode_recording` and :func:`write_video`.
     """
     start = time.perf_counter()
-    _video_suffix(Path(out))  # refuse an unknown format before any work
+    _video_suffix(Path(out))  # refuse an unknown format or an existing file before any work
+    _check_target(Path(out), overwrite=overwrite)
     path = episode_recording(run_dir, episode_seed)
     try:
         scene = read_episode_scene(path)
