@@ -1332,7 +1332,8 @@ def main() -> None:
         sys.exit(1)
     except Exception as exc:  # Click's usage errors carry exit_code and format_message
         if hasattr(exc, "exit_code") and hasattr(exc, "format_message"):
-            message = " ".join(exc.format_message().split())
+            # Typer validates choices with pydantic, whose message for them starts "Value error, ".
+            message = " ".join(exc.format_message().split()).replace(": Value error, ", ": ")
             typer.echo(f"crowdlens: error: {message}", err=True)
             sys.exit(exc.exit_code)
         raise

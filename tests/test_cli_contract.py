@@ -93,6 +93,7 @@ def _bad_inputs(root: Path, dataset: Path) -> list[tuple[list[str], str]]:
         (["train", "ensemble", "--dataset", str(dataset), "--out", str(root / "t"), "--seeds", "4,4"], "distinct seeds"),
         (["train", "ensemble", "--dataset", str(dataset), "--out", str(root / "t"), "--seeds", "4,6"], "share members"),
         (["train", "policy", "--dataset", missing, "--out", str(root / "t"), "--seeds", "0,1"], "no such file"),
+        (["evaluate", "--method", "force", "--scenario", "mars", "--out", str(root / "e")], "'--scenario': 'mars' is not one of 'circle'"),
         (["generte"], "No such command"),
     ]
 
