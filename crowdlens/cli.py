@@ -299,6 +299,9 @@ def generate(
     out: Annotated[str | None, typer.Option(help="Output .mcap [default: datasets/generate-<scenario><N>-<hash>-s<seed>.mcap].")] = None,
     workers: Annotated[int, typer.Option(min=1, help="Processes to spread each batch over (1 is usually fastest).")] = 1,
     batch_size: Annotated[int, typer.Option(min=1, help="Episodes stepped together and written per batch.")] = 1024,
+    overwrite: Annotated[
+        bool, typer.Option("--overwrite", help="Replace a crowdlens dataset of another configuration at --out (never another file).")
+    ] = False,
     json_output: JsonOpt = False,
 ) -> None:
     """Generate ORCA demonstrations (paper §V.B) into an MCAP dataset, atomically."""
@@ -319,7 +322,7 @@ def generate(
     label = f"generate {cfg.sim.scenario} × {cfg.sim.n_humans} humans ({cfg.expert})"
     try:
         with _interrupts_as_errors(path), progress_bar(label, cfg.episodes) as advance:
-            report = generate_dataset(path, cfg, workers=workers, batch_size=batch_size, on_episode_end=advance)
+            report = generate_dataset(path, cfg, workers=workers, batch_size=batch_size, on_episode_end=advance, overwrite=overwrite)
     except OSError as exc:
         raise CrowdlensError(f"{path}: cannot write ({exc.strerror or exc})") from None
     if json_output:

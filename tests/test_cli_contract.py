@@ -66,6 +66,7 @@ def _bad_inputs(root: Path, dataset: Path) -> list[tuple[list[str], str]]:
         (["render", str(root), "--episode", "0", "--out", str(root / "user.gif")], "pass --overwrite"),  # before reading the run
         (["generate", "--episodes", "1", "--out", "/proc/crowdlens.mcap"], "cannot write"),
         (["generate", "--episodes", "1", "--out", str(root / "user.txt")], "not a crowdlens dataset"),
+        (["generate", "--episodes", "1", "--out", str(dataset)], "another configuration"),
         (["data", "info", str(root / "fifo.mcap")], "not a regular file"),
         (["train", "policy", "--dataset", str(root / "fifo.mcap"), "--out", str(root / "t")], "not a regular file"),
         (["evaluate", "--method", "force", "--seed", str(2**64 - 1), "--out", str(root / "e")], "largest seed"),

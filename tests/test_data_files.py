@@ -49,6 +49,19 @@ def test_the_same_command_twice_gives_byte_identical_files(tmp_path):
     assert read_info(a).content_sha256 != read_info(c).content_sha256
 
 
+def test_a_dataset_of_another_configuration_is_replaced_only_with_overwrite(tmp_path):
+    out = tmp_path / "d.mcap"
+    _generate(out, "--seed", "3")
+    before = out.read_bytes()
+    _generate(out, "--seed", "3")  # the same configuration: the same episodes again
+    assert out.read_bytes() == before
+    refused = runner.invoke(app, ["generate", "--episodes", "6", "--humans", "3", "--out", str(out), "--seed", "4"])
+    assert refused.exit_code == 2 and "holds a dataset of another configuration (6 episodes, seed 3)" in refused.output
+    assert out.read_bytes() == before
+    _generate(out, "--seed", "4", "--overwrite")
+    assert read_info(out).config["seed"] == 4
+
+
 def test_generate_json_and_data_info_report_the_counts(tmp_path):
     out = tmp_path / "d.mcap"
     result = runner.invoke(app, ["generate", "--episodes", "8", "--humans", "2", "--out", str(out), "--json", "--no-viz-topics"])

@@ -149,11 +149,16 @@ class GenerateReport:
         }
 
 
-def refuse_foreign_target(path: Path) -> None:
-    """Refuse to replace anything at ``path`` but a crowdlens dataset (a user's file is never overwritten).
+def check_target(path: Path, cfg: GenerateConfig, *, overwrite: bool) -> None:
+    """Refuse to replace anything at ``path`` but a crowdlens dataset, and one of another configuration unless ``overwrite``.
+
+    A user's file is never overwritten. A dataset of the same configuration is the same episodes
+    (regenerating it is harmless); one of another configuration may be what checkpoints were
+    trained on (they record its hash), so it is replaced only when asked.
 
     Raises:
-        CrowdlensError: ``path`` is a directory, a special file or a file that is not a crowdlens dataset.
+        CrowdlensError: ``path`` is a directory, a special file or a file that is not a crowdlens
+            dataset, or a dataset of another configuration and ``overwrite`` is False.
     """
     from crowdlens.data.loader import read_info
 
@@ -162,9 +167,14 @@ def refuse_foreign_target(path: Path) -> None:
     if not path.is_file() or path.is_symlink():
         raise CrowdlensError(f"{path} exists and is not a regular file; choose another --out")
     try:
-        read_info(path)
+        info = read_info(path)
     except CrowdlensError:
         raise CrowdlensError(f"{path} exists and is not a crowdlens dataset; refusing to replace it (choose another --out)") from None
+    if not overwrite and info.metadata.get("config_hash") != config_hash(cfg):
+        raise CrowdlensError(
+            f"{path} holds a dataset of another configuration ({info.episodes} episodes, seed {info.config.get('seed')}); "
+            "pass --overwrite to replace it, or choose another --out"
+        )
 
 
 def generate_dataset(
@@ -175,23 +185,26 @@ def generate_dataset(
     batch_size: int = 1024,
     controller: Controller | None = None,
     on_episode_end: Callable[[int], None] | None = None,
+    overwrite: bool = False,
 ) -> GenerateReport:
     """Simulate ``cfg.episodes`` demonstrations and write them to ``path`` (MCAP), atomically.
 
     Args:
         path: output file; its directory is created. Replaced only when the new file is complete,
-            and only if it is a crowdlens dataset (:func:`refuse_foreign_target`).
+            and only if it is a crowdlens dataset of the same configuration, or of any with
+            ``overwrite`` (:func:`check_target`).
         cfg: what to generate.
         workers: processes per batch (1: this process).
         batch_size: episodes stepped together; each batch is written before the next starts.
         controller: replaces the expert (tests, custom experts); it must return quantized
             velocities and their action indices, like ``expert_controller``.
         on_episode_end: progress callback, called with the number of episodes just finished.
+        overwrite: replace a crowdlens dataset of another configuration at ``path``.
 
     Returns:
         Counts, hashes and timings.
     """
-    refuse_foreign_target(Path(path))
+    check_target(Path(path), cfg, overwrite=overwrite)
     seeds = episode_seeds(cfg.seed, cfg.episodes)
     outcomes = dict.fromkeys(OUTCOMES, 0)
     total_steps = 0
