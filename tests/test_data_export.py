@@ -133,3 +133,7 @@ def test_d3rlpy_export_round_trips(dataset, tmp_path):
         first.observations[: rows.sum()], observation_array(arrays.robot, arrays.humans, "joint", arrays.human_mask)[rows]
     )
     np.testing.assert_array_equal(first.actions[: rows.sum(), 0], arrays.action[rows])
+    exported = (tmp_path / "mixed.h5").read_bytes()
+    again = runner.invoke(app, ["data", "export", str(path), "--format", "d3rlpy", "--out", str(tmp_path)])
+    assert again.exit_code == 2 and "mixed.h5 exists; remove it or choose another --out" in again.output
+    assert (tmp_path / "mixed.h5").read_bytes() == exported

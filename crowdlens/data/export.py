@@ -297,7 +297,8 @@ def d3rlpy_arrays(episodes: Episodes) -> dict[str, NDArray[Any]]:
 def export_d3rlpy(paths: PathsLike, out_dir: str | os.PathLike[str], *, observation: Observation = "ego") -> ExportReport:
     """Write ``out_dir/<first file's stem>.h5``, a d3rlpy ``MDPDataset`` (ReplayBuffer.dump format).
 
-    Load it with ``d3rlpy.dataset.ReplayBuffer.load(f, d3rlpy.dataset.InfiniteBuffer())``.
+    Load it with ``d3rlpy.dataset.ReplayBuffer.load(f, d3rlpy.dataset.InfiniteBuffer())``. An
+    existing file of that name is refused, as an existing Minari dataset id is.
     """
     _require("d3rlpy", "d3rlpy")
     from d3rlpy import ActionSpace
@@ -306,12 +307,14 @@ def export_d3rlpy(paths: PathsLike, out_dir: str | os.PathLike[str], *, observat
     from crowdlens.provenance import atomic_path
 
     loaded = load_dataset(paths)
+    final = Path(out_dir) / f"{loaded.files[0].path.stem}.h5"
+    if os.path.lexists(final):
+        raise CrowdlensError(f"{final} exists; remove it or choose another --out")
     episodes = split_episodes(loaded.transitions, observation)
     arrays = d3rlpy_arrays(episodes)
     # d3rlpy logs through structlog to stdout; stdout is for results, so its lines go to stderr.
     with contextlib.redirect_stdout(sys.stderr):
         dataset = MDPDataset(**arrays, action_space=ActionSpace.DISCRETE, action_size=N_ACTIONS)
-    final = Path(out_dir) / f"{loaded.files[0].path.stem}.h5"
     with atomic_path(final) as tmp, open(tmp, "w+b") as handle:  # h5py reads back while writing
         dataset.dump(handle)
     shape = (int(arrays["observations"].shape[1]),)
