@@ -325,6 +325,18 @@ def test_an_empty_run_directory_still_gives_a_report(tmp_path: Path):
     assert f"0 of {len(paper_cells())} cells run." in text
 
 
+@pytest.mark.parametrize("ledger", ['{"config_hash": "ab', "[1, 2]"])
+def test_a_ledger_that_is_no_json_object_is_reported_as_unreadable(tmp_path: Path, ledger: str):
+    from crowdlens.experiments.pipeline import run_cells
+
+    cell = CELLS["sarl-cql_circle6"]
+    write_cell(tmp_path, cell.name, episodes_frame(cell, outcomes(10), 10.0))
+    (tmp_path / "reproduce.json").write_text(ledger)  # cut short, or not a ledger at all
+    assert run_cells(tmp_path) is None
+    text = build_report(tmp_path, tmp_path / "report").read_text()
+    assert "No readable reproduce.json (not a crowdlens run ledger)" in text
+
+
 def test_training_seeds_are_averaged_with_their_spread(tmp_path: Path):
     from crowdlens.report.load import load_run, results_by_cell
     from crowdlens.report.provenance import cells_section, environment_section

@@ -83,7 +83,7 @@ def run_cells(run_dir: Path) -> list[Cell] | None:
         return None
     try:
         return protocol_cells(json.loads(ledger.read_text())["config"]["protocol"])
-    except (KeyError, ValueError, CrowdlensError, json.JSONDecodeError):
+    except (KeyError, TypeError, AttributeError, ValueError, CrowdlensError):  # not a ledger (JSONDecodeError is a ValueError)
         return None
 
 
@@ -182,7 +182,12 @@ class Ledger:
     def open(cls, path: Path, cfg: PipelineConfig) -> Ledger:
         ledger = cls(path, cfg)
         if path.exists():
-            old = json.loads(path.read_text())
+            try:
+                old = json.loads(path.read_text())
+            except ValueError:  # not JSON, or not UTF-8
+                old = None
+            if not isinstance(old, dict):
+                raise CrowdlensError(f"{path} is not a crowdlens run ledger; remove it or choose another --out")
             if old.get("config_hash") != config_hash(cfg):
                 raise CrowdlensError(f"{path.parent} holds a run of another config; choose another --out")
             ledger.stages = {s["name"]: s for s in old.get("stages", [])}

@@ -213,6 +213,15 @@ def _cell_dirs(eval_dir: Path) -> list[Path]:
     return sorted(d for d in eval_dir.iterdir() if d.is_dir() and not d.name.startswith(".") and (d / "episodes.parquet").is_file())
 
 
+def _read_ledger(path: Path) -> dict[str, Any] | None:
+    """``reproduce.json`` as a dict, or None if it is not JSON or not an object (cut short, or a user's file)."""
+    try:
+        data = json.loads(path.read_text())
+    except ValueError:  # not JSON, or not UTF-8
+        return None
+    return data if isinstance(data, dict) else None
+
+
 def check_run_dir(run_dir: Path) -> None:
     """Refuse a directory that is no run of ``reproduce`` or ``quickstart``: it holds neither an evaluated
     cell under ``eval/`` nor a ``reproduce.json``, so its report would be empty (a mistyped path, or the
@@ -223,8 +232,16 @@ def check_run_dir(run_dir: Path) -> None:
     """
     if not run_dir.is_dir():
         raise CrowdlensError(f"{run_dir} is not a run directory")
-    if (run_dir / "reproduce.json").is_file() or _cell_dirs(run_dir / "eval"):
+    if _cell_dirs(run_dir / "eval"):
         return
+    ledger = run_dir / "reproduce.json"
+    if ledger.is_file():
+        if _read_ledger(ledger) is not None:
+            return
+        raise CrowdlensError(
+            f"{run_dir} holds no evaluated cell, and its reproduce.json is not a crowdlens run ledger; "
+            "pass the --out of `crowdlens reproduce` or `crowdlens quickstart`"
+        )
     if _cell_dirs(run_dir):
         advice = f"it holds evaluated cells itself: pass its parent, {run_dir.resolve().parent}"
     else:
@@ -271,9 +288,11 @@ def load_run(run_dir: str | Path) -> RunData:
     path = run / "reproduce.json"
     if path.is_file():
         try:
-            reproduce = dict(json.loads(path.read_text()))
-        except (OSError, ValueError) as exc:
+            reproduce = _read_ledger(path)
+        except OSError as exc:
             error = f"unreadable: {exc}"
+        else:
+            error = None if reproduce is not None else "not a crowdlens run ledger"
     else:
         error = "missing"
     return RunData(summary=summary, per_seed=per_seed, reproduce=reproduce, reproduce_error=error, manifests=manifests)
