@@ -35,6 +35,7 @@ def files(tmp_path_factory) -> dict[str, Path]:
     (root / "user.gif").write_bytes(b"a user's animation")
     (root / "notes").mkdir()
     (root / "notes" / "plan.md").write_text("a user's plan\n")
+    (root / "list.json").write_text("[1]")  # JSON, but no object
     (root / "torn").mkdir()
     (root / "torn" / "reproduce.json").write_text('{"config_hash": "ab')  # a ledger cut short, or a user's file
     os.mkfifo(root / "fifo.mcap")  # a reader that opened it would block forever
@@ -84,6 +85,14 @@ def _bad_inputs(root: Path, dataset: Path) -> list[tuple[list[str], str]]:
         (["reproduce", "--out", str(root / "torn")], "is not a crowdlens run ledger"),
         (["quickstart", "--out", str(root / "torn")], "is not a crowdlens run ledger"),
         (["report", str(root / "torn"), "--out", str(root / "r")], "reproduce.json is not a crowdlens run ledger"),
+        (
+            ["evaluate", "--method", "force", "--calibration", str(root / "list.json"), "--out", str(root / "e")],
+            "not a crowdlens calibration",
+        ),
+        (
+            ["evaluate", "--method", "force", "--calibration", str(root / "torn" / "reproduce.json"), "--out", str(root / "e")],
+            "cannot read",
+        ),
         (["train", "policy", "--dataset", str(dataset), "--dataset", str(dataset), "--out", str(root / "t")], "given twice"),
         (["data", "export", str(dataset), str(root / "d.mcap"), "--format", "minari", "--out", str(root / "x")], "given twice"),
         (["train", "flow", "--policy", "p", "--dataset", str(dataset), "--out", str(root / "f"), "--resume", "--overwrite"], "not both"),

@@ -225,7 +225,7 @@ def read_calibration(path: str | Path) -> Calibration:
     path = Path(path)
     try:
         data: dict[str, Any] = json.loads(path.read_text())
-        if data.get("kind") != CALIBRATION_KIND:
+        if not isinstance(data, dict) or data.get("kind") != CALIBRATION_KIND:
             raise CrowdlensError(f"{path} is not a crowdlens calibration file (run crowdlens calibrate)")
         config = data["config"]
         made_with = from_dict(CalibrateConfig, config["calibrate"])
