@@ -12,12 +12,15 @@ import sys
 from pathlib import Path
 
 import pytest
+import torch
 import typer
 from fakes import TINY_CQL, console, generate_cfg, synthetic_transitions, train_tiny_models
+from safetensors.torch import save_file
 from typer.testing import CliRunner
 
 from crowdlens.cli import app
 from crowdlens.data.generate import generate_dataset
+from crowdlens.train.checkpoint import METADATA_KEY
 
 ROOT = Path(__file__).resolve().parents[1]
 runner = CliRunner()
@@ -36,6 +39,7 @@ def files(tmp_path_factory) -> dict[str, Path]:
     (root / "notes").mkdir()
     (root / "notes" / "plan.md").write_text("a user's plan\n")
     (root / "list.json").write_text("[1]")  # JSON, but no object
+    save_file({"w": torch.zeros(1)}, str(root / "listmeta.safetensors"), metadata={METADATA_KEY: "[1]"})
     (root / "torn").mkdir()
     (root / "torn" / "reproduce.json").write_text('{"config_hash": "ab')  # a ledger cut short, or a user's file
     os.mkfifo(root / "fifo.mcap")  # a reader that opened it would block forever
@@ -54,6 +58,7 @@ def _bad_inputs(root: Path, dataset: Path) -> list[tuple[list[str], str]]:
         (["train", "policy", "--dataset", str(dataset), "--out", str(root / "t"), "--set", "bogus=1"], "bogus"),
         (["train", "flow", "--policy", str(root / "none.safetensors"), "--dataset", str(dataset), "--out", str(root / "f")], "checkpoint"),
         (["evaluate", "--method", "cql", "--policy", garbage, "--out", str(root / "e")], "not a crowdlens checkpoint"),
+        (["evaluate", "--method", "cql", "--policy", str(root / "listmeta.safetensors"), "--out", str(root / "e")], "not a JSON object"),
         (["evaluate", "--method", "cql", "--ensemble", str(root / "e.safetensors"), "--out", str(root / "e")], "needs --policy"),
         (["evaluate", "--method", "cql-ldm", "--ldm", str(root / "l.safetensors"), "--out", str(root / "e")], "needs --policy"),
         (["evaluate", "--method", "force", "--episodes", "1", "--out", "/proc/crowdlens-eval"], "/proc"),  # unwritable output
@@ -256,6 +261,9 @@ def test_a_sweep_reuses_only_cells_of_the_same_configuration(tmp_path):
     redone = runner.invoke(app, [*base, "--episodes", "3", "--overwrite"])
     assert redone.exit_code == 0
     assert json.loads(redone.stdout)[0]["episodes"] == 3
+    (out / "force_circle2" / "manifest.json").write_text("[1]")  # JSON, but not a manifest
+    refused = runner.invoke(app, [*base, "--episodes", "3"])
+    assert refused.exit_code == 2 and "no readable manifest.json" in refused.stderr
 
 
 def test_train_overwrite_replaces_only_training_files(files, tmp_path):

@@ -177,6 +177,9 @@ def test_resume_never_follows_a_path_or_unpickles(tmp_path: Path) -> None:
         save_file(tensors, str(state), metadata={**meta, METADATA_KEY: json.dumps({**header, "optimizer_file": name})})
         with pytest.raises(CrowdlensError, match="outside"):
             train_policy(data, TINY, encoder="sarl", seed=4, out_dir=tmp_path, dataset_hashes={}, **QUIET, resume=True)
+    save_file(tensors, str(state), metadata={**meta, METADATA_KEY: "[1]"})  # JSON, but no header
+    with pytest.raises(CrowdlensError, match="unreadable"):
+        train_policy(data, TINY, encoder="sarl", seed=4, out_dir=tmp_path, dataset_hashes={}, **QUIET, resume=True)
     # A pickle planted as the optimizer file is refused by weights_only, as a one-line error.
     save_file(tensors, str(state), metadata=meta)
     (tmp_path / RESUME_DIR / header["optimizer_file"]).write_bytes(pickle.dumps(Interrupt()))

@@ -127,6 +127,8 @@ def stale_reason(cell: SweepCell, checkpoints: Mapping[str, tuple[str, str]], di
         manifest = json.loads((directory / "manifest.json").read_text())
     except (OSError, ValueError):
         return "no readable manifest.json"
+    if not isinstance(manifest, dict):
+        return "no readable manifest.json"
     if manifest.get("config_hash") != config_hash(run_config(cell.method, cell.cfg)):
         return "another configuration (episodes, seed, environment or method parameters)"
     wanted = dict(checkpoints[role] for role in cell.method.needs if role in checkpoints)

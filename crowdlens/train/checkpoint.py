@@ -143,6 +143,8 @@ def read_checkpoint(path: str | Path, *, kind: str | None = None) -> Checkpoint:
         meta = json.loads(metadata[METADATA_KEY])
     except json.JSONDecodeError as error:
         raise CrowdlensError(f"{file}: the crowdlens metadata is not valid JSON") from error
+    if not isinstance(meta, dict):
+        raise CrowdlensError(f"{file}: the crowdlens metadata is not a JSON object")
     version = meta.get("schema_version")
     if version != CHECKPOINT_SCHEMA_VERSION:
         raise CrowdlensError(
@@ -241,6 +243,8 @@ def load_resume_state(directory: str | Path, *, fingerprint: str) -> ResumeState
             tensors = {name: handle.get_tensor(name) for name in handle.keys()}  # noqa: SIM118
     except (SafetensorError, OSError, KeyError, ValueError, RuntimeError) as error:
         raise CrowdlensError(unreadable) from error
+    if not isinstance(header, dict):
+        raise CrowdlensError(unreadable)
     if header.get("fingerprint") != fingerprint or header.get("schema_version") != CHECKPOINT_SCHEMA_VERSION:
         raise CrowdlensError(
             f"the resume state in {root} belongs to another run (config, seed, data or parents differ); delete it or run without --resume"
