@@ -171,6 +171,31 @@ def test_evaluate_refusals_leave_nothing_behind(monkeypatch, capsys, tiny, tmp_p
         assert not out.exists() and not list(tmp_path.glob(".eval-run*")), args
 
 
+def test_a_sweep_refuses_test_seeds_a_model_was_trained_on_before_any_cell(tiny, tmp_path):
+    out = tmp_path / "grid"
+    # force needs no model, so before the check ran ahead of the cells its cell could finish first
+    args = ["sweep", "--methods", "force,cql", "--humans", "3", "--episodes", "2", "--seed", "0", "--record", "none"]
+    refused = runner.invoke(app, [*args, "--policy", str(tiny["policy"]), "--out", str(out)])
+    assert refused.exit_code == 2 and "overlap the training episodes" in refused.stderr, refused.output
+    assert not out.exists()  # no cell, no sweep.json
+    run_dir = runner.invoke(app, [*args, "--policy", str(tiny["policy"].parent), "--out", str(out)])  # a run directory
+    assert run_dir.exit_code == 2 and "overlap the training episodes" in run_dir.stderr and not out.exists()
+
+
+def test_a_checkpoint_header_is_read_without_torch_or_not_at_all(tiny, tmp_path):
+    from crowdlens.train.header import read_description
+
+    script = (
+        "import sys; from crowdlens.train.header import read_description as read; "
+        "print(read(sys.argv[1], 'policy')['kind'], 'torch' in sys.modules)"
+    )
+    proc = subprocess.run([sys.executable, "-c", script, str(tiny["policy"])], capture_output=True, text=True, check=True, timeout=60)
+    assert proc.stdout.split() == ["policy", "False"]
+    (tmp_path / "x.safetensors").write_bytes(b"not a safetensors file")
+    assert read_description(tmp_path / "x.safetensors", "policy") is None
+    assert read_description(tmp_path, "policy") is None  # a directory without policy.safetensors
+
+
 def test_a_sweep_refuses_cells_made_with_other_checkpoints(tiny, tmp_path):
     out = tmp_path / "grid"
     base = ["sweep", "--methods", "cql", "--humans", "3", "--episodes", "2", "--record", "none", "--out", str(out)]

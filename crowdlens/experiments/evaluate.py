@@ -13,7 +13,7 @@ import json
 import shutil
 import tempfile
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -64,14 +64,20 @@ def run_config(method: MethodSpec, cfg: EvalConfig) -> dict[str, Any]:
 
 def check_seed_overlap(first: int, episodes: int, checkpoints: Sequence[Checkpoint]) -> None:
     """Refuse episode seeds ``first`` … ``first + episodes − 1`` that a model was trained on."""
-    last = first + episodes
     for ckpt in checkpoints:
-        for start, stop in ckpt.meta.get("dataset_episode_seeds", []):
-            if int(start) < last and first < int(stop):
-                raise CrowdlensError(
-                    f"test seeds {first}..{last - 1} overlap the training episodes {start}..{int(stop) - 1} of "
-                    f"{ckpt.path.name}; choose another --seed (e.g. {DEFAULT_EVAL_SEED})"
-                )
+        check_trained_on(first, episodes, ckpt.path.name, ckpt.meta)
+
+
+def check_trained_on(first: int, episodes: int, name: str, description: Mapping[str, Any]) -> None:
+    """Refuse episode seeds ``first`` … ``first + episodes − 1`` inside the training episodes that the
+    checkpoint ``name``'s JSON ``description`` records (``dataset_episode_seeds``, half-open ranges)."""
+    last = first + episodes
+    for start, stop in description.get("dataset_episode_seeds", []):
+        if int(start) < last and first < int(stop):
+            raise CrowdlensError(
+                f"test seeds {first}..{last - 1} overlap the training episodes {start}..{int(stop) - 1} of "
+                f"{name}; choose another --seed (e.g. {DEFAULT_EVAL_SEED})"
+            )
 
 
 def check_calibration_overlap(first: int, episodes: int, calibration: Path) -> None:

@@ -29,11 +29,12 @@ from typing import Any
 from crowdlens import __version__
 from crowdlens.config import SCENARIOS, SWEEP_LOCAL_WORKERS, Backend, EvalConfig, config_hash, is_scenario
 from crowdlens.errors import CrowdlensError
-from crowdlens.eval.methods import CQLESMNE, CQLLDM, CheckpointPaths, MethodSpec, method_spec
-from crowdlens.experiments.evaluate import EvaluateJob, check_calibration_overlap, run_config
+from crowdlens.eval.methods import CQLESMNE, CQLLDM, ROLES, CheckpointPaths, MethodSpec, method_spec
+from crowdlens.experiments.evaluate import EvaluateJob, check_calibration_overlap, check_trained_on, run_config
 from crowdlens.experiments.locks import owned_directory
 from crowdlens.experiments.tasks import Task, TaskEvent, run_tasks
 from crowdlens.provenance import atomic_write_bytes, bytes_sha256, file_sha256, remove_stale_staging
+from crowdlens.train.header import checkpoint_file, read_description
 
 SWEEP_RECORD = "sweep.json"
 
@@ -114,7 +115,24 @@ def estimated_cost(cell: SweepCell) -> float:
 
 def needed_paths(method: MethodSpec, paths: CheckpointPaths) -> CheckpointPaths:
     """The given checkpoints the method needs (a sweep passes every model to every cell)."""
-    return CheckpointPaths(**{role: getattr(paths, role) if role in method.needs else None for role in ("policy", "ldm", "ensemble")})
+    return CheckpointPaths(**{role: getattr(paths, role) if role in method.needs else None for role in ROLES})
+
+
+def check_training_overlap(cells: Sequence[SweepCell], paths: CheckpointPaths) -> None:
+    """Refuse test seeds a given model was trained on, before any cell runs.
+
+    Each cell checks again when it loads its models; this reads only the checkpoints' headers, so
+    the driver does not import torch for it. A checkpoint it cannot read is left to the cells that
+    load it, whose errors say what is wrong.
+    """
+    for role in ROLES:
+        path = getattr(paths, role)
+        description = read_description(path, role) if path is not None else None
+        if description is None:
+            continue
+        name = checkpoint_file(path, role).name
+        for seed, episodes in sorted({(c.cfg.seed, c.cfg.episodes) for c in cells if role in c.method.needs}):
+            check_trained_on(seed, episodes, name, description)
 
 
 def stale_reason(cell: SweepCell, checkpoints: Mapping[str, tuple[str, str]], directory: Path) -> str | None:
@@ -160,7 +178,8 @@ def run_sweep(
         on_cell: called after each cell with ``skipped`` (it was already done).
 
     Raises:
-        CrowdlensError: a cell's test seeds overlap its calibration episodes, another run holds
+        CrowdlensError: a cell's test seeds overlap a model's training episodes or its calibration
+            episodes, another run holds
             ``out_dir``, Ray is missing or unreachable, or a finished cell was made with another
             configuration or other checkpoints (checked for every cell before any work) and
             ``overwrite`` is False.
@@ -168,13 +187,15 @@ def run_sweep(
     root = Path(out_dir)
     backend = backend or Backend()
     # Before any cell runs; once per file and seed range (the cells of one file share them).
+    check_training_overlap(cells, paths)
     for path, seed, episodes in sorted({(c.calibration, c.cfg.seed, c.cfg.episodes) for c in cells if c.calibration is not None}):
         check_calibration_overlap(seed, episodes, path)
     with owned_directory(root):
         finished = [cell for cell in cells if (root / cell.name).exists()]
         # Each given checkpoint is hashed once, not once per finished cell.
-        roles = ("policy", "ldm", "ensemble")
-        checkpoints = {r: (p.name, file_sha256(p)) for r in roles if finished and (p := getattr(paths, r)) is not None}
+        checkpoints: dict[str, tuple[str, str]] = {
+            r: (p.name, file_sha256(p)) for r in ROLES if finished and (p := getattr(paths, r)) is not None
+        }
         stale = {}
         for cell in finished:
             if (reason := stale_reason(cell, checkpoints, root / cell.name)) is not None:

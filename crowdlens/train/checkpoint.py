@@ -33,13 +33,13 @@ from torch import Tensor, nn
 from crowdlens import __version__
 from crowdlens.errors import CrowdlensError
 from crowdlens.provenance import atomic_path, file_sha256
+from crowdlens.train.header import METADATA_KEY, checkpoint_file
 
 logger = logging.getLogger(__name__)
 
 CHECKPOINT_SCHEMA_VERSION = 2
 """Bumped whenever the tensor names or the JSON layout change; other versions are refused.
 Version 2: the typed ``CheckpointMeta`` layout (``crowdlens.train.artifacts``)."""
-METADATA_KEY = "crowdlens/checkpoint"
 CHECKPOINT_KINDS: tuple[str, ...] = ("policy", "ensemble", "flow", "ldm")
 STATE_FILE = "state.safetensors"
 
@@ -123,14 +123,7 @@ def read_checkpoint(path: str | Path, *, kind: str | None = None) -> Checkpoint:
         CrowdlensError: no such file, not a crowdlens checkpoint, another schema version, or
             another kind.
     """
-    file = Path(path)
-    if file.is_dir():
-        candidate = file / f"{kind}.safetensors" if kind else None
-        if candidate is None or not candidate.is_file():
-            raise CrowdlensError(f"{file} is a directory, not a checkpoint; pass the .safetensors file")
-        file = candidate
-    if not file.is_file():
-        raise CrowdlensError(f"no checkpoint at {file}")
+    file = checkpoint_file(path, kind)
     try:
         with safe_open(str(file), framework="pt") as handle:
             metadata = handle.metadata() or {}
