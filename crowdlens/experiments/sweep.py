@@ -179,14 +179,14 @@ def run_sweep(
 
     Raises:
         CrowdlensError: a cell's test seeds overlap a model's training episodes or its calibration
-            episodes, another run holds
-            ``out_dir``, Ray is missing or unreachable, or a finished cell was made with another
-            configuration or other checkpoints (checked for every cell before any work) and
-            ``overwrite`` is False.
+            episodes, another run holds ``out_dir``, Ray is missing or unreachable, or a finished
+            cell was made with another configuration or other checkpoints (checked for every cell
+            before any work) and ``overwrite`` is False.
     """
     root = Path(out_dir)
     backend = backend or Backend()
-    # Before any cell runs; once per file and seed range (the cells of one file share them).
+    # Before any cell runs: the models' training episodes, then each calibration file's, once per
+    # file and seed range (the cells of one file share them).
     check_training_overlap(cells, paths)
     for path, seed, episodes in sorted({(c.calibration, c.cfg.seed, c.cfg.episodes) for c in cells if c.calibration is not None}):
         check_calibration_overlap(seed, episodes, path)
