@@ -2,8 +2,9 @@
 
 ``crowdlens.train.checkpoint`` reads whole checkpoints (tensors included, with torch). A driver
 that only needs a fact of the description before any work, such as the training episodes' seeds
-a sweep checks its test seeds against, reads the safetensors header alone here: torch's import
-costs a Ray or local driver 1.3–2.9 s that its cells pay anyway.
+a sweep checks its test seeds against, reads the safetensors header alone here: a sweep driver
+that imported torch only for that would pay its import (1.3–2.9 s on the 2-core machine of
+benchmarks/README.md) before the first cell.
 """
 
 from __future__ import annotations
