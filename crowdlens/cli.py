@@ -986,6 +986,8 @@ def _train(
     from crowdlens.train.loop import claim_out_dir, remove_replaced_outputs
 
     claim_out_dir(out, resume=resume, overwrite=overwrite, ignore={LOCK_NAME})
+    if tensorboard is not None and Path(tensorboard).exists() and not Path(tensorboard).is_dir():
+        raise CrowdlensError(f"{tensorboard} exists and is not a directory; choose another --tensorboard")
     data = load_dataset(list(datasets))
     extras: dict[str, Any] = {"dataset_hashes": data.inputs}
     if tensorboard is not None:

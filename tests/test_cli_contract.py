@@ -85,6 +85,10 @@ def _bad_inputs(root: Path, dataset: Path) -> list[tuple[list[str], str]]:
         (["sweep", "--out", str(root / "s"), "--methods", "cql-esm-ne", "--novelty", "0.1", "--novelty-quantile", "0.9"], "not both"),
         (["train", "ensemble", "--dataset", str(dataset), "--out", str(root / "t"), "--seed", str(2**63 - 2)], "largest seed"),
         (["train", "policy", "--dataset", str(dataset), "--out", str(root / "notes")], "not empty"),
+        (
+            ["train", "policy", "--dataset", str(dataset), "--out", str(root / "t"), "--tensorboard", str(root / "user.txt")],
+            "another --tensorboard",
+        ),
         (["sweep", "--methods", "force", "--out", str(root / "user.txt")], "not a directory"),
         (["reproduce", "--out", str(root / "user.txt")], "not a directory"),
         (["reproduce", "--out", str(root / "torn")], "is not a crowdlens run ledger"),
