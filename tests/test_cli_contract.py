@@ -65,6 +65,8 @@ def _bad_inputs(root: Path, dataset: Path) -> list[tuple[list[str], str]]:
         (["sweep", "--out", str(root / "s"), "--scenarios", "mars"], "mars"),
         (["sweep", "--out", str(root / "s"), "--scenarios", ""], "at least one value"),  # not the default grid
         (["sweep", "--out", str(root / "s"), "--k", " , "], "at least one value"),
+        (["sweep", "--out", str(root / "s"), "--methods", "force", "--humans", "4,4"], "cell force_circle4 more than once"),
+        (["sweep", "--out", str(root / "s"), "--methods", "orca,force,orca"], "cell orca_circle4 more than once"),
         (["summary", str(root / "nowhere")], "no episodes.parquet"),
         (["summary", str(root / "bad")], "not a readable Parquet file"),
         (["report", str(root / "nowhere"), "--out", str(root / "r")], "not a run directory"),

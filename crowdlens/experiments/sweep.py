@@ -16,6 +16,7 @@ records the run id of every sweep that wrote into it, the grid's config hash and
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import json
 import math
@@ -178,13 +179,19 @@ def run_sweep(
         on_cell: called after each cell with ``skipped`` (it was already done).
 
     Raises:
-        CrowdlensError: a cell's test seeds overlap a model's training episodes or its calibration
-            episodes, another run holds ``out_dir``, Ray is missing or unreachable, or a finished
-            cell was made with another configuration or other checkpoints (checked for every cell
-            before any work) and ``overwrite`` is False.
+        CrowdlensError: two cells of one name (a value given twice), a cell's test seeds overlap a
+            model's training episodes or its calibration episodes, another run holds ``out_dir``,
+            Ray is missing or unreachable, or a finished cell was made with another configuration
+            or other checkpoints (checked for every cell before any work) and ``overwrite`` is False.
     """
     root = Path(out_dir)
     backend = backend or Backend()
+    repeated = [name for name, count in collections.Counter(c.name for c in cells).items() if count > 1]
+    if repeated:
+        raise CrowdlensError(
+            f"the grid has cell {repeated[0]} more than once: give each value of --methods, --scenarios, --humans "
+            "and the threshold lists once"
+        )
     # Before any cell runs: the models' training episodes, then each calibration file's, once per
     # file and seed range (the cells of one file share them).
     check_training_overlap(cells, paths)
