@@ -67,6 +67,7 @@ def _bad_inputs(root: Path, dataset: Path) -> list[tuple[list[str], str]]:
         (["sweep", "--out", str(root / "s"), "--k", " , "], "at least one value"),
         (["sweep", "--out", str(root / "s"), "--methods", "force", "--humans", "4,4"], "cell force_circle4 more than once"),
         (["sweep", "--out", str(root / "s"), "--methods", "orca,force,orca"], "cell orca_circle4 more than once"),
+        (["detectors", "--policy", "p.safetensors", "--out", str(root / "d"), "--horizons", "4,4"], "distinct positive step counts"),
         (["summary", str(root / "nowhere")], "no episodes.parquet"),
         (["summary", str(root / "bad")], "not a readable Parquet file"),
         (["report", str(root / "nowhere"), "--out", str(root / "r")], "not a run directory"),

@@ -105,8 +105,8 @@ class DetectorConfig:
         if self.episodes < 2 or self.bootstrap < 1 or self.batch_size < 1:
             raise ValueError("episodes must be at least 2, bootstrap and batch_size positive")
         check_seeds(self.seed, self.episodes)
-        if not self.horizons or min(self.horizons) < 1:
-            raise ValueError("horizons must be positive step counts")
+        if not self.horizons or min(self.horizons) < 1 or len(set(self.horizons)) < len(self.horizons):
+            raise ValueError("horizons must be distinct positive step counts")
         if not 0.0 < self.recall <= 1.0:
             raise ValueError("recall must be in (0, 1]")
 
