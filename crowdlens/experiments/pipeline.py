@@ -68,6 +68,7 @@ from crowdlens.experiments.training import TrainJob, set_args
 from crowdlens.protocol.cells import LDM_VARIANTS, NOVELTY_QUANTILES, Cell, LDMVariant, protocol_cells, table3_cells, table_cells
 from crowdlens.provenance import atomic_write_bytes, environment_facts, file_sha256, remove_stale_staging
 from crowdlens.report.build import build_report
+from crowdlens.report.load import read_ledger
 from crowdlens.seeding import named_rng
 from crowdlens.train.artifacts import load_ensemble, load_policy
 from crowdlens.train.features import dataset_latents, transition_tensors
@@ -79,11 +80,12 @@ LATENT_SAMPLE = 2_000
 def run_cells(run_dir: Path) -> list[Cell] | None:
     """The cells a run directory was made for (from its ``reproduce.json``), or None if unknown."""
     ledger = run_dir / "reproduce.json"
-    if not ledger.exists():
+    data = read_ledger(ledger) if ledger.exists() else None
+    if data is None:
         return None
     try:
-        return protocol_cells(json.loads(ledger.read_text())["config"]["protocol"])
-    except (KeyError, TypeError, AttributeError, ValueError, CrowdlensError):  # not a ledger (JSONDecodeError is a ValueError)
+        return protocol_cells(data["config"]["protocol"])
+    except (KeyError, TypeError, AttributeError, ValueError, CrowdlensError):  # written by another crowdlens
         return None
 
 
@@ -182,11 +184,8 @@ class Ledger:
     def open(cls, path: Path, cfg: PipelineConfig) -> Ledger:
         ledger = cls(path, cfg)
         if path.exists():
-            try:
-                old = json.loads(path.read_text())
-            except ValueError:  # not JSON, or not UTF-8
-                old = None
-            if not isinstance(old, dict):
+            old = read_ledger(path)
+            if old is None:
                 raise CrowdlensError(f"{path} is not a crowdlens run ledger; remove it or choose another --out")
             if old.get("config_hash") != config_hash(cfg):
                 raise CrowdlensError(f"{path.parent} holds a run of another config; choose another --out")

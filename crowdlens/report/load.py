@@ -213,7 +213,7 @@ def _cell_dirs(eval_dir: Path) -> list[Path]:
     return sorted(d for d in eval_dir.iterdir() if d.is_dir() and not d.name.startswith(".") and (d / "episodes.parquet").is_file())
 
 
-def _read_ledger(path: Path) -> dict[str, Any] | None:
+def read_ledger(path: Path) -> dict[str, Any] | None:
     """``reproduce.json`` as a dict, or None if it is not JSON or not an object (cut short, or a user's file)."""
     try:
         data = json.loads(path.read_text())
@@ -236,7 +236,7 @@ def check_run_dir(run_dir: Path) -> None:
         return
     ledger = run_dir / "reproduce.json"
     if ledger.is_file():
-        if _read_ledger(ledger) is not None:
+        if read_ledger(ledger) is not None:
             return
         raise CrowdlensError(
             f"{run_dir} holds no evaluated cell, and its reproduce.json is not a crowdlens run ledger; "
@@ -288,7 +288,7 @@ def load_run(run_dir: str | Path) -> RunData:
     path = run / "reproduce.json"
     if path.is_file():
         try:
-            reproduce = _read_ledger(path)
+            reproduce = read_ledger(path)
         except OSError as exc:
             error = f"unreadable: {exc}"
         else:
