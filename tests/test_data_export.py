@@ -135,5 +135,5 @@ def test_d3rlpy_export_round_trips(dataset, tmp_path):
     np.testing.assert_array_equal(first.actions[: rows.sum(), 0], arrays.action[rows])
     exported = (tmp_path / "mixed.h5").read_bytes()
     again = runner.invoke(app, ["data", "export", str(path), "--format", "d3rlpy", "--out", str(tmp_path)])
-    assert again.exit_code == 2 and "mixed.h5 exists; remove it or choose another --out" in again.output
+    assert again.exit_code == 2 and "mixed.h5 already exists; choose another --out or remove it" in again.output
     assert (tmp_path / "mixed.h5").read_bytes() == exported

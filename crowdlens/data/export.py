@@ -309,7 +309,7 @@ def export_d3rlpy(paths: PathsLike, out_dir: str | os.PathLike[str], *, observat
     loaded = load_dataset(paths)
     final = Path(out_dir) / f"{loaded.files[0].path.stem}.h5"
     if os.path.lexists(final):
-        raise CrowdlensError(f"{final} exists; remove it or choose another --out")
+        raise CrowdlensError(f"{final} already exists; choose another --out or remove it")
     episodes = split_episodes(loaded.transitions, observation)
     arrays = d3rlpy_arrays(episodes)
     # d3rlpy logs through structlog to stdout; stdout is for results, so its lines go to stderr.
