@@ -194,7 +194,7 @@ def test_a_checkpoint_header_is_read_without_torch_or_not_at_all(tiny, tmp_path)
 
     script = (
         "import sys; from crowdlens.train.header import read_description as read; "
-        "print(read(sys.argv[1], 'policy')['kind'], 'torch' in sys.modules)"
+        "print(read(sys.argv[1], 'policy')[1]['kind'], 'torch' in sys.modules)"
     )
     proc = subprocess.run([sys.executable, "-c", script, str(tiny["policy"])], capture_output=True, text=True, check=True, timeout=60)
     assert proc.stdout.split() == ["policy", "False"]

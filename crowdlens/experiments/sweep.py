@@ -35,7 +35,7 @@ from crowdlens.experiments.evaluate import EvaluateJob, check_calibration_overla
 from crowdlens.experiments.locks import owned_directory
 from crowdlens.experiments.tasks import Task, TaskEvent, run_tasks
 from crowdlens.provenance import atomic_write_bytes, bytes_sha256, file_sha256, remove_stale_staging
-from crowdlens.train.header import checkpoint_file, read_description
+from crowdlens.train.header import read_description
 
 SWEEP_RECORD = "sweep.json"
 
@@ -128,12 +128,12 @@ def check_training_overlap(cells: Sequence[SweepCell], paths: CheckpointPaths) -
     """
     for role in ROLES:
         path = getattr(paths, role)
-        description = read_description(path, role) if path is not None else None
-        if description is None:
+        found = read_description(path, role) if path is not None else None
+        if found is None:
             continue
-        name = checkpoint_file(path, role).name
+        file, description = found
         for seed, episodes in sorted({(c.cfg.seed, c.cfg.episodes) for c in cells if role in c.method.needs}):
-            check_trained_on(seed, episodes, name, description)
+            check_trained_on(seed, episodes, file.name, description)
 
 
 def stale_reason(cell: SweepCell, checkpoints: Mapping[str, tuple[str, str]], directory: Path) -> str | None:

@@ -38,15 +38,16 @@ def checkpoint_file(path: str | Path, kind: str | None) -> Path:
     return file
 
 
-def read_description(path: str | Path, kind: str | None) -> dict[str, Any] | None:
-    """The JSON description of the checkpoint at ``path`` (see :func:`checkpoint_file`), or None if unreadable.
+def read_description(path: str | Path, kind: str | None) -> tuple[Path, dict[str, Any]] | None:
+    """The file and JSON description of the checkpoint at ``path`` (see :func:`checkpoint_file`), or None if unreadable.
 
     Nothing is validated beyond "a JSON object": a caller that needs a valid checkpoint reads it
     with ``crowdlens.train.checkpoint.read_checkpoint``, whose errors say what is wrong.
     """
     try:
-        with safe_open(str(checkpoint_file(path, kind)), framework="numpy") as handle:
+        file = checkpoint_file(path, kind)
+        with safe_open(str(file), framework="numpy") as handle:
             description = json.loads((handle.metadata() or {})[METADATA_KEY])
     except (CrowdlensError, SafetensorError, OSError, KeyError, ValueError):
         return None
-    return description if isinstance(description, dict) else None
+    return (file, description) if isinstance(description, dict) else None
