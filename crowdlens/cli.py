@@ -978,7 +978,7 @@ def _train(
     --set fails in a fraction of a second: each dataset's info is read before that import.
     """
     from crowdlens.data.loader import expand_paths, load_dataset, read_info
-    from crowdlens.experiments.locks import LOCK_NAME, owned_directory
+    from crowdlens.locks import LOCK_NAME, owned_directory
 
     cfg = override(hyperparameters, parse_assignments(type(hyperparameters), sets or []))
     for path in expand_paths(list(datasets)):

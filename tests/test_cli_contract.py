@@ -330,7 +330,7 @@ def test_train_overwrite_replaces_only_training_files(files, tmp_path):
 
 
 def test_a_training_holds_its_out_directory_and_takes_over_a_dead_owners_lock(monkeypatch, capsys, files, tmp_path):
-    from crowdlens.experiments.locks import LOCK_NAME, owned_directory
+    from crowdlens.locks import LOCK_NAME, owned_directory
 
     out = tmp_path / "run"
     out.mkdir()  # made by the owner below, it would go with its lock (it stays empty)
@@ -347,6 +347,28 @@ def test_a_training_holds_its_out_directory_and_takes_over_a_dead_owners_lock(mo
     with owned_directory(tmp_path / "unused"):
         pass
     assert not (tmp_path / "unused").exists()  # a directory the lock made and nothing filled goes with it
+
+
+def test_a_command_that_writes_one_file_holds_it_and_takes_over_a_dead_owners_lock(monkeypatch, capsys, files, tiny, tmp_path):
+    from crowdlens.locks import file_lock_path, owned_file
+
+    commands = {
+        "data.mcap": ["generate", "--episodes", "1", "--no-viz-topics"],
+        "cal.json": ["calibrate", "--method", "cql-ldm", "--policy", str(tiny["policy"]), "--ldm", str(tiny["ldm"]), "--target-cr", "0.1"],
+        "video.gif": ["render", str(files["root"]), "--episode", "0"],
+    }
+    for name, args in commands.items():
+        out = tmp_path / "new" / name
+        with owned_file(out):  # another live run (this process) holds the file
+            code, lines, _ = console(monkeypatch, capsys, *args, "--out", str(out))
+            assert code == 2 and len(lines) == 1 and "in use by another crowdlens run" in lines[0], (name, lines)
+            assert [p.name for p in out.parent.iterdir()] == [file_lock_path(out).name]  # nothing written beside the owner's lock
+        assert not (tmp_path / "new").exists()  # the directory the lock made and nothing filled goes with it
+    out = tmp_path / "d.mcap"
+    dead = int(subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True).stdout)
+    file_lock_path(out).write_text(json.dumps({"pid": dead, "host": os.uname().nodename}))  # a killed generate's lock
+    assert runner.invoke(app, [*commands["data.mcap"], "--out", str(out)]).exit_code == 0
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["d.mcap"]  # the stale lock is gone with the run
 
 
 def test_the_losing_one_of_two_concurrent_evaluations_says_so_and_keeps_the_winner(tmp_path):

@@ -99,7 +99,7 @@ def test_an_interrupted_generate_leaves_no_file(tmp_path):
     with pytest.raises(RuntimeError, match="simulated crash"):
         generate_dataset(out, cfg, batch_size=3, controller=failing)
     assert calls["n"] > 40
-    assert list(out.parent.iterdir()) == []  # neither the final file nor a temporary
+    assert list(tmp_path.iterdir()) == []  # neither the final file, a temporary, a lock nor the directory made for them
 
 
 def test_a_terminated_generate_process_leaves_no_file(tmp_path):
@@ -374,21 +374,3 @@ def test_every_flipped_bit_is_caught_or_harmless(tmp_path, records):
             continue
         for name in ("robot", "humans", "action", "reward", "terminal", "episode"):
             np.testing.assert_array_equal(getattr(loaded, name), getattr(reference, name), err_msg=f"{name} at byte {position}")
-
-
-def test_a_generate_whose_file_another_run_replaced_says_so(tmp_path, monkeypatch):
-    import crowdlens.provenance as provenance
-
-    out = tmp_path / "d.mcap"
-    real_replace = os.replace
-
-    def replace_then_lose_the_race(src, dst):  # type: ignore[no-untyped-def]
-        real_replace(src, dst)
-        other = tmp_path / "other.part"
-        other.write_bytes(b"the other run's file")
-        real_replace(other, dst)  # a concurrent generate renames its file in just after ours
-
-    monkeypatch.setattr(provenance.os, "replace", replace_then_lose_the_race)
-    with pytest.raises(CrowdlensError, match="another run replaced"):
-        generate_dataset(out, generate_cfg(episodes=2, viz_topics=False))
-    assert out.read_bytes() == b"the other run's file"

@@ -16,9 +16,9 @@ from typer.testing import CliRunner
 from crowdlens.cli import app
 from crowdlens.config import EvalConfig
 from crowdlens.eval.methods import method_spec
-from crowdlens.experiments.locks import LOCK_NAME, owned_directory
 from crowdlens.experiments.sweep import estimated_cost, grid
 from crowdlens.experiments.tasks import Task, run_tasks
+from crowdlens.locks import LOCK_NAME, owned_directory
 
 ROOT = Path(__file__).resolve().parents[1]
 runner = CliRunner()

@@ -304,19 +304,21 @@ def export_d3rlpy(paths: PathsLike, out_dir: str | os.PathLike[str], *, observat
     from d3rlpy import ActionSpace
     from d3rlpy.dataset import MDPDataset
 
+    from crowdlens.locks import owned_file
     from crowdlens.provenance import atomic_path
 
     loaded = load_dataset(paths)
     final = Path(out_dir) / f"{loaded.files[0].path.stem}.h5"
-    if os.path.lexists(final):
-        raise CrowdlensError(f"{final} already exists; choose another --out or remove it")
-    episodes = split_episodes(loaded.transitions, observation)
-    arrays = d3rlpy_arrays(episodes)
-    # d3rlpy logs through structlog to stdout; stdout is for results, so its lines go to stderr.
-    with contextlib.redirect_stdout(sys.stderr):
-        dataset = MDPDataset(**arrays, action_space=ActionSpace.DISCRETE, action_size=N_ACTIONS)
-    with atomic_path(final) as tmp, open(tmp, "w+b") as handle:  # h5py reads back while writing
-        dataset.dump(handle)
+    with owned_file(final):  # held from the check to the rename: no other export replaces the file in between
+        if os.path.lexists(final):
+            raise CrowdlensError(f"{final} already exists; choose another --out or remove it")
+        episodes = split_episodes(loaded.transitions, observation)
+        arrays = d3rlpy_arrays(episodes)
+        # d3rlpy logs through structlog to stdout; stdout is for results, so its lines go to stderr.
+        with contextlib.redirect_stdout(sys.stderr):
+            dataset = MDPDataset(**arrays, action_space=ActionSpace.DISCRETE, action_size=N_ACTIONS)
+        with atomic_path(final) as tmp, open(tmp, "w+b") as handle:  # h5py reads back while writing
+            dataset.dump(handle)
     shape = (int(arrays["observations"].shape[1]),)
     return ExportReport("d3rlpy", final, None, len(episodes.ids), len(loaded.transitions), observation, shape)
 

@@ -26,6 +26,7 @@ from numpy.typing import NDArray
 from crowdlens.config import GenerateConfig, config_hash, to_dict, to_json
 from crowdlens.data.mcap_io import DatasetWriter
 from crowdlens.errors import CrowdlensError
+from crowdlens.locks import owned_file
 from crowdlens.provenance import atomic_path, build_manifest, file_sha256
 from crowdlens.seeding import episode_seeds
 from crowdlens.sim.actions import unit_action_table
@@ -192,7 +193,8 @@ def generate_dataset(
     Args:
         path: output file; its directory is created. Replaced only when the new file is complete,
             and only if it is a crowdlens dataset of the same configuration, or of any with
-            ``overwrite`` (:func:`check_target`).
+            ``overwrite`` (:func:`check_target`). Held for the whole run (:func:`owned_file`):
+            a second generate of the same path is refused while this one runs.
         cfg: what to generate.
         workers: processes per batch (1: this process).
         batch_size: episodes stepped together; each batch is written before the next starts.
@@ -204,38 +206,37 @@ def generate_dataset(
     Returns:
         Counts, hashes and timings.
     """
-    check_target(Path(path), cfg, overwrite=overwrite)
     seeds = episode_seeds(cfg.seed, cfg.episodes)
     outcomes = dict.fromkeys(OUTCOMES, 0)
     total_steps = 0
     simulate_s = write_s = 0.0
-    with atomic_path(path) as tmp:
-        with open(tmp, "wb") as stream:
-            writer = DatasetWriter(stream, viz_topics=cfg.viz_topics)
-            for start in range(0, len(seeds), batch_size):
-                t0 = time.perf_counter()
-                records = simulate(
-                    cfg,
-                    seeds[start : start + batch_size],
-                    workers=workers,
-                    controller=controller,
-                    on_episode_end=on_episode_end,
-                )
+    # Held from the check to the rename, so no other generate replaces the file in between.
+    with owned_file(path) as final:
+        check_target(final, cfg, overwrite=overwrite)
+        with atomic_path(final) as tmp:
+            with open(tmp, "wb") as stream:
+                writer = DatasetWriter(stream, viz_topics=cfg.viz_topics)
+                for start in range(0, len(seeds), batch_size):
+                    t0 = time.perf_counter()
+                    records = simulate(
+                        cfg,
+                        seeds[start : start + batch_size],
+                        workers=workers,
+                        controller=controller,
+                        on_episode_end=on_episode_end,
+                    )
+                    t1 = time.perf_counter()
+                    for record in records:
+                        writer.write_episode(record)
+                        outcomes[record.outcome] += 1
+                        total_steps += record.length
+                    simulate_s += t1 - t0
+                    write_s += time.perf_counter() - t1
                 t1 = time.perf_counter()
-                for record in records:
-                    writer.write_episode(record)
-                    outcomes[record.outcome] += 1
-                    total_steps += record.length
-                simulate_s += t1 - t0
+                totals = writer.finish(dataset_metadata(cfg))
                 write_s += time.perf_counter() - t1
-            t1 = time.perf_counter()
-            totals = writer.finish(dataset_metadata(cfg))
-            write_s += time.perf_counter() - t1
-        sha256, inode = file_sha256(tmp), os.stat(tmp).st_ino
-    final = Path(path)
-    if os.stat(final).st_ino != inode:
-        # Another generate renamed its file into place after ours: report nothing that is not on disk.
-        raise CrowdlensError(f"another run replaced {final} while this one finished; its file is kept, this one's is gone")
+            sha256 = file_sha256(tmp)
+        size_bytes = final.stat().st_size
     return GenerateReport(
         path=final,
         episodes=totals.episodes,
@@ -244,7 +245,7 @@ def generate_dataset(
         mean_length=total_steps / max(1, totals.episodes),
         content_sha256=totals.content_sha256,
         file_sha256=sha256,
-        size_bytes=final.stat().st_size,
+        size_bytes=size_bytes,
         config_hash=config_hash(cfg),
         simulate_s=simulate_s,
         write_s=write_s,

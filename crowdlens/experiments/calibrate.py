@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -30,6 +31,7 @@ from crowdlens.eval.methods import CheckpointPaths, MethodSpec, Models, load_mod
 from crowdlens.eval.records import EvalEpisode
 from crowdlens.eval.runner import run_method
 from crowdlens.experiments.evaluate import check_seed_overlap
+from crowdlens.locks import owned_file
 from crowdlens.provenance import atomic_write_bytes, build_manifest, file_sha256
 from crowdlens.seeding import episode_seeds
 from crowdlens.sim.observe import JointObservation
@@ -129,61 +131,62 @@ def calibrate(
 
     Raises:
         CrowdlensError: a method without a threshold, unfit checkpoints, calibration seeds that
-            overlap the training data, or an ``out`` that exists.
+            overlap the training data, an ``out`` that exists, or another run writing it.
     """
     parameter = THRESHOLD_PARAMETER.get(method.name)
     if parameter is None:
         raise CrowdlensError(f"method {method.name} has no threshold to calibrate; choose one of {', '.join(THRESHOLD_PARAMETER)}")
     out = Path(out)
-    if out.exists():
-        raise CrowdlensError(f"{out} already exists; choose another --out or remove it")
-    models = load_models(method, paths)
-    first, stop = calibration_seeds(cfg)
-    check_seed_overlap(first, stop - first, models.checkpoints)
-    seeds = episode_seeds(cfg.seed, cfg.episodes)
+    with owned_file(out):  # held from the check to the rename: no other calibration replaces the file in between
+        if os.path.lexists(out):
+            raise CrowdlensError(f"{out} already exists; choose another --out or remove it")
+        models = load_models(method, paths)
+        first, stop = calibration_seeds(cfg)
+        check_seed_overlap(first, stop - first, models.checkpoints)
+        seeds = episode_seeds(cfg.seed, cfg.episodes)
 
-    def measure(threshold: float) -> CalibrationPoint:
-        spec = with_threshold(method, parameter, threshold)
-        controller = spec.controller(models, cfg.sim)
-        episodes = run_method(cfg.sim, spec.name, controller, seeds, batch_size=cfg.batch_size, ct_samples=0).episodes
-        point = point_of(threshold, episodes)
-        if on_point is not None:
-            on_point(point)
-        return point
+        def measure(threshold: float) -> CalibrationPoint:
+            spec = with_threshold(method, parameter, threshold)
+            controller = spec.controller(models, cfg.sim)
+            episodes = run_method(cfg.sim, spec.name, controller, seeds, batch_size=cfg.batch_size, ct_samples=0).episodes
+            point = point_of(threshold, episodes)
+            if on_point is not None:
+                on_point(point)
+            return point
 
-    with torch_threads(cfg.threads):
-        scores = in_distribution_scores(method, models, cfg)
-        if target.kind == "fallback_share":
-            chosen_value = quantile_threshold(scores, target.value)
-            points = [measure(chosen_value)]
-            chosen: CalibrationPoint | None = points[0]
-        else:
-            # Bisect on the quantile u of the in-distribution scores, from u = 0 (fires on every
-            # ordinary state) to u = 1 (on none): the scores' range has long sparse tails, and
-            # equal steps in u put the measurements where the decisions are.
-            def measure_quantile(u: float) -> CalibrationPoint:
-                return measure(float(np.quantile(scores, u)))
+        with torch_threads(cfg.threads):
+            scores = in_distribution_scores(method, models, cfg)
+            if target.kind == "fallback_share":
+                chosen_value = quantile_threshold(scores, target.value)
+                points = [measure(chosen_value)]
+                chosen: CalibrationPoint | None = points[0]
+            else:
+                # Bisect on the quantile u of the in-distribution scores, from u = 0 (fires on every
+                # ordinary state) to u = 1 (on none): the scores' range has long sparse tails, and
+                # equal steps in u put the measurements where the decisions are.
+                def measure_quantile(u: float) -> CalibrationPoint:
+                    return measure(float(np.quantile(scores, u)))
 
-            points = bisect(measure_quantile, 0.0, 1.0, target, iterations=cfg.iterations)
-            chosen = choose(points, target)
-    reached = chosen is not None
-    if chosen is None:  # out of reach: the end nearest the target (CR: the safest setting; RT: the fastest)
-        chosen = min(points, key=lambda p: p.threshold) if target.kind == "cr" else max(points, key=lambda p: p.threshold)
-    spec = with_threshold(method, parameter, chosen.threshold)
-    # load_models hashed every checkpoint it read: reuse those hashes rather than reading the files again.
-    checkpoints: dict[str, str] = {role: getattr(models, role).checkpoint.sha256 for role in spec.needs}
-    result = Calibration(
-        method=spec,
-        parameter=parameter,
-        threshold=chosen.threshold,
-        reached=reached,
-        target=target,
-        points=sorted(points, key=lambda p: p.threshold),
-        checkpoints=checkpoints,
-        seeds=(first, stop),
-    )
-    write_calibration(result, cfg, scores, out)
-    return result
+                points = bisect(measure_quantile, 0.0, 1.0, target, iterations=cfg.iterations)
+                chosen = choose(points, target)
+        reached = chosen is not None
+        if chosen is None:  # out of reach: the end nearest the target (CR: the safest setting; RT: the fastest)
+            chosen = min(points, key=lambda p: p.threshold) if target.kind == "cr" else max(points, key=lambda p: p.threshold)
+        spec = with_threshold(method, parameter, chosen.threshold)
+        # load_models hashed every checkpoint it read: reuse those hashes rather than reading the files again.
+        checkpoints: dict[str, str] = {role: getattr(models, role).checkpoint.sha256 for role in spec.needs}
+        result = Calibration(
+            method=spec,
+            parameter=parameter,
+            threshold=chosen.threshold,
+            reached=reached,
+            target=target,
+            points=sorted(points, key=lambda p: p.threshold),
+            checkpoints=checkpoints,
+            seeds=(first, stop),
+        )
+        write_calibration(result, cfg, scores, out)
+        return result
 
 
 def calibration_seeds(cfg: CalibrateConfig) -> tuple[int, int]:

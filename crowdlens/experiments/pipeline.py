@@ -62,9 +62,9 @@ from crowdlens.eval.metrics import write_parquet_atomic
 from crowdlens.experiments.calibrate import apply_calibration, calibrate, read_calibration
 from crowdlens.experiments.detectors import DetectorModels, benchmark_detectors
 from crowdlens.experiments.evaluate import EvaluateJob, evaluate
-from crowdlens.experiments.locks import owned_directory
 from crowdlens.experiments.tasks import Task, TaskEvent, run_tasks
 from crowdlens.experiments.training import TrainJob, set_args
+from crowdlens.locks import owned_directory
 from crowdlens.protocol.cells import LDM_VARIANTS, NOVELTY_QUANTILES, Cell, LDMVariant, protocol_cells, table3_cells, table_cells
 from crowdlens.provenance import atomic_write_bytes, environment_facts, file_sha256, remove_stale_staging
 from crowdlens.report.build import build_report

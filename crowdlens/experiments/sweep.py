@@ -10,7 +10,7 @@ work, naming the cells that differ, or recomputes them with ``overwrite``.
 The cells run in worker processes or as Ray tasks (one torch thread each,
 ``crowdlens.experiments.tasks``); a cell's tables and recordings do not depend on the backend,
 the number of workers or the order. The
-directory is held by one sweep at a time (``crowdlens.experiments.locks``); ``sweep.json``
+directory is held by one sweep at a time (``crowdlens.locks``); ``sweep.json``
 records the run id of every sweep that wrote into it, the grid's config hash and its cells.
 """
 
@@ -32,8 +32,8 @@ from crowdlens.config import SCENARIOS, SWEEP_LOCAL_WORKERS, Backend, EvalConfig
 from crowdlens.errors import CrowdlensError
 from crowdlens.eval.methods import CQLESMNE, CQLLDM, ROLES, CheckpointPaths, MethodSpec, method_spec
 from crowdlens.experiments.evaluate import EvaluateJob, check_calibration_overlap, check_trained_on, run_config
-from crowdlens.experiments.locks import owned_directory
 from crowdlens.experiments.tasks import Task, TaskEvent, run_tasks
+from crowdlens.locks import owned_directory
 from crowdlens.provenance import atomic_write_bytes, bytes_sha256, file_sha256, remove_stale_staging
 from crowdlens.train.header import read_description
 

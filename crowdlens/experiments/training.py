@@ -23,8 +23,8 @@ from typing import Any, Literal
 from crowdlens.config import Backend, CQLConfig, FlowConfig, LDMConfig, TrainSettings
 from crowdlens.data.loader import dataset_inputs, expand_paths, load_dataset, read_info
 from crowdlens.errors import CrowdlensError
-from crowdlens.experiments.locks import owned_directory
 from crowdlens.experiments.tasks import Task, TaskEvent, run_tasks
+from crowdlens.locks import owned_directory
 from crowdlens.train.artifacts import describe, trained_otherwise
 from crowdlens.train.checkpoint import read_checkpoint
 from crowdlens.train.cql import train_ensemble, train_policy

@@ -22,6 +22,7 @@ import polars as pl
 from numpy.typing import NDArray
 
 from crowdlens.errors import CrowdlensError
+from crowdlens.locks import owned_file
 from crowdlens.provenance import atomic_path
 from crowdlens.viz.frames import HALF_EXTENT_M, SCENE_COLORS, FrameRenderer, SceneFrame
 from crowdlens.viz.rerun_log import EpisodeScene, read_episode_scene
@@ -178,20 +179,21 @@ def render_episode(run_dir: str | Path, episode_seed: int, out: str | Path, *, o
         overwrite: replace an existing file at ``out`` (without it, an existing file is refused).
 
     Raises:
-        CrowdlensError: an existing ``out`` (see :func:`_check_target`); see also
+        CrowdlensError: an existing ``out`` (see :func:`_check_target`), another run writing it; see also
             :func:`episode_recording` and :func:`write_video`.
     """
     start = time.perf_counter()
     _video_suffix(Path(out))  # refuse an unknown format or an existing file before any work
-    _check_target(Path(out), overwrite=overwrite)
-    path = episode_recording(run_dir, episode_seed)
-    try:
-        scene = read_episode_scene(path)
-    except (OSError, ValueError) as exc:
-        raise CrowdlensError(f"{path}: not a readable episode recording ({exc})") from None
-    props = scene.properties
-    label = f"{props.get('method', '')} {props.get('scenario', '')} s{episode_seed} ({props.get('outcome', '')})  "
-    frames = scene_frames(scene, label=label)
-    fps = 1.0 / scene.dt
-    final = write_video(frames, out, fps)
+    with owned_file(out) as target:  # held from the check to the rename: no other render replaces the file in between
+        _check_target(target, overwrite=overwrite)
+        path = episode_recording(run_dir, episode_seed)
+        try:
+            scene = read_episode_scene(path)
+        except (OSError, ValueError) as exc:
+            raise CrowdlensError(f"{path}: not a readable episode recording ({exc})") from None
+        props = scene.properties
+        label = f"{props.get('method', '')} {props.get('scenario', '')} s{episode_seed} ({props.get('outcome', '')})  "
+        frames = scene_frames(scene, label=label)
+        fps = 1.0 / scene.dt
+        final = write_video(frames, target, fps)
     return VideoReport(path=final, episode_seed=episode_seed, frames=len(frames), fps=fps, seconds=time.perf_counter() - start)
