@@ -73,6 +73,18 @@ def test_a_second_writer_is_refused_in_one_line_and_a_dead_owner_is_taken_over(m
     assert not (out / LOCK_NAME).exists() and (out / "force_circle2" / "episodes.parquet").is_file()
 
 
+def test_a_sweep_log_that_is_not_one_is_kept_aside_and_a_new_log_started(tmp_path):
+    args = ["sweep", "--methods", "force", "--humans", "2", "--episodes", "2", "--record", "none"]
+    for text in ('{"runs": [{"run_id": "ab', '{"runs": 5}'):  # cut short; JSON of another shape
+        out = tmp_path / str(len(text))
+        out.mkdir()
+        (out / "sweep.json").write_text(text)
+        result = runner.invoke(app, [*args, "--out", str(out)])
+        assert result.exit_code == 0, result.output
+        assert (out / "sweep.json.unreadable").read_text() == text  # its bytes are not lost
+        assert len(json.loads((out / "sweep.json").read_text())["runs"]) == 1
+
+
 def test_summary_keeps_two_sweeps_with_the_same_cell_names_apart(tmp_path):
     for name, episodes in (("a", "6"), ("b", "4")):
         args = ["sweep", "--out", str(tmp_path / name), "--methods", "force", "--humans", "2", "--episodes", episodes, "--record", "none"]

@@ -19,7 +19,9 @@ from __future__ import annotations
 import collections
 import dataclasses
 import json
+import logging
 import math
+import os
 import shutil
 import uuid
 from collections.abc import Callable, Mapping, Sequence
@@ -36,6 +38,8 @@ from crowdlens.experiments.tasks import Task, TaskEvent, run_tasks
 from crowdlens.locks import owned_directory
 from crowdlens.provenance import atomic_write_bytes, bytes_sha256, file_sha256, remove_stale_staging
 from crowdlens.train.header import read_description
+
+logger = logging.getLogger(__name__)
 
 SWEEP_RECORD = "sweep.json"
 
@@ -249,13 +253,30 @@ def run_sweep(
     return [root / cell.name for cell in cells]
 
 
+def _logged_runs(record_path: Path) -> list[Any]:
+    """The runs ``sweep.json`` lists; a file that is not a sweep log is kept aside as ``sweep.json.unreadable``.
+
+    Nothing in crowdlens reads the log back, so an unreadable one does not stop the sweep; it is
+    moved rather than overwritten because its earlier entries (or a user's file) may be wanted.
+    """
+    if not record_path.exists():
+        return []
+    try:
+        runs = json.loads(record_path.read_text()).get("runs")
+    except (OSError, ValueError, AttributeError):
+        runs = None
+    if isinstance(runs, list):
+        return runs
+    kept = record_path.with_name(record_path.name + ".unreadable")
+    os.replace(record_path, kept)
+    logger.warning("%s is not a crowdlens sweep log; it is kept as %s and a new log is started", record_path, kept)
+    return []
+
+
 def _record_run(root: Path, cells: Sequence[SweepCell]) -> None:
     """Append this sweep's run id, grid hash and cells to ``sweep.json`` (one entry per sweep run)."""
     record_path = root / SWEEP_RECORD
-    try:
-        runs = json.loads(record_path.read_text()).get("runs", []) if record_path.exists() else []
-    except (OSError, ValueError, AttributeError):
-        runs = []
+    runs = _logged_runs(record_path)
     grid = [{"cell": cell.name, "config_hash": config_hash(run_config(cell.method, cell.cfg))} for cell in cells]
     grid_hash = bytes_sha256(json.dumps(grid, sort_keys=True).encode())[:12]
     runs.append({"run_id": uuid.uuid4().hex[:12], "crowdlens_version": __version__, "grid_hash": grid_hash, "cells": grid})
