@@ -186,6 +186,10 @@ def test_parquet_round_trip_keeps_schema_and_provenance(tmp_path, episodes: list
     steps_path = metrics.write_parquet_atomic(steps, tmp_path / "run" / "steps.parquet", {})
     assert pl.read_parquet(steps_path).schema == metrics.STEPS_SCHEMA
     assert metrics.read_manifest(steps_path) is None
+    for raw in ("[1]", '{"kind": "ev'):  # a hand-made file's list; a value cut short
+        odd = metrics.write_parquet_atomic(steps, tmp_path / "run" / "odd.parquet", {metrics.MANIFEST_KEY: raw})
+        with pytest.raises(CrowdlensError, match="not a JSON object"):
+            metrics.read_manifest(odd)
 
 
 def test_scan_runs_and_their_summary(tmp_path):

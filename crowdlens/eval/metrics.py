@@ -397,9 +397,21 @@ def read_parquet_metadata(path: str | Path) -> dict[str, str]:
 
 
 def read_manifest(path: str | Path) -> dict[str, Any] | None:
-    """The run manifest stored in a Parquet file's metadata, or None if it has none."""
+    """The run manifest stored in a Parquet file's metadata, or None if it has none.
+
+    Raises:
+        CrowdlensError: the file's ``crowdlens.manifest`` value is not a JSON object.
+    """
     raw = read_parquet_metadata(path).get(MANIFEST_KEY)
-    return None if raw is None else dict(json.loads(raw))
+    if raw is None:
+        return None
+    try:
+        manifest = json.loads(raw)
+    except ValueError:
+        manifest = None
+    if not isinstance(manifest, dict):
+        raise CrowdlensError(f"{path}: its {MANIFEST_KEY} metadata is not a JSON object; the file was not written by crowdlens")
+    return manifest
 
 
 def scan_runs(directory: str | Path) -> pl.LazyFrame:
