@@ -1,9 +1,10 @@
 """One writer per output: a lock file with the owner's pid and host.
 
 ``crowdlens sweep``, ``train`` and ``reproduce`` / ``quickstart`` take :func:`owned_directory` on
-their ``--out`` for the whole run; the commands that write one file (``generate``, ``calibrate``,
-``render``, the d3rlpy export) take :func:`owned_file`, so the check of what is at the path and
-the rename into place happen with no other crowdlens run between them. A second run on the same
+their ``--out`` for the whole run; the commands whose output is one file or one directory renamed
+into place at the end (``generate``, ``calibrate``, ``render``, the d3rlpy export, ``evaluate``,
+``detectors``) take :func:`owned_path`, so the check of what is at the path and the rename into
+place happen with no other crowdlens run between them. A second run on the same
 output is refused with one line naming the owner; a lock whose owner died on this host (a crash,
 a SIGKILL) is taken over. A lock of another host cannot be checked from here: it is refused, and
 the message says which file to remove once that run is known to be gone.
@@ -30,8 +31,8 @@ LOCK_NAME = ".crowdlens-lock"
 """The lock of an output directory, inside it."""
 
 
-def file_lock_path(path: str | os.PathLike[str]) -> Path:
-    """The lock of an output file: ``.<name>.crowdlens-lock`` beside it."""
+def path_lock(path: str | os.PathLike[str]) -> Path:
+    """The lock of an output renamed into place: ``.<name>.crowdlens-lock`` beside it."""
     final = Path(path)
     return final.parent / f".{final.name}{LOCK_NAME}"
 
@@ -126,8 +127,8 @@ def owned_directory(directory: str | os.PathLike[str]) -> Iterator[Path]:
 
 
 @contextlib.contextmanager
-def owned_file(path: str | os.PathLike[str]) -> Iterator[Path]:
-    """Hold the output file ``path`` for this process until the block ends (its directory created).
+def owned_path(path: str | os.PathLike[str]) -> Iterator[Path]:
+    """Hold the output ``path`` (a file, or a directory renamed into place) until the block ends; its parent is created.
 
     Check what is at ``path`` and write it inside the block: no other crowdlens run can then
     replace it between the check and the rename. Directories this call created and the block left
@@ -140,7 +141,7 @@ def owned_file(path: str | os.PathLike[str]) -> Iterator[Path]:
     final = Path(path)
     made = _made_directories(final.parent)
     try:
-        with _held(file_lock_path(final), final):
+        with _held(path_lock(final), final):
             yield final
     finally:
         _remove_if_empty(made)

@@ -349,24 +349,26 @@ def test_a_training_holds_its_out_directory_and_takes_over_a_dead_owners_lock(mo
     assert not (tmp_path / "unused").exists()  # a directory the lock made and nothing filled goes with it
 
 
-def test_a_command_that_writes_one_file_holds_it_and_takes_over_a_dead_owners_lock(monkeypatch, capsys, files, tiny, tmp_path):
-    from crowdlens.locks import file_lock_path, owned_file
+def test_a_command_whose_output_is_renamed_into_place_holds_it_and_takes_over_a_dead_owners_lock(monkeypatch, capsys, files, tiny, tmp_path):
+    from crowdlens.locks import owned_path, path_lock
 
     commands = {
         "data.mcap": ["generate", "--episodes", "1", "--no-viz-topics"],
         "cal.json": ["calibrate", "--method", "cql-ldm", "--policy", str(tiny["policy"]), "--ldm", str(tiny["ldm"]), "--target-cr", "0.1"],
         "video.gif": ["render", str(files["root"]), "--episode", "0"],
+        "eval-run": ["evaluate", "--method", "force", "--episodes", "1"],  # a directory renamed into place
+        "detector-run": ["detectors", "--policy", str(tiny["policy"]), "--ldm", str(tiny["ldm"])],
     }
     for name, args in commands.items():
         out = tmp_path / "new" / name
-        with owned_file(out):  # another live run (this process) holds the file
+        with owned_path(out):  # another live run (this process) holds the file
             code, lines, _ = console(monkeypatch, capsys, *args, "--out", str(out))
             assert code == 2 and len(lines) == 1 and "in use by another crowdlens run" in lines[0], (name, lines)
-            assert [p.name for p in out.parent.iterdir()] == [file_lock_path(out).name]  # nothing written beside the owner's lock
+            assert [p.name for p in out.parent.iterdir()] == [path_lock(out).name]  # nothing written beside the owner's lock
         assert not (tmp_path / "new").exists()  # the directory the lock made and nothing filled goes with it
     out = tmp_path / "d.mcap"
     dead = int(subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True).stdout)
-    file_lock_path(out).write_text(json.dumps({"pid": dead, "host": os.uname().nodename}))  # a killed generate's lock
+    path_lock(out).write_text(json.dumps({"pid": dead, "host": os.uname().nodename}))  # a killed generate's lock
     assert runner.invoke(app, [*commands["data.mcap"], "--out", str(out)]).exit_code == 0
     assert sorted(p.name for p in tmp_path.iterdir()) == ["d.mcap"]  # the stale lock is gone with the run
 

@@ -304,12 +304,12 @@ def export_d3rlpy(paths: PathsLike, out_dir: str | os.PathLike[str], *, observat
     from d3rlpy import ActionSpace
     from d3rlpy.dataset import MDPDataset
 
-    from crowdlens.locks import owned_file
+    from crowdlens.locks import owned_path
     from crowdlens.provenance import atomic_path
 
     loaded = load_dataset(paths)
     final = Path(out_dir) / f"{loaded.files[0].path.stem}.h5"
-    with owned_file(final):  # held from the check to the rename: no other export replaces the file in between
+    with owned_path(final):  # held from the check to the rename: no other export replaces the file in between
         if os.path.lexists(final):
             raise CrowdlensError(f"{final} already exists; choose another --out or remove it")
         episodes = split_episodes(loaded.transitions, observation)

@@ -26,7 +26,7 @@ from numpy.typing import NDArray
 from crowdlens.config import GenerateConfig, config_hash, to_dict, to_json
 from crowdlens.data.mcap_io import DatasetWriter
 from crowdlens.errors import CrowdlensError
-from crowdlens.locks import owned_file
+from crowdlens.locks import owned_path
 from crowdlens.provenance import atomic_path, build_manifest, file_sha256
 from crowdlens.seeding import episode_seeds
 from crowdlens.sim.actions import unit_action_table
@@ -193,7 +193,7 @@ def generate_dataset(
     Args:
         path: output file; its directory is created. Replaced only when the new file is complete,
             and only if it is a crowdlens dataset of the same configuration, or of any with
-            ``overwrite`` (:func:`check_target`). Held for the whole run (:func:`owned_file`):
+            ``overwrite`` (:func:`check_target`). Held for the whole run (:func:`owned_path`):
             a second generate of the same path is refused while this one runs.
         cfg: what to generate.
         workers: processes per batch (1: this process).
@@ -211,7 +211,7 @@ def generate_dataset(
     total_steps = 0
     simulate_s = write_s = 0.0
     # Held from the check to the rename, so no other generate replaces the file in between.
-    with owned_file(path) as final:
+    with owned_path(path) as final:
         check_target(final, cfg, overwrite=overwrite)
         with atomic_path(final) as tmp:
             with open(tmp, "wb") as stream:

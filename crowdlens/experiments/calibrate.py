@@ -31,7 +31,7 @@ from crowdlens.eval.methods import CheckpointPaths, MethodSpec, Models, load_mod
 from crowdlens.eval.records import EvalEpisode
 from crowdlens.eval.runner import run_method
 from crowdlens.experiments.evaluate import check_seed_overlap
-from crowdlens.locks import owned_file
+from crowdlens.locks import owned_path
 from crowdlens.provenance import atomic_write_bytes, build_manifest, file_sha256
 from crowdlens.seeding import episode_seeds
 from crowdlens.sim.observe import JointObservation
@@ -137,7 +137,7 @@ def calibrate(
     if parameter is None:
         raise CrowdlensError(f"method {method.name} has no threshold to calibrate; choose one of {', '.join(THRESHOLD_PARAMETER)}")
     out = Path(out)
-    with owned_file(out):  # held from the check to the rename: no other calibration replaces the file in between
+    with owned_path(out):  # held from the check to the rename: no other calibration replaces the file in between
         if os.path.lexists(out):
             raise CrowdlensError(f"{out} already exists; choose another --out or remove it")
         models = load_models(method, paths)

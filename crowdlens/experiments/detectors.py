@@ -10,6 +10,7 @@ directory and renamed into place.
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import tempfile
 import time
@@ -27,6 +28,7 @@ from crowdlens.eval.detectors import EpisodeResamples, auroc, bootstrap_rankings
 from crowdlens.eval.metrics import MANIFEST_KEY, write_parquet_atomic
 from crowdlens.eval.probe import DetectorProbe
 from crowdlens.experiments.evaluate import check_seed_overlap
+from crowdlens.locks import owned_path
 from crowdlens.provenance import build_manifest, staging_prefix
 from crowdlens.seeding import episode_seeds, named_rng
 from crowdlens.sim.dynamics import Event
@@ -174,8 +176,16 @@ def benchmark_detectors(
             policy, or the calibration seeds overlap a model's training episodes.
     """
     final = Path(out_dir)
-    if final.exists():
-        raise CrowdlensError(f"{final} already exists; choose another --out or remove it")
+    with owned_path(final):  # held from the check to the rename: a second run of this --out is refused at once
+        if os.path.lexists(final):
+            raise CrowdlensError(f"{final} already exists; choose another --out or remove it")
+        return _benchmark_into(final, cfg, models, on_episode_end=on_episode_end, threads=threads)
+
+
+def _benchmark_into(
+    final: Path, cfg: DetectorConfig, models: DetectorModels, *, on_episode_end: Callable[[int], None] | None, threads: int
+) -> DetectorOutcome:
+    """:func:`benchmark_detectors` once ``final`` is held and absent."""
     start = time.perf_counter()
     probe, checkpoints = _probe(models)
     check_seed_overlap(cfg.seed, cfg.episodes, checkpoints)

@@ -10,6 +10,7 @@ always complete.
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import tempfile
 import time
@@ -37,6 +38,7 @@ from crowdlens.eval.metrics import (
 )
 from crowdlens.eval.records import EvalEpisode
 from crowdlens.eval.runner import RunResult, run_method
+from crowdlens.locks import owned_path
 from crowdlens.provenance import build_manifest, file_sha256, staging_prefix
 from crowdlens.seeding import episode_seeds
 from crowdlens.sim.observe import position, radius
@@ -175,8 +177,23 @@ def evaluate(
             mismatched, or the test seeds overlap the training data or the calibration episodes.
     """
     final = Path(out_dir)
-    if final.exists():
-        raise CrowdlensError(f"{final} already exists; choose another --out or remove it")
+    with owned_path(final):  # held from the check to the rename: a second evaluate of this --out is refused at once
+        if os.path.lexists(final):
+            raise CrowdlensError(f"{final} already exists; choose another --out or remove it")
+        return _evaluate_into(final, method, cfg, paths, on_episode_end=on_episode_end, on_recording=on_recording, calibration=calibration)
+
+
+def _evaluate_into(
+    final: Path,
+    method: MethodSpec,
+    cfg: EvalConfig,
+    paths: CheckpointPaths,
+    *,
+    on_episode_end: Callable[[int], None] | None,
+    on_recording: Callable[[int], None] | None,
+    calibration: Path | None,
+) -> EvalOutcome:
+    """:func:`evaluate` once ``final`` is held and absent."""
     timings: dict[str, float] = {}
     start = time.perf_counter()
     models: Models = load_models(method, paths)

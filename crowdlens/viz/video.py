@@ -22,7 +22,7 @@ import polars as pl
 from numpy.typing import NDArray
 
 from crowdlens.errors import CrowdlensError
-from crowdlens.locks import owned_file
+from crowdlens.locks import owned_path
 from crowdlens.provenance import atomic_path
 from crowdlens.viz.frames import HALF_EXTENT_M, SCENE_COLORS, FrameRenderer, SceneFrame
 from crowdlens.viz.rerun_log import EpisodeScene, read_episode_scene
@@ -184,7 +184,7 @@ def render_episode(run_dir: str | Path, episode_seed: int, out: str | Path, *, o
     """
     start = time.perf_counter()
     _video_suffix(Path(out))  # refuse an unknown format or an existing file before any work
-    with owned_file(out) as target:  # held from the check to the rename: no other render replaces the file in between
+    with owned_path(out) as target:  # held from the check to the rename: no other render replaces the file in between
         _check_target(target, overwrite=overwrite)
         path = episode_recording(run_dir, episode_seed)
         try:
