@@ -3,7 +3,7 @@
 ``crowdlens sweep``, ``train`` and ``reproduce`` / ``quickstart`` take :func:`owned_directory` on
 their ``--out`` for the whole run; the commands whose output is one file or one directory renamed
 into place at the end (``generate``, ``calibrate``, ``render``, the d3rlpy export, ``evaluate``,
-``detectors``) take :func:`owned_path`, so the check of what is at the path and the rename into
+``detectors``, ``report``) take :func:`owned_path`, so the check of what is at the path and the rename into
 place happen with no other crowdlens run between them. A second run on the same
 output is refused with one line naming the owner; a lock whose owner died on this host (a crash,
 a SIGKILL) is taken over. A lock of another host cannot be checked from here: it is refused, and

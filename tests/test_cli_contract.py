@@ -349,7 +349,9 @@ def test_a_training_holds_its_out_directory_and_takes_over_a_dead_owners_lock(mo
     assert not (tmp_path / "unused").exists()  # a directory the lock made and nothing filled goes with it
 
 
-def test_a_command_whose_output_is_renamed_into_place_holds_it_and_takes_over_a_dead_owners_lock(monkeypatch, capsys, files, tiny, tmp_path):
+def test_a_command_whose_output_is_renamed_into_place_holds_it_and_takes_over_a_dead_owners_lock(
+    monkeypatch, capsys, files, tiny, tmp_path
+):
     from crowdlens.locks import owned_path, path_lock
 
     commands = {
@@ -366,6 +368,11 @@ def test_a_command_whose_output_is_renamed_into_place_holds_it_and_takes_over_a_
             assert code == 2 and len(lines) == 1 and "in use by another crowdlens run" in lines[0], (name, lines)
             assert [p.name for p in out.parent.iterdir()] == [path_lock(out).name]  # nothing written beside the owner's lock
         assert not (tmp_path / "new").exists()  # the directory the lock made and nothing filled goes with it
+    from crowdlens.errors import CrowdlensError
+    from crowdlens.report.build import build_report
+
+    with owned_path(tmp_path / "report"), pytest.raises(CrowdlensError, match="in use by another crowdlens run"):
+        build_report(files["root"], tmp_path / "report")  # refused before it reads the run
     out = tmp_path / "d.mcap"
     dead = int(subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True).stdout)
     path_lock(out).write_text(json.dumps({"pid": dead, "host": os.uname().nodename}))  # a killed generate's lock

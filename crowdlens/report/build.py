@@ -33,6 +33,7 @@ from typing import Any
 from matplotlib.figure import Figure
 
 from crowdlens.errors import CrowdlensError
+from crowdlens.locks import owned_path
 from crowdlens.protocol import paper
 from crowdlens.protocol.cells import Cell
 from crowdlens.provenance import staging_prefix
@@ -127,11 +128,17 @@ def build_report(
         The path of ``out_dir/README.md``.
 
     Raises:
-        CrowdlensError: ``out_dir`` exists and is not a report directory.
+        CrowdlensError: ``out_dir`` exists and is not a report directory, or another run is
+            writing it.
     """
-    run = Path(run_dir)
     final = Path(out_dir)
-    _check_out_dir(final)
+    with owned_path(final):  # held from the check to the swap: a second report into this --out is refused at once
+        _check_out_dir(final)
+        return _build_report_into(final, Path(run_dir), cells=cells, discussion=discussion, tsne_seed=tsne_seed)
+
+
+def _build_report_into(final: Path, run: Path, *, cells: Sequence[Cell] | None, discussion: str | None, tsne_seed: int) -> Path:
+    """:func:`build_report` once ``final`` is held and checked."""
     data = load_run(run)
     thresholds = novelty_thresholds_of(data.reproduce)
     layout: list[Cell] = list(cells) if cells is not None else list(infer_cells(data.summary, thresholds))
