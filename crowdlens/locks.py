@@ -3,11 +3,12 @@
 ``crowdlens sweep``, ``train`` and ``reproduce`` / ``quickstart`` take :func:`owned_directory` on
 their ``--out`` for the whole run; the commands whose output is one file or one directory renamed
 into place at the end (``generate``, ``calibrate``, ``render``, the d3rlpy export, ``evaluate``,
-``detectors``, ``report``) take :func:`owned_path`, so the check of what is at the path and the rename into
-place happen with no other crowdlens run between them. A second run on the same
-output is refused with one line naming the owner; a lock whose owner died on this host (a crash,
-a SIGKILL) is taken over. A lock of another host cannot be checked from here: it is refused, and
-the message says which file to remove once that run is known to be gone.
+``detectors``, ``report``) take :func:`owned_path`, so the check of what is at the path and the
+rename into place happen with no other crowdlens run between them. A second run on the same output
+is refused with one line naming the owner; a lock whose owner died on this host (a crash, a
+SIGKILL, a reboot: a process that started after the lock only reuses its pid) is taken over. A
+lock of another host cannot be checked from here: it is refused, and the message says which file
+to remove once that run is known to be gone.
 """
 
 from __future__ import annotations
@@ -72,8 +73,9 @@ def _held(lock: Path, target: Path) -> Iterator[None]:
             held = _read(lock)
         if held is None:
             raise CrowdlensError(f"{target} has an unreadable lock {lock}; remove it if no crowdlens run uses {target}")
-        pid, host = held.get("pid"), held.get("host")
-        if host == owner["host"] and isinstance(pid, int) and not pid_alive(pid):
+        pid, host, written = held.get("pid"), held.get("host"), held.get("started_unix_s")
+        written = float(written) if isinstance(written, int | float) else None
+        if host == owner["host"] and isinstance(pid, int) and not pid_alive(pid, written):
             logger.warning("taking over %s: its owner (pid %s) is gone", lock, pid)
             lock.unlink(missing_ok=True)
             continue

@@ -78,23 +78,53 @@ def staging_prefix(final_name: str) -> str:
     return f".{final_name}.{os.getpid()}."
 
 
-def pid_alive(pid: int) -> bool:
-    """Whether process ``pid`` exists on this host."""
+PID_REUSE_SLACK_S = 60.0
+"""How much later than a file's time its pid's process may have started and still be its writer.
+
+A start time read from /proc is good to about a second; the slack is wider so that a step of the
+wall clock (NTP) does not make a live writer look like a newcomer.
+"""
+
+
+def process_start_unix_s(pid: int) -> float | None:
+    """When process ``pid`` started (unix seconds), from /proc; None where /proc cannot tell (not Linux, gone)."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+        boot = next(int(line.split()[1]) for line in Path("/proc/stat").read_text().splitlines() if line.startswith("btime "))
+        # Fields after the parenthesised command name start at field 3; the start time (in clock
+        # ticks after boot) is field 22.
+        ticks = int(stat[stat.rindex(")") + 2 :].split()[19])
+    except (OSError, StopIteration, ValueError, IndexError):
+        return None
+    return boot + ticks / os.sysconf("SC_CLK_TCK")
+
+
+def pid_alive(pid: int, written_unix_s: float | None = None) -> bool:
+    """Whether the process ``pid`` of this host that wrote a file at ``written_unix_s`` still runs.
+
+    Without ``written_unix_s``: whether any process ``pid`` exists. With it, a process that started
+    more than :data:`PID_REUSE_SLACK_S` after the file was written only reuses the writer's pid
+    (after a reboot or a container restart, pids start again from 1; this process's own among
+    them): the writer is gone.
+    """
     try:
         os.kill(pid, 0)
     except ProcessLookupError:
         return False
     except PermissionError:
+        pass
+    if written_unix_s is None:
         return True
-    return True
+    started = process_start_unix_s(pid)
+    return started is None or started <= written_unix_s + PID_REUSE_SLACK_S
 
 
 def remove_stale_staging(directory: str | os.PathLike[str], final_name: str | None = None) -> list[Path]:
     """Delete the temporary files and directories that dead processes left in ``directory``.
 
-    Only names made by :func:`staging_prefix` (for ``final_name``, or any) whose owner pid is no
-    longer running are removed: a run still writing beside this one keeps its staging. Returns
-    what was removed.
+    Only names made by :func:`staging_prefix` (for ``final_name``, or any) whose owner is no
+    longer running (:func:`pid_alive`, given the file's modification time) are removed: a run
+    still writing beside this one keeps its staging. Returns what was removed.
     """
     import shutil
 
@@ -111,9 +141,13 @@ def remove_stale_staging(directory: str | os.PathLike[str], final_name: str | No
         match = _STAGING.match(name)
         if match is None or (final_name is not None and match.group("name") != final_name):
             continue
-        if int(match.group("pid")) == os.getpid() or pid_alive(int(match.group("pid"))):
-            continue
         path = root / name
+        try:
+            written = path.lstat().st_mtime
+        except OSError:  # its writer renamed or removed it meanwhile
+            continue
+        if pid_alive(int(match.group("pid")), written):
+            continue
         if path.is_dir() and not path.is_symlink():
             shutil.rmtree(path, ignore_errors=True)
         else:

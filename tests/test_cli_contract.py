@@ -9,6 +9,7 @@ import os
 import re
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -378,6 +379,13 @@ def test_a_command_whose_output_is_renamed_into_place_holds_it_and_takes_over_a_
     path_lock(out).write_text(json.dumps({"pid": dead, "host": os.uname().nodename}))  # a killed generate's lock
     assert runner.invoke(app, [*commands["data.mcap"], "--out", str(out)]).exit_code == 0
     assert sorted(p.name for p in tmp_path.iterdir()) == ["d.mcap"]  # the stale lock is gone with the run
+    # A lock written before its pid's process started (this one's pid, say, after a reboot) is stale too.
+    path_lock(out).write_text(json.dumps({"pid": os.getpid(), "host": os.uname().nodename, "started_unix_s": 1e9}))
+    assert runner.invoke(app, [*commands["data.mcap"], "--out", str(out)]).exit_code == 0
+    assert not path_lock(out).exists()
+    path_lock(out).write_text(json.dumps({"pid": os.getppid(), "host": os.uname().nodename, "started_unix_s": time.time()}))
+    code, lines, _ = console(monkeypatch, capsys, *commands["data.mcap"], "--out", str(out))  # a live owner's lock is kept
+    assert code == 2 and f"pid {os.getppid()}" in lines[0] and path_lock(out).exists()
 
 
 def test_the_losing_one_of_two_concurrent_evaluations_says_so_and_keeps_the_winner(tmp_path):

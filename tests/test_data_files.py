@@ -199,6 +199,7 @@ def test_stale_staging_of_dead_writers_goes_and_a_private_directory_is_not_swept
     dead.wait()
     names = [
         f".a.rrd.{dead.pid}.x1.part",  # a dead writer of a.rrd: removed
+        f".a.rrd.{os.getpid()}.x0.part",  # written before this process started: an earlier life's pid (a reboot), removed
         f".a.rrd.{os.getpid()}.x2.part",  # this process's own: kept
         f".b.rrd.{dead.pid}.x3.part",  # a dead writer of another file: kept when sweeping for a.rrd
         "a.rrd",
@@ -206,15 +207,16 @@ def test_stale_staging_of_dead_writers_goes_and_a_private_directory_is_not_swept
     ]
     for name in names:
         (tmp_path / name).write_bytes(b"")
-    assert remove_stale_staging(tmp_path, "a.rrd") == [tmp_path / names[0]]
-    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(names[1:])
+    os.utime(tmp_path / names[1], (1e9, 1e9))  # 2001
+    assert sorted(remove_stale_staging(tmp_path, "a.rrd")) == sorted(tmp_path / name for name in names[:2])
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(names[2:])
     # a private directory (an evaluation's own staging) is not listed on each write
     with atomic_path(tmp_path / "b.rrd", private_directory=True) as tmp:
         tmp.write_bytes(b"done")
-    assert (tmp_path / names[2]).exists() and (tmp_path / "b.rrd").read_bytes() == b"done"
+    assert (tmp_path / names[3]).exists() and (tmp_path / "b.rrd").read_bytes() == b"done"
     with atomic_path(tmp_path / "b.rrd") as tmp:
         tmp.write_bytes(b"again")
-    assert not (tmp_path / names[2]).exists()
+    assert not (tmp_path / names[3]).exists()
 
 
 def test_a_killed_generate_leaves_a_temporary_the_next_run_removes(tmp_path):

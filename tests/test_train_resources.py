@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import subprocess
 import sys
 
@@ -23,10 +24,12 @@ def test_live_leases_count_and_dead_ones_are_removed(tmp_path):
         dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True, check=True)
         _lease(root, live.pid, 1)
         _lease(root, int(dead.stdout), 5)
+        _lease(root, os.getppid(), 3)
+        os.utime(root / f"{os.getppid()}.json", (1e9, 1e9))  # written in 2001: its pid is now another process's
         (root / "garbage.json").write_text("{")  # unreadable: ignored, not counted
         try:
             assert leased_elsewhere(root) == 1
-            assert not (root / f"{int(dead.stdout)}.json").exists()
+            assert not (root / f"{int(dead.stdout)}.json").exists() and not (root / f"{os.getppid()}.json").exists()
             assert free_threads(root) == max(1, usable_cores() - 1)
         finally:
             live.kill()

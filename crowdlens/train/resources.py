@@ -46,11 +46,12 @@ def leased_elsewhere(lease_dir: Path | None = None) -> int:
         try:
             lease = json.loads(path.read_text())
             pid, threads = int(lease["pid"]), int(lease["threads"])
+            written = path.stat().st_mtime
         except (OSError, ValueError, KeyError, TypeError):
             continue
         if pid == os.getpid():
             continue
-        if pid_alive(pid):
+        if pid_alive(pid, written):
             total += threads
         else:
             path.unlink(missing_ok=True)
