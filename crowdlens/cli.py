@@ -827,14 +827,16 @@ def models(json_output: JsonOpt = False) -> None:
 @app.command()
 @user_errors
 def summary(
-    directory: Annotated[str, typer.Argument(help="A run directory, a sweep directory or a reproduce directory.")],
+    directories: Annotated[
+        list[str], typer.Argument(help="Run, sweep or reproduce directories (several: rows keyed by the path under their common parent).")
+    ],
     json_output: Annotated[bool, typer.Option("--json", help="Print a JSON list of rows.")] = False,
 ) -> None:
-    """One table over every evaluation run under DIRECTORY, a row per run directory (runs are never merged)."""
+    """One table over every evaluation run under the DIRECTORIES, a row per run directory (runs are never merged)."""
     from crowdlens.eval.metrics import format_summary, summary_records
     from crowdlens.experiments.summary import summary_by_run
 
-    table, notes = summary_by_run(directory)
+    table, notes = summary_by_run(directories)
     for note in notes:
         typer.echo(f"crowdlens: note: {note}", err=True)
     typer.echo(json.dumps(summary_records(table)) if json_output else format_summary(table))

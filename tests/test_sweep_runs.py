@@ -94,6 +94,13 @@ def test_summary_keeps_two_sweeps_with_the_same_cell_names_apart(tmp_path):
     rows = {row["run_id"]: row["episodes"] for row in json.loads(result.stdout)}
     assert rows == {"a/force_circle2": 6, "b/force_circle2": 4}  # not one cell of 10 episodes
     assert "2 runs of cell force_circle2" in result.stderr
+    # Several directories: keyed under their common parent; a run under two of them is counted once.
+    a, b = tmp_path / "a", tmp_path / "b" / "force_circle2"
+    result = runner.invoke(app, ["summary", str(a), str(b), str(a / "force_circle2"), "--json"])
+    assert result.exit_code == 0, result.output
+    assert {row["run_id"]: row["episodes"] for row in json.loads(result.stdout)} == rows
+    result = runner.invoke(app, ["summary", str(a), str(tmp_path / "nowhere")])
+    assert result.exit_code == 2 and "no episodes.parquet under" in result.stderr and "nowhere" in result.stderr
 
 
 def test_cells_start_longest_first_by_method_and_crowd():

@@ -414,26 +414,31 @@ def read_manifest(path: str | Path) -> dict[str, Any] | None:
     return manifest
 
 
-def scan_runs(directory: str | Path) -> pl.LazyFrame:
+def scan_runs(directory: str | Path | Sequence[str | Path]) -> pl.LazyFrame:
     """Lazily scan every ``episodes.parquet`` under ``directory`` (recursively) as one table.
 
     Columns follow :data:`EPISODES_SCHEMA` (missing columns are null, unknown ones are ignored)
     plus ``source_file``, the path each row was read from.
 
     Args:
-        directory: a reports directory, one run directory, or a single episodes.parquet.
+        directory: a reports directory, one run directory, or a single episodes.parquet; or
+            several of them (a file under two of them is read once).
 
     Raises:
-        CrowdlensError: no episodes.parquet was found, or one is unreadable or of another
-            :data:`METRICS_SCHEMA_VERSION`.
+        CrowdlensError: no episodes.parquet was found under one of them, or one is unreadable
+            or of another :data:`METRICS_SCHEMA_VERSION`.
     """
-    root = Path(directory)
-    if root.is_file():
-        sources: list[Path] = [root]
-    else:
-        sources = sorted(root.rglob("episodes.parquet"))
-    if not sources:
-        raise CrowdlensError(f"no episodes.parquet under {root}; run `crowdlens evaluate` first or pass a run directory")
+    roots = [Path(directory)] if isinstance(directory, str | Path) else [Path(d) for d in directory]
+    sources: list[Path] = []
+    seen: set[Path] = set()
+    for root in roots:
+        found = [root] if root.is_file() else sorted(root.rglob("episodes.parquet"))
+        if not found:
+            raise CrowdlensError(f"no episodes.parquet under {root}; run `crowdlens evaluate` first or pass a run directory")
+        for source in found:
+            if (key := source.resolve()) not in seen:
+                seen.add(key)
+                sources.append(source)
     for source in sources:
         try:
             version = read_parquet_metadata(source).get(SCHEMA_VERSION_KEY)
