@@ -23,6 +23,7 @@ FAULT_TESTS = frozenset(
         "test_a_killed_sweep_resumes_on_the_other_backend",
         "test_a_user_error_in_a_ray_task_is_the_local_one",
         "test_a_second_writer_is_refused_in_one_line_and_a_dead_owner_is_taken_over",
+        "test_a_sweep_log_that_is_not_one_is_kept_aside_and_a_new_log_started",
         "test_resume_equals_uninterrupted",
         "test_resume_refuses_state_of_another_run",
         "test_resume_never_follows_a_path_or_unpickles",
