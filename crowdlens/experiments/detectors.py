@@ -172,8 +172,9 @@ def benchmark_detectors(
     """Run the benchmark and write its directory (see the module docstring).
 
     Raises:
-        CrowdlensError: the out directory exists, a checkpoint is missing or built on another
-            policy, or the calibration seeds overlap a model's training episodes.
+        CrowdlensError: the out directory exists or another run is writing it, a checkpoint is
+            missing or built on another policy, or the calibration seeds overlap a model's
+            training episodes.
     """
     final = Path(out_dir)
     with owned_path(final):  # held from the check to the rename: a second run of this --out is refused at once

@@ -4,7 +4,8 @@ A run directory holds ``episodes.parquet``, ``summary.parquet``, ``manifest.json
 optionally ``steps.parquet`` and ``latents.parquet``, and ``recordings/`` with one Rerun file
 per episode plus the shared blueprint ``crowdlens.rbl``. It is assembled in a temporary
 sibling directory and renamed into place at the end, so a directory under its final name is
-always complete.
+always complete; the final name is held (``crowdlens.locks.owned_path``) from the first check to
+the rename, so a second run on it is refused at once.
 """
 
 from __future__ import annotations
@@ -173,8 +174,9 @@ def evaluate(
             with its hash, in the manifest and the recordings).
 
     Raises:
-        CrowdlensError: the out directory exists, a checkpoint is missing, superfluous or
-            mismatched, or the test seeds overlap the training data or the calibration episodes.
+        CrowdlensError: the out directory exists or another run is writing it, a checkpoint is
+            missing, superfluous or mismatched, or the test seeds overlap the training data or
+            the calibration episodes.
     """
     final = Path(out_dir)
     with owned_path(final):  # held from the check to the rename: a second evaluate of this --out is refused at once
