@@ -9,15 +9,20 @@ from __future__ import annotations
 
 import contextlib
 import hashlib
+import io
 import os
 import re
+import shutil
 import sys
 import tempfile
 from collections.abc import Iterator, Mapping
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from crowdlens import __version__
+
+if TYPE_CHECKING:
+    import polars as pl
 
 
 def file_sha256(path: str | os.PathLike[str], chunk_size: int = 1 << 20) -> str:
@@ -126,8 +131,6 @@ def remove_stale_staging(directory: str | os.PathLike[str], final_name: str | No
     longer running (:func:`pid_alive`, given the file's modification time) are removed: a run
     still writing beside this one keeps its staging. Returns what was removed.
     """
-    import shutil
-
     root = Path(directory)
     removed: list[Path] = []
     if not root.is_dir():
@@ -177,8 +180,36 @@ def atomic_path(final_path: str | os.PathLike[str], *, private_directory: bool =
         if tmp.exists():  # mkstemp creates 0600; give the file the permissions a plain open() would
             os.chmod(tmp, 0o666 & ~_umask())
         os.replace(tmp, final)
+    except OSError as exc:
+        tmp.unlink(missing_ok=True)
+        if exc.filename is None:  # a failed write() names no file (a full disk): name the one that was not written
+            raise OSError(exc.errno, exc.strerror, str(final)) from exc
+        raise
     except BaseException:
         tmp.unlink(missing_ok=True)
+        raise
+
+
+@contextlib.contextmanager
+def staged_directory(final_path: str | os.PathLike[str]) -> Iterator[Path]:
+    """Yield a new temporary directory beside ``final_path`` to fill; the block moves it into place itself.
+
+    If the block fails the directory is removed. A write that fails inside it (a full disk) is
+    re-raised as an ``OSError`` naming ``final_path``, the name the user gave, not the temporary
+    file's.
+    """
+    final = Path(final_path)
+    final.parent.mkdir(parents=True, exist_ok=True)
+    staging = Path(tempfile.mkdtemp(prefix=staging_prefix(final.name), suffix=".part", dir=final.parent))
+    try:
+        yield staging
+    except OSError as exc:
+        shutil.rmtree(staging, ignore_errors=True)
+        if exc.filename is None or str(exc.filename).startswith(str(staging)):
+            raise OSError(exc.errno, exc.strerror, str(final)) from exc
+        raise
+    except BaseException:
+        shutil.rmtree(staging, ignore_errors=True)
         raise
 
 
@@ -188,10 +219,22 @@ def _umask() -> int:
     return current
 
 
-def atomic_write_bytes(final_path: str | os.PathLike[str], data: bytes) -> None:
-    """Write ``data`` to ``final_path`` atomically."""
-    with atomic_path(final_path) as tmp:
+def atomic_write_bytes(final_path: str | os.PathLike[str], data: bytes, *, private_directory: bool = False) -> None:
+    """Write ``data`` to ``final_path`` atomically (``private_directory``: see :func:`atomic_path`).
+
+    Serializing to bytes first and writing them here makes a failed write (a full disk) an
+    ``OSError`` naming the file; the libraries' own writers raise their own errors instead
+    (Polars a ComputeError, safetensors a SafetensorError, torch a RuntimeError).
+    """
+    with atomic_path(final_path, private_directory=private_directory) as tmp:
         tmp.write_bytes(data)
+
+
+def write_parquet_bytes(frame: pl.DataFrame, final_path: str | os.PathLike[str], **options: Any) -> None:
+    """``frame.write_parquet(final_path, **options)``, atomically and through :func:`atomic_write_bytes`."""
+    buffer = io.BytesIO()
+    frame.write_parquet(buffer, **options)
+    atomic_write_bytes(final_path, buffer.getvalue())
 
 
 _LIBRARIES = ("numpy", "torch", "polars", "rerun-sdk", "mcap", "nflows", "typer")

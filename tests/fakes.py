@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import contextlib
 import functools
+import resource
+import signal
 import subprocess
 import sys
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -191,6 +194,23 @@ def console(monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str],
     code = exited.value.code
     captured = capsys.readouterr()
     return code if isinstance(code, int) else 0, [line for line in captured.err.splitlines() if line.strip()], captured.out
+
+
+@contextlib.contextmanager
+def file_size_limit(limit_bytes: int) -> Iterator[None]:
+    """In this process, make every write past ``limit_bytes`` of a file fail (EFBIG), as a full disk's do (ENOSPC).
+
+    A real failed write, without a small file system to mount: ``RLIMIT_FSIZE``, with the
+    SIGXFSZ that would end the process ignored. Both are restored after the block.
+    """
+    soft, hard = resource.getrlimit(resource.RLIMIT_FSIZE)
+    previous = signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+    resource.setrlimit(resource.RLIMIT_FSIZE, (limit_bytes, hard))
+    try:
+        yield
+    finally:
+        resource.setrlimit(resource.RLIMIT_FSIZE, (soft, hard))
+        signal.signal(signal.SIGXFSZ, previous)
 
 
 def cores_probe(out: Path) -> functools.partial[subprocess.CompletedProcess[bytes]]:

@@ -12,7 +12,7 @@ import pytest
 
 PACKAGE = Path(__file__).resolve().parents[1] / "crowdlens"
 LAYERS = ["config", "sim", "data", "models", "train", "eval", "viz", "protocol", "report", "experiments"]
-BASE = {"config", "errors", "seeding", "provenance", "locks"}
+BASE = {"config", "errors", "seeding", "provenance", "locks", "rrd"}
 # What each subpackage may import from crowdlens (imports flow one way:
 # cli → experiments → report → protocol / viz → eval → train → models / data → sim → config).
 ALLOWED = {

@@ -4,6 +4,7 @@ parses, and messages that name only commands that exist."""
 from __future__ import annotations
 
 import ast
+import faulthandler
 import json
 import os
 import re
@@ -15,7 +16,7 @@ from pathlib import Path
 import pytest
 import torch
 import typer
-from fakes import TINY_CQL, console, generate_cfg, synthetic_transitions, train_tiny_models
+from fakes import TINY_CQL, console, file_size_limit, generate_cfg, synthetic_transitions, train_tiny_models
 from safetensors.torch import save_file
 from typer.testing import CliRunner
 
@@ -386,6 +387,29 @@ def test_a_command_whose_output_is_renamed_into_place_holds_it_and_takes_over_a_
     path_lock(out).write_text(json.dumps({"pid": os.getppid(), "host": os.uname().nodename, "started_unix_s": time.time()}))
     code, lines, _ = console(monkeypatch, capsys, *commands["data.mcap"], "--out", str(out))  # a live owner's lock is kept
     assert code == 2 and f"pid {os.getppid()}" in lines[0] and path_lock(out).exists()
+
+
+def test_a_failed_write_gives_one_line_leaves_nothing_and_never_hangs(monkeypatch, capsys, files, tmp_path):
+    # A full disk fails a write the way a file-size limit does. Rerun's own file sink hung for good on it
+    # (evaluate blocked in the recording's last flush), Polars, safetensors and torch raised their own errors.
+    train = ["train", "policy", "--dataset", str(files["dataset"]), "--threads", "1", "--set", "n_steps=4", "--set", "batch_size=8"]
+    cases = {
+        "rec": ["evaluate", "--method", "force", "--episodes", "2"],  # the recordings
+        "tables": ["evaluate", "--method", "force", "--episodes", "600", "--record", "none"],  # episodes.parquet
+        "model": [*train, "--set", "log_every=1", "--set", "checkpoint_every=2"],  # the resume state and checkpoint
+    }
+    faulthandler.dump_traceback_later(120, exit=True, file=sys.__stderr__)  # a hang ends the run (exit 1), not CI's timeout
+    try:
+        for name, args in cases.items():
+            out = tmp_path / name
+            with file_size_limit(10_000):
+                code, lines, _ = console(monkeypatch, capsys, *args, "--out", str(out))
+            errors = [line for line in lines if line.startswith("crowdlens: error:")]  # a training's progress line may stay
+            assert code == 2 and len(errors) == 1 and "File too large" in errors[0] and name in errors[0], (name, lines)
+            if name != "model":  # a training's resume state stays, to resume from
+                assert not out.exists() and not list(tmp_path.glob(f".{name}*")), name
+    finally:
+        faulthandler.cancel_dump_traceback_later()
 
 
 def test_the_losing_one_of_two_concurrent_evaluations_says_so_and_keeps_the_winner(tmp_path):

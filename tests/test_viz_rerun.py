@@ -11,7 +11,7 @@ import numpy as np
 import polars as pl
 import pytest
 import rerun as rr
-from fakes import rule_episodes
+from fakes import file_size_limit, rule_episodes
 
 from crowdlens.config import SimConfig
 from crowdlens.eval import metrics
@@ -158,6 +158,15 @@ def test_failed_write_leaves_no_file(tmp_path, episodes):
     with pytest.raises(IndexError):
         rerun_log.write_episode_recording(broken, tmp_path / "x.rrd", recording_id="x")
     assert list(tmp_path.iterdir()) == []
+    # A write that fails (a full disk, here a file-size limit) is an OSError naming the file, at once:
+    # Rerun's own file sink blocked for good in its last flush.
+    for path, write_file in (
+        (tmp_path / "y.rrd", lambda path: rerun_log.write_episode_recording(ep, path, recording_id="y")),
+        (tmp_path / blueprints.BLUEPRINT_FILE, lambda path: blueprints.save_blueprint(path.parent)),
+    ):
+        with file_size_limit(4_000), pytest.raises(OSError, match="File too large") as failed:
+            write_file(path)
+        assert failed.value.filename == str(path) and list(tmp_path.iterdir()) == []
 
 
 def test_blueprints(tmp_path, episodes):

@@ -28,7 +28,7 @@ from crowdlens.errors import CrowdlensError
 from crowdlens.eval.intervals import bootstrap_mean_interval, wilson_interval
 from crowdlens.eval.methods import METHODS
 from crowdlens.eval.records import Controller, EvalEpisode
-from crowdlens.provenance import atomic_path
+from crowdlens.provenance import write_parquet_bytes
 from crowdlens.sim.dynamics import Event
 from crowdlens.sim.rollout import OUTCOMES
 
@@ -386,8 +386,7 @@ def write_parquet_atomic(df: pl.DataFrame, path: str | Path, metadata: dict[str,
         The final path.
     """
     final = Path(path)
-    with atomic_path(final) as tmp:
-        df.write_parquet(tmp, compression="zstd", metadata={SCHEMA_VERSION_KEY: METRICS_SCHEMA_VERSION, **metadata})
+    write_parquet_bytes(df, final, compression="zstd", metadata={SCHEMA_VERSION_KEY: METRICS_SCHEMA_VERSION, **metadata})
     return final
 
 

@@ -11,8 +11,6 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
-import tempfile
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
@@ -29,7 +27,7 @@ from crowdlens.eval.metrics import MANIFEST_KEY, write_parquet_atomic
 from crowdlens.eval.probe import DetectorProbe
 from crowdlens.experiments.evaluate import check_seed_overlap
 from crowdlens.locks import owned_path
-from crowdlens.provenance import build_manifest, staging_prefix
+from crowdlens.provenance import build_manifest, staged_directory
 from crowdlens.seeding import episode_seeds, named_rng
 from crowdlens.sim.dynamics import Event
 from crowdlens.sim.rollout import run_batch_traced
@@ -208,17 +206,12 @@ def _benchmark_into(
     identity = {"detectors": to_dict(cfg), "models": {name: by_path[Path(path).resolve()] for name, path in named.items()}}
     manifest = build_manifest(kind="detectors", config=identity, config_hash=config_hash(identity), seed=cfg.seed, inputs=inputs)
     metadata = {MANIFEST_KEY: json.dumps(manifest, sort_keys=True)}
-    final.parent.mkdir(parents=True, exist_ok=True)
-    staging = Path(tempfile.mkdtemp(prefix=staging_prefix(final.name), suffix=".part", dir=final.parent))
-    try:
+    with staged_directory(final) as staging:
         write_parquet_atomic(scores, staging / "scores.parquet", metadata)
         write_parquet_atomic(results, staging / "detectors.parquet", metadata)
         plots.save_png(roc_figure(cfg, scores), staging / ROC_PNG)
         (staging / "manifest.json").write_text(json.dumps(manifest, indent=2, sort_keys=True) + "\n")
         staging.rename(final)
-    except BaseException:
-        shutil.rmtree(staging, ignore_errors=True)
-        raise
     return DetectorOutcome(out_dir=final, results=results, seconds=time.perf_counter() - start)
 
 

@@ -12,8 +12,6 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
-import tempfile
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
@@ -40,7 +38,7 @@ from crowdlens.eval.metrics import (
 from crowdlens.eval.records import EvalEpisode
 from crowdlens.eval.runner import RunResult, run_method
 from crowdlens.locks import owned_path
-from crowdlens.provenance import build_manifest, file_sha256, staging_prefix
+from crowdlens.provenance import build_manifest, file_sha256, staged_directory
 from crowdlens.seeding import episode_seeds
 from crowdlens.sim.observe import position, radius
 from crowdlens.train.resources import torch_threads
@@ -242,9 +240,7 @@ def _evaluate_into(
     )
     metadata = {MANIFEST_KEY: json.dumps(manifest, sort_keys=True)}
 
-    final.parent.mkdir(parents=True, exist_ok=True)
-    staging = Path(tempfile.mkdtemp(prefix=staging_prefix(final.name), suffix=".part", dir=final.parent))
-    try:
+    with staged_directory(final) as staging:
         start = time.perf_counter()
         recorded = _recorded(result.episodes, cfg.record)
         recording_paths: list[str | None] = []
@@ -308,9 +304,6 @@ def _evaluate_into(
             raise CrowdlensError(
                 f"{final} was written by another run while this one ran; that run's results are kept and this one's discarded"
             ) from None
-    except BaseException:
-        shutil.rmtree(staging, ignore_errors=True)
-        raise
     return EvalOutcome(out_dir=final, summary=summary, timings=timings)
 
 

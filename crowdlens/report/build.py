@@ -36,7 +36,7 @@ from crowdlens.errors import CrowdlensError
 from crowdlens.locks import owned_path
 from crowdlens.protocol import paper
 from crowdlens.protocol.cells import Cell
-from crowdlens.provenance import staging_prefix
+from crowdlens.provenance import staged_directory, staging_prefix
 from crowdlens.report.ablation import (
     GCN_DEFAULT,
     TABLE_I_DEFAULTS,
@@ -144,9 +144,7 @@ def _build_report_into(final: Path, run: Path, *, cells: Sequence[Cell] | None, 
     layout: list[Cell] = list(cells) if cells is not None else list(infer_cells(data.summary, thresholds))
     results = results_by_cell(data.summary, data.per_seed)
 
-    final.parent.mkdir(parents=True, exist_ok=True)
-    staging = Path(tempfile.mkdtemp(prefix=staging_prefix(final.name), suffix=".part", dir=final.parent))
-    try:
+    with staged_directory(final) as staging:
         table1 = compare(paper.TABLE_I, layout, results)
         table2 = compare(paper.TABLE_II, layout, results)
         settings = fig3_results(layout, results)
@@ -308,9 +306,6 @@ def _build_report_into(final: Path, run: Path, *, cells: Sequence[Cell] | None, 
         (staging / "README.md").write_text("\n\n".join(sections) + "\n", encoding="utf-8")
         (staging / "numbers.json").write_text(json.dumps(numbers, indent=2, sort_keys=True) + "\n", encoding="utf-8")
         _replace_dir(staging, final)
-    except BaseException:
-        shutil.rmtree(staging, ignore_errors=True)
-        raise
     return final / "README.md"
 
 

@@ -15,6 +15,7 @@ optimizer file, so an interrupted save leaves the previous state intact.
 from __future__ import annotations
 
 import hashlib
+import io
 import json
 import logging
 import pickle
@@ -27,12 +28,12 @@ from typing import Any
 
 import torch
 from safetensors import SafetensorError, safe_open
-from safetensors.torch import save_file
+from safetensors.torch import save
 from torch import Tensor, nn
 
 from crowdlens import __version__
 from crowdlens.errors import CrowdlensError
-from crowdlens.provenance import atomic_path, file_sha256
+from crowdlens.provenance import atomic_write_bytes, file_sha256
 from crowdlens.train.header import METADATA_KEY, checkpoint_file
 
 logger = logging.getLogger(__name__)
@@ -101,8 +102,9 @@ def save_checkpoint(path: str | Path, *, kind: str, tensors: Mapping[str, Tensor
         "torch_version": torch.__version__,
     }
     text = json.dumps(header, sort_keys=True)
-    with atomic_path(path) as tmp:
-        save_file(dict(tensors), str(tmp), metadata={METADATA_KEY: text})
+    # Serialized in memory and written with Python's I/O, so a failed write (a full disk) is an
+    # OSError naming the file, not a SafetensorError.
+    atomic_write_bytes(path, save(dict(tensors), metadata={METADATA_KEY: text}))
     return file_sha256(path)
 
 
@@ -201,8 +203,9 @@ def save_resume_state(
     root = Path(directory)
     root.mkdir(parents=True, exist_ok=True)
     optimizer_name = f"optimizer-{step}.pt"
-    with atomic_path(root / optimizer_name) as tmp:
-        torch.save(dict(optimizer), tmp)
+    buffer = io.BytesIO()  # as in save_checkpoint: torch.save's own write errors are RuntimeErrors
+    torch.save(dict(optimizer), buffer)
+    atomic_write_bytes(root / optimizer_name, buffer.getvalue())
     header = {
         "fingerprint": fingerprint,
         "step": step,
@@ -211,8 +214,7 @@ def save_resume_state(
         "extra": dict(extra or {}),
         "schema_version": CHECKPOINT_SCHEMA_VERSION,
     }
-    with atomic_path(root / STATE_FILE) as tmp:
-        save_file(dict(tensors), str(tmp), metadata={METADATA_KEY: json.dumps(header, sort_keys=True)})
+    atomic_write_bytes(root / STATE_FILE, save(dict(tensors), metadata={METADATA_KEY: json.dumps(header, sort_keys=True)}))
     for old in root.glob("optimizer-*.pt"):
         if old.name != optimizer_name:
             old.unlink(missing_ok=True)

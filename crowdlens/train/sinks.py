@@ -21,7 +21,8 @@ from typing import Any, Protocol
 import polars as pl
 import torch
 
-from crowdlens.provenance import atomic_path
+from crowdlens.provenance import write_parquet_bytes
+from crowdlens.rrd import memory_recording, write_rrd
 
 logger = logging.getLogger(__name__)
 
@@ -63,8 +64,7 @@ class ParquetSink:
 
     def close(self) -> None:
         frame = metrics_frame(self._rows)
-        with atomic_path(self.path) as tmp:
-            frame.write_parquet(tmp, metadata={"crowdlens/manifest": self._manifest})
+        write_parquet_bytes(frame, self.path, metadata={"crowdlens/manifest": self._manifest})
 
 
 class RerunSink:
@@ -85,23 +85,16 @@ class RerunSink:
 
     def close(self) -> None:
         import rerun as rr  # heavy import, only when a recording is written
-        import rerun_bindings
 
-        with atomic_path(self.path) as tmp:
-            rec = rr.RecordingStream("crowdlens", recording_id=self.recording_id)
-            rec.save(tmp)
-            for name in sorted(self._series):
-                points = self._series[name]
-                rec.send_columns(
-                    name,
-                    indexes=[rr.TimeColumn("step", sequence=[p[0] for p in points])],
-                    columns=rr.Scalars.columns(scalars=[p[1] for p in points]),
-                )
-            rec.flush()
-            rec.disconnect()  # writes the footer; the file is complete before the rename
-        del rec
-        # The SDK keeps a closed stream's threads alive until this sweep (crowdlens.viz.rerun_log.release_recordings).
-        rerun_bindings.flush_and_cleanup_orphaned_recordings()
+        rec, stream = memory_recording("crowdlens", self.recording_id)
+        for name in sorted(self._series):
+            points = self._series[name]
+            rec.send_columns(
+                name,
+                indexes=[rr.TimeColumn("step", sequence=[p[0] for p in points])],
+                columns=rr.Scalars.columns(scalars=[p[1] for p in points]),
+            )
+        write_rrd(rec, stream, self.path)
 
 
 class TensorBoardSink:

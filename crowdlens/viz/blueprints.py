@@ -12,7 +12,7 @@ from pathlib import Path
 
 import rerun.blueprint as rrb
 
-from crowdlens.provenance import atomic_path
+from crowdlens.provenance import atomic_write_bytes
 
 APPLICATION_ID = "crowdlens"
 """Application id of every crowdlens recording; the viewer applies blueprints per application id."""
@@ -64,7 +64,11 @@ def save_blueprint(directory: str | Path, *, blueprint: rrb.Blueprint | None = N
     Returns:
         The path of the written .rbl file.
     """
+    # Encoded in memory and written by crowdlens, not by Rerun's file sink, which blocks for good
+    # when a write fails (crowdlens.rrd); this is the encoder `save(default_blueprint=…)` uses.
+    from rerun.blueprint.api import create_in_memory_blueprint
+
     final = Path(directory) / BLUEPRINT_FILE
-    with atomic_path(final) as tmp:
-        (blueprint or episode_blueprint()).save(application_id, tmp)
+    encoded = create_in_memory_blueprint(application_id=application_id, blueprint=blueprint or episode_blueprint())
+    atomic_write_bytes(final, encoded.drain_as_bytes())
     return final

@@ -47,12 +47,11 @@ import polars as pl
 import pyarrow as pa
 import rerun as rr
 import rerun.blueprint as rrb
-import rerun_bindings
 from numpy.typing import NDArray
 
 from crowdlens.eval.metrics import CONTROLLER, EVENT
 from crowdlens.eval.records import Controller, EvalEpisode
-from crowdlens.provenance import atomic_path
+from crowdlens.rrd import memory_recording, write_rrd
 from crowdlens.sim.actions import N_ACTIONS
 from crowdlens.sim.observe import HUMAN_FIELDS, goal, position
 from crowdlens.viz.blueprints import APPLICATION_ID
@@ -122,7 +121,7 @@ def write_episode_recording(
 
     Everything per step goes in one ``send_columns`` call per entity (no per-step logging);
     only the scene transform, the goals and the properties are static. The layout is
-    described in the module docstring. Costs about 8 ms and 55–60 KiB for a 40-step episode
+    described in the module docstring. Costs 8–13 ms (by the hour) and about 55 KiB for a 34–40-step episode
     with 5 agents (``benchmarks/recordings.py``).
 
     Args:
@@ -142,33 +141,22 @@ def write_episode_recording(
 
     Returns:
         The final path.
+
+    Raises:
+        OSError: the file could not be written (a full disk …); nothing is left at ``path``.
     """
     final = Path(path)
     props = {**episode_properties(ep), **(properties or {})}
-    with atomic_path(final, private_directory=private_directory) as tmp:
-        # send_properties=False drops the automatic RecordingInfo with its wall-clock start time;
-        # the name is sent explicitly below.
-        with rr.RecordingStream(application_id, recording_id=recording_id, send_properties=False) as rec:
-            rec.save(tmp, default_blueprint=blueprint)
-            rec.send_recording_name(f"{ep.method} {ep.record.scenario} s{ep.record.episode_seed}: {ep.record.outcome}")
-            rec.send_property("episode", rr.AnyValues(**{k: v for k, v in props.items() if v is not None}))
-            _log_scene(rec, ep)
-            _log_metrics(rec, ep)
-            _log_events(rec, ep)
-            _log_step_info(rec, ep)
-        # Leaving the stream's context flushed and closed the file sink; only now is it complete.
-    release_recordings()
-    return final
-
-
-def release_recordings() -> None:
-    """End the native threads and buffers of recording streams that are no longer used.
-
-    The Rerun SDK (0.41) keeps two threads and about 1 MB alive per closed ``RecordingStream``
-    until this sweep runs (measured: 1200 episode recordings grew one process by 1.2 GB and 2400
-    threads; with the sweep after each, by 150 MB and no threads).
-    """
-    rerun_bindings.flush_and_cleanup_orphaned_recordings()
+    # send_properties=False drops the automatic RecordingInfo with its wall-clock start time; the
+    # name is sent explicitly below.
+    rec, stream = memory_recording(application_id, recording_id, blueprint=blueprint, send_properties=False)
+    rec.send_recording_name(f"{ep.method} {ep.record.scenario} s{ep.record.episode_seed}: {ep.record.outcome}")
+    rec.send_property("episode", rr.AnyValues(**{k: v for k, v in props.items() if v is not None}))
+    _log_scene(rec, ep)
+    _log_metrics(rec, ep)
+    _log_events(rec, ep)
+    _log_step_info(rec, ep)
+    return write_rrd(rec, stream, final, private_directory=private_directory)
 
 
 def _times(steps: NDArray[np.int64], dt: float) -> list[rr.TimeColumn]:
