@@ -201,6 +201,7 @@ def staged_directory(final_path: str | os.PathLike[str]) -> Iterator[Path]:
     final = Path(final_path)
     final.parent.mkdir(parents=True, exist_ok=True)
     staging = Path(tempfile.mkdtemp(prefix=staging_prefix(final.name), suffix=".part", dir=final.parent))
+    os.chmod(staging, 0o777 & ~_umask())  # mkdtemp makes it 0700: give it the permissions a plain mkdir would
     try:
         yield staging
     except OSError as exc:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import os
 import signal
+import stat
 import subprocess
 import sys
 import time
@@ -28,7 +29,7 @@ from crowdlens.data.schema import (
     TRANSITION_TOPIC,
 )
 from crowdlens.errors import CrowdlensError
-from crowdlens.provenance import atomic_path, remove_stale_staging
+from crowdlens.provenance import atomic_path, remove_stale_staging, staged_directory
 from crowdlens.seeding import episode_seeds
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -217,6 +218,16 @@ def test_stale_staging_of_dead_writers_goes_and_a_private_directory_is_not_swept
     with atomic_path(tmp_path / "b.rrd") as tmp:
         tmp.write_bytes(b"again")
     assert not (tmp_path / names[3]).exists()
+
+
+def test_an_output_directory_gets_the_permissions_of_a_plain_mkdir(tmp_path):
+    # An evaluation's, a detector run's or a report's directory is renamed from a staging one;
+    # mkdtemp made those 0700, so colleagues sharing a machine could not read the results.
+    with staged_directory(tmp_path / "run") as staging:
+        (staging / "episodes.parquet").write_bytes(b"")
+        staging.rename(tmp_path / "run")
+    (tmp_path / "plain").mkdir()
+    assert stat.S_IMODE((tmp_path / "run").stat().st_mode) == stat.S_IMODE((tmp_path / "plain").stat().st_mode)
 
 
 def test_a_killed_generate_leaves_a_temporary_the_next_run_removes(tmp_path):
