@@ -14,7 +14,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from crowdlens.provenance import atomic_path
+from crowdlens.provenance import atomic_write_bytes
 
 if TYPE_CHECKING:
     import rerun as rr
@@ -54,8 +54,7 @@ def write_rrd(rec: rr.RecordingStream, stream: rr.BinaryStream, path: str | Path
     rec.disconnect()
     data += stream.read(flush=False) or b""  # whatever closing the stream added
     final = Path(path)
-    with atomic_path(final, private_directory=private_directory) as tmp:
-        tmp.write_bytes(data)
+    atomic_write_bytes(final, data, private_directory=private_directory)
     release_recordings()
     return final
 
