@@ -34,8 +34,8 @@ def episode_blueprint(*, half_extent: float = 6.0, playback_fps: float = 4.0) ->
             4 for dt = 0.25 s).
 
     Returns:
-        The blueprint; embed it with ``rec.save(path, default_blueprint=...)`` or save it once
-        with :func:`save_blueprint`.
+        The blueprint; embed it in one recording (``write_episode_recording(..., blueprint=...)``)
+        or save it once for a directory with :func:`save_blueprint`.
     """
     bounds = rrb.VisualBounds2D(x_range=[-half_extent, half_extent], y_range=[-half_extent, half_extent])
     scene = rrb.Spatial2DView(origin="/world", name="Top-down", visual_bounds=bounds)
