@@ -1331,13 +1331,26 @@ def report(
 
 
 def main() -> None:
-    """Console entry point: usage errors and user errors print one line and exit 2."""
+    """Console entry point: usage errors and user errors print one line and exit 2.
+
+    SIGTERM (``timeout``, a batch scheduler's time limit, ``docker stop``) is raised as a
+    KeyboardInterrupt, as Ctrl-C is, so every command unwinds: its temporary files and locks go,
+    and it exits 130 (the long commands say first what they kept).
+    """
+    import signal
+
+    def terminate(signum: int, frame: Any) -> None:
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, terminate)
     try:
         code = app(standalone_mode=False)
     except typer.Abort:
         typer.echo("crowdlens: aborted", err=True)
         sys.exit(1)
     except Exception as exc:  # Click's usage errors carry exit_code and format_message
+        if _is_interrupt(exc):  # an interrupt inside a numba kernel comes out as a SystemError
+            sys.exit(130)
         if hasattr(exc, "exit_code") and hasattr(exc, "format_message"):
             # Typer validates choices with pydantic, whose message for them starts "Value error, ".
             message = " ".join(exc.format_message().split()).replace(": Value error, ", ": ")

@@ -8,6 +8,7 @@ import faulthandler
 import json
 import os
 import re
+import signal
 import subprocess
 import sys
 import time
@@ -433,8 +434,25 @@ def test_the_losing_one_of_two_concurrent_evaluations_says_so_and_keeps_the_winn
     assert [p.name for p in tmp_path.iterdir()] == ["cell"]  # no staging left behind
 
 
+def test_sigterm_unwinds_every_command_like_ctrl_c(tmp_path):
+    # timeout, a batch scheduler's time limit and docker stop send SIGTERM; evaluate used to die at once on it,
+    # leaving its staging directory and its lock behind.
+    from crowdlens.locks import path_lock
+
+    out = tmp_path / "e"
+    cmd = [sys.executable, str(ROOT / "cli.py"), "evaluate", "--method", "force", "--episodes", "3000", "--out", str(out)]
+    proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True, cwd=ROOT)
+    deadline = time.monotonic() + 60
+    while not path_lock(out).exists() and time.monotonic() < deadline:  # the run has started its work
+        time.sleep(0.05)
+    time.sleep(0.5)
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130 and "Traceback" not in err, err
+    assert list(tmp_path.iterdir()) == []  # no run directory, staging or lock
+
+
 def test_ctrl_c_in_train_says_how_to_resume_and_the_resumed_run_equals_an_uninterrupted_one(files, tmp_path):
-    import signal
     import time
 
     import torch
