@@ -1337,24 +1337,17 @@ def main() -> None:
     KeyboardInterrupt, as Ctrl-C is, so every command unwinds: its temporary files and locks go,
     and it exits 130 (the long commands say first what they kept).
     """
-    import signal
-
-    def terminate(signum: int, frame: Any) -> None:
-        raise KeyboardInterrupt
-
-    signal.signal(signal.SIGTERM, terminate)
-    try:
-        code = app(standalone_mode=False)
-    except typer.Abort:
-        typer.echo("crowdlens: aborted", err=True)
-        sys.exit(1)
-    except Exception as exc:  # Click's usage errors carry exit_code and format_message
-        if _is_interrupt(exc):  # an interrupt inside a numba kernel comes out as a SystemError
-            sys.exit(130)
-        if hasattr(exc, "exit_code") and hasattr(exc, "format_message"):
-            # Typer validates choices with pydantic, whose message for them starts "Value error, ".
-            message = " ".join(exc.format_message().split()).replace(": Value error, ", ": ")
-            typer.echo(f"crowdlens: error: {message}", err=True)
-            sys.exit(exc.exit_code)
-        raise
+    with _on_interrupt(lambda: sys.exit(130)):  # also an interrupt numba re-raised as a SystemError
+        try:
+            code = app(standalone_mode=False)
+        except typer.Abort:
+            typer.echo("crowdlens: aborted", err=True)
+            sys.exit(1)
+        except Exception as exc:  # Click's usage errors carry exit_code and format_message
+            if hasattr(exc, "exit_code") and hasattr(exc, "format_message"):
+                # Typer validates choices with pydantic, whose message for them starts "Value error, ".
+                message = " ".join(exc.format_message().split()).replace(": Value error, ", ": ")
+                typer.echo(f"crowdlens: error: {message}", err=True)
+                sys.exit(exc.exit_code)
+            raise
     sys.exit(code if isinstance(code, int) else 0)
