@@ -234,15 +234,31 @@ def _is_interrupt(exc: BaseException | None) -> bool:
     return False
 
 
+def _raise_interrupt(signum: int, frame: Any) -> None:
+    """The SIGINT and SIGTERM handler: raise KeyboardInterrupt where the main thread is, unless that is in llvmlite.
+
+    An exception raised in one of llvmlite's ctypes callbacks (numba compiling or loading a cached
+    kernel) is dropped by ctypes and LLVM then crashes: measured, a SIGTERM 0.5 s into an
+    ``evaluate`` ended it with a segfault (exit -11) and left its lock. There the signal is sent
+    again 50 ms later, until the main thread is back in Python.
+    """
+    import os
+    import threading
+
+    while frame is not None:
+        if "llvmlite" in frame.f_code.co_filename:
+            threading.Timer(0.05, os.kill, (os.getpid(), signum)).start()
+            return
+        frame = frame.f_back
+    raise KeyboardInterrupt
+
+
 @contextmanager
 def _on_interrupt(handle: Callable[[], NoReturn]) -> Iterator[None]:
-    """Run a block with SIGTERM raised as KeyboardInterrupt; on either, ``handle()`` ends the command."""
+    """Run a block with Ctrl-C and SIGTERM raised as KeyboardInterrupt (:func:`_raise_interrupt`); either ends it with ``handle()``."""
     import signal
 
-    def terminate(signum: int, frame: Any) -> None:
-        raise KeyboardInterrupt
-
-    previous = signal.signal(signal.SIGTERM, terminate)
+    previous = {signum: signal.signal(signum, _raise_interrupt) for signum in (signal.SIGINT, signal.SIGTERM)}
     interrupted = False
     try:
         yield
@@ -251,7 +267,8 @@ def _on_interrupt(handle: Callable[[], NoReturn]) -> Iterator[None]:
             raise
         interrupted = True
     finally:
-        signal.signal(signal.SIGTERM, previous)
+        for signum, handler in previous.items():
+            signal.signal(signum, handler)
     if interrupted:
         handle()  # outside the except block: the interrupt is not chained to what it raises
 

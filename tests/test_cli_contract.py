@@ -439,17 +439,19 @@ def test_sigterm_unwinds_every_command_like_ctrl_c(tmp_path):
     # leaving its staging directory and its lock behind.
     from crowdlens.locks import path_lock
 
-    out = tmp_path / "e"
+    # A cold numba cache: the signal lands while the kernels compile, where an exception raised in one of llvmlite's
+    # callbacks was dropped (the run went on to the end) or crashed the process (exit -11).
+    out, env = tmp_path / "e", {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path / "numba")}
     cmd = [sys.executable, str(ROOT / "cli.py"), "evaluate", "--method", "force", "--episodes", "3000", "--out", str(out)]
-    proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True, cwd=ROOT)
+    proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True, cwd=ROOT, env=env)
     deadline = time.monotonic() + 60
     while not path_lock(out).exists() and time.monotonic() < deadline:  # the run has started its work
-        time.sleep(0.05)
-    time.sleep(0.5)
+        time.sleep(0.02)
+    time.sleep(0.1)
     proc.send_signal(signal.SIGTERM)
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == 130 and "Traceback" not in err, err
-    assert list(tmp_path.iterdir()) == []  # no run directory, staging or lock
+    assert [p.name for p in tmp_path.iterdir()] == ["numba"]  # no run directory, staging or lock
 
 
 def test_ctrl_c_in_train_says_how_to_resume_and_the_resumed_run_equals_an_uninterrupted_one(files, tmp_path):
