@@ -215,7 +215,6 @@ def write_calibration(result: Calibration, cfg: CalibrateConfig, scores: NDArray
             },
         },
     )
-    out.parent.mkdir(parents=True, exist_ok=True)
     atomic_write_bytes(out, (json.dumps(manifest, indent=2, sort_keys=True, allow_nan=True) + "\n").encode())
 
 
