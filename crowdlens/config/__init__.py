@@ -37,7 +37,17 @@ from crowdlens.config.eval import (
     SimulateConfig,
 )
 from crowdlens.config.pipeline import PROTOCOLS, PipelineConfig, quickstart_config
-from crowdlens.config.sim import PRESETS, SCENARIOS, OrcaParams, Scenario, SimConfig, SocialForceParams, is_scenario, sim_config
+from crowdlens.config.sim import (
+    PRESETS,
+    SCENARIOS,
+    OrcaParams,
+    Scenario,
+    SimConfig,
+    SocialForceParams,
+    is_scenario,
+    sim_config,
+    sim_differences,
+)
 from crowdlens.config.train import ENCODER_KINDS, CQLConfig, EncoderKind, FlowConfig, LDMConfig, TrainSettings
 
 __all__ = [
@@ -79,6 +89,7 @@ __all__ = [
     "parse_assignments",
     "quickstart_config",
     "sim_config",
+    "sim_differences",
     "to_dict",
     "to_json",
 ]

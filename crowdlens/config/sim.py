@@ -10,7 +10,7 @@ import typing
 from dataclasses import dataclass, field
 from typing import Any, Literal, TypeGuard
 
-from crowdlens.config.core import override
+from crowdlens.config.core import override, to_dict
 from crowdlens.errors import CrowdlensError
 
 Scenario = Literal["circle", "street", "static"]
@@ -183,3 +183,26 @@ def sim_config(preset: str = "paper", **overrides: Any) -> SimConfig:
     if preset not in PRESETS:
         raise CrowdlensError(f"unknown preset {preset!r}; choose one of {', '.join(PRESETS)}")
     return override(override(SimConfig(), PRESETS[preset]), overrides)
+
+
+def sim_differences(recorded: typing.Mapping[str, Any], sim: SimConfig) -> dict[str, tuple[Any, Any]]:
+    """Where a recorded simulator config (``to_dict`` form: a dataset's, a checkpoint's) differs from ``sim``.
+
+    Returns:
+        field name (``orca.time_horizon`` for a nested one) → (recorded value, ``sim``'s value),
+        in ``SimConfig``'s field order. A field only one side has (a file of another crowdlens
+        version) is not compared.
+    """
+    differences: dict[str, tuple[Any, Any]] = {}
+
+    def compare(old: typing.Mapping[str, Any], new: typing.Mapping[str, Any], prefix: str) -> None:
+        for name, value in new.items():
+            if name not in old:
+                continue
+            if isinstance(value, dict) and isinstance(old[name], typing.Mapping):
+                compare(old[name], value, f"{prefix}{name}.")
+            elif old[name] != value:
+                differences[prefix + name] = (old[name], value)
+
+    compare(recorded, to_dict(sim), "")
+    return differences

@@ -104,11 +104,27 @@ class LoadedDataset:
         """file name → sha256, for ``crowdlens.provenance.build_manifest(inputs=...)``."""
         return dataset_inputs(self.files)
 
+    @property
+    def environments(self) -> dict[str, dict[str, Any]]:
+        """file name → the simulator config (``SimConfig`` as a dict) its episodes were generated in,
+        under the names of :attr:`inputs`: what checkpoints record as their training environments."""
+        return dataset_environments(self.files)
+
+
+def _input_names(files: Sequence[DatasetInfo]) -> list[str]:
+    """Each file's name as an input (the full path when two files share a name)."""
+    names = [f.path.name for f in files]
+    return [f.path.name if names.count(f.path.name) == 1 else str(f.path) for f in files]
+
 
 def dataset_inputs(files: Sequence[DatasetInfo]) -> dict[str, str]:
     """file name → sha256 of each file (the full path when two files share a name)."""
-    names = [f.path.name for f in files]
-    return {(f.path.name if names.count(f.path.name) == 1 else str(f.path)): f.file_sha256 for f in files}
+    return {name: f.file_sha256 for name, f in zip(_input_names(files), files, strict=True)}
+
+
+def dataset_environments(files: Sequence[DatasetInfo]) -> dict[str, dict[str, Any]]:
+    """file name → the simulator config of each file (named as by :func:`dataset_inputs`)."""
+    return {name: dict(f.config["sim"]) for name, f in zip(_input_names(files), files, strict=True)}
 
 
 def expand_paths(paths: PathsLike) -> list[Path]:

@@ -22,7 +22,7 @@ import numpy as np
 import polars as pl
 
 from crowdlens import __version__
-from crowdlens.config import DEFAULT_EVAL_SEED, EvalConfig, RecordMode, config_hash, to_dict
+from crowdlens.config import DEFAULT_EVAL_SEED, EvalConfig, RecordMode, SimConfig, config_hash, sim_differences, to_dict
 from crowdlens.errors import CrowdlensError
 from crowdlens.eval.methods import CheckpointPaths, MethodSpec, Models, load_models
 from crowdlens.eval.metrics import (
@@ -41,6 +41,7 @@ from crowdlens.locks import owned_path
 from crowdlens.provenance import build_manifest, file_sha256, staged_directory
 from crowdlens.seeding import episode_seeds
 from crowdlens.sim.observe import position, radius
+from crowdlens.train.header import read_description
 from crowdlens.train.resources import torch_threads
 from crowdlens.viz.blueprints import save_blueprint
 from crowdlens.viz.rerun_log import write_episode_recording
@@ -79,6 +80,65 @@ def check_trained_on(first: int, episodes: int, name: str, description: Mapping[
                 f"test seeds {first}..{last - 1} overlap the training episodes {start}..{int(stop) - 1} of "
                 f"{name}; choose another --seed (e.g. {DEFAULT_EVAL_SEED})"
             )
+
+
+def environment_notes(
+    sim: SimConfig, descriptions: Sequence[tuple[str, Mapping[str, Any]]], known: Mapping[str, Mapping[str, Any]]
+) -> list[str]:
+    """Say which checkpoints were trained in an environment other than ``sim``, and how it differed.
+
+    Args:
+        sim: the environment about to be evaluated.
+        descriptions: (checkpoint name, its JSON description) of each model the method uses.
+        known: dataset sha256 → its simulator config, for checkpoints written before crowdlens
+            recorded their training environment (``crowdlens.shipped.shipped_dataset_environments``).
+
+    Returns:
+        One sentence per distinct difference (the checkpoints that share it named together); none
+        when every checkpoint was trained in ``sim`` or records no environment it can be compared by.
+    """
+    grouped: dict[str, list[str]] = {}
+    for name, description in descriptions:
+        recorded = _training_environments(description, known)
+        differences = {dataset: sim_differences(env, sim) for dataset, env in recorded.items()}
+        if not differences or not all(differences.values()):
+            continue
+        dataset = min(differences, key=lambda key: len(differences[key]))  # the closest training environment
+        fields = ", ".join(f"{field} ({old!r} there, {new!r} here)" for field, (old, new) in differences[dataset].items())
+        where = dataset if len(recorded) == 1 else f"{dataset} (the closest of its {len(recorded)} training datasets)"
+        grouped.setdefault(f"in another environment than this one: {where} differs in {fields}", []).append(name)
+    return [f"{' and '.join(names)} {'was' if len(names) == 1 else 'were'} trained {text}" for text, names in grouped.items()]
+
+
+def _training_environments(description: Mapping[str, Any], known: Mapping[str, Mapping[str, Any]]) -> dict[str, Mapping[str, Any]]:
+    """Dataset name → simulator config a checkpoint's JSON description records, else those ``known``
+    by its datasets' hashes; empty when neither says (or the description is malformed: loading the
+    checkpoint reports that)."""
+    recorded = description.get("dataset_environments")
+    if isinstance(recorded, dict) and recorded and all(isinstance(env, dict) for env in recorded.values()):
+        return {str(dataset): env for dataset, env in recorded.items()}
+    datasets = description.get("datasets")
+    if not isinstance(datasets, dict):
+        return {}
+    return {str(dataset): known[sha] for dataset, sha in datasets.items() if isinstance(sha, str) and sha in known}
+
+
+def checkpoint_environment_notes(sim: SimConfig, files: Sequence[tuple[str, Path]], known: Mapping[str, Mapping[str, Any]]) -> list[str]:
+    """:func:`environment_notes` of checkpoint files given as (kind, path), read from their headers
+    alone (an unreadable file is skipped: loading it reports what is wrong). Each is named by its
+    file name, or by its path where two share a name."""
+    found = [read_description(path, kind) for kind, path in files]
+    readable = [entry for entry in found if entry is not None]
+    names = [file.name for file, _ in readable]
+    return environment_notes(
+        sim, [(file.name if names.count(file.name) == 1 else str(file), description) for file, description in readable], known
+    )
+
+
+def given_checkpoints(paths: CheckpointPaths) -> list[tuple[str, Path]]:
+    """(kind, path) of each checkpoint given."""
+    given = {"policy": paths.policy, "ldm": paths.ldm, "ensemble": paths.ensemble}
+    return [(kind, path) for kind, path in given.items() if path is not None]
 
 
 def check_calibration_overlap(first: int, episodes: int, calibration: Path) -> None:

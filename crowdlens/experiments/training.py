@@ -56,6 +56,7 @@ class TrainJob:
         dataset = load_dataset(list(self.datasets))
         kw: dict[str, Any] = {
             "dataset_hashes": dataset.inputs,
+            "dataset_environments": dataset.environments,
             "resume": True,
             "progress": False,
             "threads": self.settings.threads,

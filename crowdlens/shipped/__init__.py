@@ -85,3 +85,18 @@ def shipped_models() -> ShippedModels:
         raise CrowdlensError("this installation ships no models; pass the checkpoints (--policy, --ldm, --ensemble)") from None
     except (OSError, ValueError, KeyError, TypeError) as exc:
         raise CrowdlensError(f"the shipped manifest {path} is damaged ({exc}); reinstall crowdlens") from None
+
+
+def shipped_dataset_environments() -> dict[str, dict[str, Any]]:
+    """sha256 of the shipped models' dataset → its simulator config (``SimConfig`` as a dict), when the
+    manifest records it; empty for an installation without shipped models.
+
+    Checkpoints written before crowdlens recorded their training environment name their dataset
+    only by hash: for this one dataset the environment is still known.
+    """
+    try:
+        dataset = shipped_models().dataset
+    except CrowdlensError:
+        return {}
+    sim = dataset.get("sim")
+    return {str(dataset["sha256"]): dict(sim)} if isinstance(sim, dict) and "sha256" in dataset else {}

@@ -16,6 +16,7 @@ import shutil
 from pathlib import Path
 
 from crowdlens import __version__
+from crowdlens.data.loader import read_info
 from crowdlens.provenance import atomic_write_bytes, file_sha256
 from crowdlens.shipped import MANIFEST, MAX_SHIPPED_BYTES, shipped_dir
 
@@ -49,7 +50,12 @@ def main() -> None:
         raise SystemExit(f"the shipped files take {total} bytes, over the {MAX_SHIPPED_BYTES} budget")
     manifest = {
         "crowdlens_version": __version__,
-        "dataset": {"name": args.dataset.name, "sha256": file_sha256(args.dataset), "command": args.dataset_command},
+        "dataset": {
+            "name": args.dataset.name,
+            "sha256": file_sha256(args.dataset),
+            "command": args.dataset_command,
+            "sim": read_info(args.dataset).config["sim"],  # the training environment, for checkpoints that predate recording it
+        },
         "files": entries,
     }
     atomic_write_bytes(target / MANIFEST, (json.dumps(manifest, indent=2, sort_keys=True) + "\n").encode())

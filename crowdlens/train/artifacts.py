@@ -118,6 +118,9 @@ class CheckpointMeta:
         datasets: dataset file name → sha256.
         dataset_episode_seeds: the training episodes' seeds as merged half-open ranges, so an
             evaluation can refuse test seeds the model was trained on.
+        dataset_environments: dataset file name → the simulator config (``SimConfig`` as a dict)
+            its episodes were generated in, so an evaluation can say when it runs elsewhere;
+            empty in checkpoints written before crowdlens recorded it.
         parents: role (``policy``, ``flow``) → the parent checkpoint.
         final_metrics: diagnostics at the end of training.
         manifest: the run's provenance (``crowdlens.provenance.build_manifest``).
@@ -138,6 +141,7 @@ class CheckpointMeta:
     steps: int
     datasets: Mapping[str, str]
     dataset_episode_seeds: tuple[tuple[int, int], ...]
+    dataset_environments: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
     parents: Mapping[str, Parent] = field(default_factory=dict)
     final_metrics: Mapping[str, float] = field(default_factory=dict)
     manifest: Mapping[str, Any] = field(default_factory=dict)
@@ -178,6 +182,7 @@ class CheckpointMeta:
                 steps=int(data["steps"]),
                 datasets={str(k): str(v) for k, v in data["datasets"].items()},
                 dataset_episode_seeds=tuple((int(a), int(b)) for a, b in data["dataset_episode_seeds"]),
+                dataset_environments={str(k): dict(v) for k, v in data.get("dataset_environments", {}).items()},
                 parents={str(role): Parent(**p) for role, p in data.get("parents", {}).items()},
                 final_metrics={str(k): float(v) for k, v in data.get("final_metrics", {}).items()},
                 manifest=dict(data.get("manifest", {})),

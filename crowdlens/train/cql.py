@@ -26,7 +26,7 @@ import dataclasses
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 import torch
@@ -325,6 +325,7 @@ def train_policy(
     seed: int,
     out_dir: str | Path,
     dataset_hashes: Mapping[str, str],
+    dataset_environments: Mapping[str, Mapping[str, Any]] | None = None,
     resume: bool = False,
     progress: bool = True,
     sinks: Sequence[MetricSink] = (),
@@ -339,6 +340,8 @@ def train_policy(
         seed: root seed (initialisation and batches derive from it).
         out_dir: run directory (created).
         dataset_hashes: dataset file name → sha256, recorded in the checkpoint.
+        dataset_environments: dataset file name → its simulator config (``LoadedDataset.environments``),
+            recorded in the checkpoint.
         resume: continue from the saved state if present (same config, seed and data).
         progress: show a progress bar on stderr.
         sinks: extra metric sinks (the parquet and rerun sinks are always attached).
@@ -353,6 +356,7 @@ def train_policy(
         config=cfg,
         seed=seed,
         datasets=dataset_hashes,
+        dataset_environments=dataset_environments,
         resume=resume,
         progress=progress,
         sinks=sinks,
@@ -382,6 +386,7 @@ def train_ensemble(
     members: int,
     out_dir: str | Path,
     dataset_hashes: Mapping[str, str],
+    dataset_environments: Mapping[str, Mapping[str, Any]] | None = None,
     first_member: str | Path | None = None,
     resume: bool = False,
     progress: bool = True,
@@ -418,6 +423,7 @@ def train_ensemble(
         config=cfg,
         seed=seed,
         datasets=dataset_hashes,
+        dataset_environments=dataset_environments,
         parents={} if reused is None else {"member0": parent_of(reused.checkpoint)},
         resume=resume,
         progress=progress,

@@ -27,6 +27,7 @@ import copy
 import math
 from collections.abc import Mapping, Sequence
 from pathlib import Path
+from typing import Any
 
 import torch
 from torch import Tensor
@@ -190,6 +191,7 @@ def train_flow(
     seed: int,
     out_dir: str | Path,
     dataset_hashes: Mapping[str, str],
+    dataset_environments: Mapping[str, Mapping[str, Any]] | None = None,
     resume: bool = False,
     progress: bool = True,
     sinks: Sequence[MetricSink] = (),
@@ -204,6 +206,8 @@ def train_flow(
         seed: root seed (split, initialisation, batches, jitter).
         out_dir: run directory.
         dataset_hashes: dataset file name → sha256.
+        dataset_environments: dataset file name → its simulator config (``LoadedDataset.environments``),
+            recorded in the checkpoint.
         resume: continue from the saved state if present.
         progress: progress bar on stderr.
         sinks: extra metric sinks.
@@ -219,6 +223,7 @@ def train_flow(
         config=cfg,
         seed=seed,
         datasets=dataset_hashes,
+        dataset_environments=dataset_environments,
         parents={"policy": parent_of(policy.checkpoint)},
         resume=resume,
         progress=progress,

@@ -28,7 +28,7 @@ import copy
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import torch
 from torch import Tensor
@@ -298,6 +298,7 @@ def train_ldm(
     seed: int,
     out_dir: str | Path,
     dataset_hashes: Mapping[str, str],
+    dataset_environments: Mapping[str, Mapping[str, Any]] | None = None,
     resume: bool = False,
     progress: bool = True,
     sinks: Sequence[MetricSink] = (),
@@ -319,6 +320,8 @@ def train_ldm(
         seed: root seed.
         out_dir: run directory.
         dataset_hashes: dataset file name → sha256.
+        dataset_environments: dataset file name → its simulator config (``LoadedDataset.environments``),
+            recorded in the checkpoint.
         resume: continue from the saved state if present.
         progress: progress bar on stderr.
         sinks: extra metric sinks.
@@ -336,6 +339,7 @@ def train_ldm(
         config=cfg,
         seed=seed,
         datasets=dataset_hashes,
+        dataset_environments=dataset_environments,
         parents={"policy": parent_of(policy.checkpoint), "flow": parent_of(flow.checkpoint)},
         resume=resume,
         progress=progress,

@@ -222,6 +222,7 @@ class TrainingRun:
         config: the resolved training config.
         seed: the training seed (for an ensemble, its first member's).
         datasets: dataset file name → sha256.
+        dataset_environments: dataset file name → its simulator config (recorded in the checkpoint).
         parents: role → parent checkpoint.
         resume: continue from the saved state if there is one.
         progress: show a progress bar on stderr.
@@ -239,6 +240,7 @@ class TrainingRun:
         config: Any,
         seed: int,
         datasets: Mapping[str, str],
+        dataset_environments: Mapping[str, Mapping[str, Any]] | None = None,
         parents: Mapping[str, Parent] | None = None,
         resume: bool = False,
         progress: bool = True,
@@ -252,6 +254,7 @@ class TrainingRun:
         self.config = config
         self.seed = seed
         self.datasets = dict(datasets)
+        self.dataset_environments = {name: dict(sim) for name, sim in (dataset_environments or {}).items()}
         self.parents = dict(parents or {})
         self.resume = resume
         self.progress = progress
@@ -372,6 +375,7 @@ class TrainingRun:
             config_hash=config_hash(self.config),
             seed=self.seed,
             datasets=self.datasets,
+            dataset_environments=self.dataset_environments,
             parents=self.parents,
             manifest=self.manifest,
             **fields,
