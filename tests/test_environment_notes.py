@@ -50,49 +50,20 @@ def test_a_trained_checkpoint_records_its_datasets_environment(trained):
     assert meta.dataset_environments["street3.mcap"]["scenario"] == "street"
 
 
-def test_evaluate_notes_another_environment_and_stays_quiet_in_the_training_one(trained):
-    policy = str(trained["policy"])
-    elsewhere = runner.invoke(
-        app,
-        [
-            "evaluate",
-            "--method",
-            "cql",
-            "--policy",
-            policy,
-            "--scenario",
-            "circle",
-            "--humans",
-            "3",
-            *EVAL,
-            "--out",
-            str(trained["root"] / "e1"),
-        ],
+def _evaluate_cql(policy, scenario, out):
+    result = runner.invoke(
+        app, ["evaluate", "--method", "cql", "--policy", str(policy), "--scenario", scenario, "--humans", "3", *EVAL, "--out", str(out)]
     )
-    assert elsewhere.exit_code == 0, elsewhere.output
-    notes = [line for line in elsewhere.stderr.splitlines() if NOTE in line]
-    assert notes == [
+    assert result.exit_code == 0, result.output
+    return [line for line in result.stderr.splitlines() if NOTE in line]
+
+
+def test_evaluate_notes_another_environment_and_stays_quiet_in_the_training_one(trained):
+    assert _evaluate_cql(trained["policy"], "circle", trained["root"] / "e1") == [
         "crowdlens: note: policy.safetensors was trained in another environment than this one: "
         "street3.mcap differs in scenario ('street' there, 'circle' here)"
-    ], elsewhere.stderr
-    same = runner.invoke(
-        app,
-        [
-            "evaluate",
-            "--method",
-            "cql",
-            "--policy",
-            policy,
-            "--scenario",
-            "street",
-            "--humans",
-            "3",
-            *EVAL,
-            "--out",
-            str(trained["root"] / "e2"),
-        ],
-    )
-    assert same.exit_code == 0 and NOTE not in same.stderr, same.output
+    ]
+    assert _evaluate_cql(trained["policy"], "street", trained["root"] / "e2") == []
 
 
 def test_calibrate_and_detectors_note_it_before_any_work(trained):
