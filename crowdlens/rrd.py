@@ -11,6 +11,8 @@ failures are ordinary ``OSError`` s naming the file.
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -24,24 +26,41 @@ FLUSH_TIMEOUT_S = 60.0
 """How long encoding a recording's last messages may take (seconds); it takes milliseconds."""
 
 
+@contextmanager
 def memory_recording(
     application_id: str, recording_id: str, *, blueprint: rrb.Blueprint | None = None, send_properties: bool = True
-) -> tuple[rr.RecordingStream, rr.BinaryStream]:
-    """A recording stream whose encoded bytes collect in memory, with ``blueprint`` as its default (if given)."""
+) -> Iterator[tuple[rr.RecordingStream, rr.BinaryStream]]:
+    """A recording stream whose encoded bytes collect in memory, with ``blueprint`` as its default (if given).
+
+    The block logs to it and ends with :func:`write_rrd`. If the block fails (an interrupt, an error
+    while logging) the recording is discarded quietly: a stream dropped with bytes unread makes
+    Rerun print "Dropping data in BinaryStreamStorage" on stderr, after crowdlens' own one line.
+    """
     import rerun as rr
 
     rec = rr.RecordingStream(application_id, recording_id=recording_id, send_properties=send_properties)
     stream = rr.binary_stream(recording=rec)
-    if blueprint is not None:
-        rec.send_blueprint(blueprint, make_active=False, make_default=True)
-    return rec, stream
+    try:
+        if blueprint is not None:
+            rec.send_blueprint(blueprint, make_active=False, make_default=True)
+        yield rec, stream
+    except BaseException:
+        _read_to_end(rec, stream)
+        raise
+
+
+def _read_to_end(rec: rr.RecordingStream, stream: rr.BinaryStream) -> bytes:
+    """Close ``rec`` and return every byte it encoded into ``stream``."""
+    data = stream.read(flush=True, flush_timeout_sec=FLUSH_TIMEOUT_S) or b""
+    rec.disconnect()
+    return data + (stream.read(flush=False) or b"")  # whatever closing the stream added
 
 
 def write_rrd(rec: rr.RecordingStream, stream: rr.BinaryStream, path: str | Path, *, private_directory: bool = False) -> Path:
     """End ``rec`` and write everything it logged to ``path`` as one ``.rrd`` file, atomically.
 
     Args:
-        rec, stream: from :func:`memory_recording`; ``rec`` is closed and takes no more data.
+        rec, stream: from :func:`memory_recording` (inside its block); ``rec`` is closed and takes no more data.
         path: the file; its directory is created.
         private_directory: see :func:`crowdlens.provenance.atomic_path`.
 
@@ -50,9 +69,7 @@ def write_rrd(rec: rr.RecordingStream, stream: rr.BinaryStream, path: str | Path
     Raises:
         OSError: the file could not be written (a full disk …); nothing is left at ``path``.
     """
-    data = stream.read(flush=True, flush_timeout_sec=FLUSH_TIMEOUT_S) or b""
-    rec.disconnect()
-    data += stream.read(flush=False) or b""  # whatever closing the stream added
+    data = _read_to_end(rec, stream)
     final = Path(path)
     atomic_write_bytes(final, data, private_directory=private_directory)
     release_recordings()

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import gc
 import shutil
 import subprocess
 import sys
@@ -13,6 +14,7 @@ import pytest
 import rerun as rr
 from fakes import file_size_limit, rule_episodes
 
+from crowdlens import rrd
 from crowdlens.config import SimConfig
 from crowdlens.eval import metrics
 from crowdlens.eval.records import Controller, EvalEpisode
@@ -152,12 +154,17 @@ def test_recording_of_novelty_and_rule_based_episodes(tmp_path, episodes):
     assert rule.events.height == 1  # only the outcome line
 
 
-def test_failed_write_leaves_no_file(tmp_path, episodes):
+def test_failed_write_leaves_no_file(tmp_path, episodes, capfd):
     ep = episodes["ldm"]
     broken = EvalEpisode(**{**{f: getattr(ep, f) for f in EvalEpisode.__slots__}, "controller": ep.controller + 5})
     with pytest.raises(IndexError):
         rerun_log.write_episode_recording(broken, tmp_path / "x.rrd", recording_id="x")
     assert list(tmp_path.iterdir()) == []
+    # ... and says nothing more: the half-logged recording is discarded, not dropped with its bytes
+    # unread (Rerun then warns "Dropping data in BinaryStreamStorage", as an interrupted evaluate did)
+    gc.collect()
+    rrd.release_recordings()
+    assert "Dropping data" not in capfd.readouterr().err
     # A write that fails (a full disk, here a file-size limit) is an OSError naming the file, at once:
     # Rerun's own file sink blocked for good in its last flush.
     for path, write_file in (

@@ -86,15 +86,15 @@ class RerunSink:
     def close(self) -> None:
         import rerun as rr  # heavy import, only when a recording is written
 
-        rec, stream = memory_recording("crowdlens", self.recording_id)
-        for name in sorted(self._series):
-            points = self._series[name]
-            rec.send_columns(
-                name,
-                indexes=[rr.TimeColumn("step", sequence=[p[0] for p in points])],
-                columns=rr.Scalars.columns(scalars=[p[1] for p in points]),
-            )
-        write_rrd(rec, stream, self.path)
+        with memory_recording("crowdlens", self.recording_id) as (rec, stream):
+            for name in sorted(self._series):
+                points = self._series[name]
+                rec.send_columns(
+                    name,
+                    indexes=[rr.TimeColumn("step", sequence=[p[0] for p in points])],
+                    columns=rr.Scalars.columns(scalars=[p[1] for p in points]),
+                )
+            write_rrd(rec, stream, self.path)
 
 
 class TensorBoardSink:

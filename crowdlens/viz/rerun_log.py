@@ -149,14 +149,14 @@ def write_episode_recording(
     props = {**episode_properties(ep), **(properties or {})}
     # send_properties=False drops the automatic RecordingInfo with its wall-clock start time; the
     # name is sent explicitly below.
-    rec, stream = memory_recording(application_id, recording_id, blueprint=blueprint, send_properties=False)
-    rec.send_recording_name(f"{ep.method} {ep.record.scenario} s{ep.record.episode_seed}: {ep.record.outcome}")
-    rec.send_property("episode", rr.AnyValues(**{k: v for k, v in props.items() if v is not None}))
-    _log_scene(rec, ep)
-    _log_metrics(rec, ep)
-    _log_events(rec, ep)
-    _log_step_info(rec, ep)
-    return write_rrd(rec, stream, final, private_directory=private_directory)
+    with memory_recording(application_id, recording_id, blueprint=blueprint, send_properties=False) as (rec, stream):
+        rec.send_recording_name(f"{ep.method} {ep.record.scenario} s{ep.record.episode_seed}: {ep.record.outcome}")
+        rec.send_property("episode", rr.AnyValues(**{k: v for k, v in props.items() if v is not None}))
+        _log_scene(rec, ep)
+        _log_metrics(rec, ep)
+        _log_events(rec, ep)
+        _log_step_info(rec, ep)
+        return write_rrd(rec, stream, final, private_directory=private_directory)
 
 
 def _times(steps: NDArray[np.int64], dt: float) -> list[rr.TimeColumn]:
