@@ -572,7 +572,6 @@ def evaluate(
     from crowdlens.eval.methods import method_class, method_spec
     from crowdlens.eval.metrics import format_summary, summary_records
     from crowdlens.experiments.evaluate import evaluate as run_evaluation
-    from crowdlens.experiments.evaluate import given_checkpoints
 
     thresholds = {"k": k, "delta": delta, "novelty_threshold": novelty, "novelty_quantile": novelty_quantile}
     calibration_file = _calibration_path(calibration, method.value) if calibration is not None else None
@@ -584,7 +583,7 @@ def evaluate(
     cfg = _eval_config(
         _sim(preset, scenario, humans, robot_visible, human_quantization), episodes, seed, record, steps, latents, ct_samples
     )
-    _note_environments(cfg.sim, given_checkpoints(paths))
+    _note_environments(cfg.sim, paths.files())
     with progress_bar(f"evaluate {spec.name} on {cfg.sim.scenario} × {cfg.sim.n_humans}", cfg.episodes) as advance:
         outcome = run_evaluation(spec, cfg, paths, out, on_episode_end=advance, calibration=calibration_file)
     if json_output:
@@ -751,8 +750,7 @@ def detectors(
     models = DetectorModels(
         policy=Path(policy), ldms=_model_names(ldm or []), flows=_model_names(flow or []), ensemble=Path(ensemble) if ensemble else None
     )
-    detectors = [("ldm", path) for path in models.ldms.values()] + [("flow", path) for path in models.flows.values()]
-    _note_environments(cfg.sim, [("policy", models.policy), *detectors, *([("ensemble", models.ensemble)] if models.ensemble else [])])
+    _note_environments(cfg.sim, models.files())
     with progress_bar(f"detectors on {cfg.sim.scenario} × {cfg.sim.n_humans}", cfg.episodes) as advance:
         outcome = benchmark_detectors(cfg, models, out, on_episode_end=advance)
     if json_output:
@@ -805,7 +803,6 @@ def calibrate(
     from crowdlens.eval.calibration import CalibrationTarget
     from crowdlens.eval.methods import method_spec
     from crowdlens.experiments.calibrate import calibrate as run_calibration
-    from crowdlens.experiments.evaluate import given_checkpoints
 
     targets = {"cr": target_cr, "rt": target_rt, "fallback_share": fallback_share}
     given = [(kind, value) for kind, value in targets.items() if value is not None]
@@ -819,7 +816,7 @@ def calibrate(
     spec = method_spec(method.value)
     steps = 1 if target.kind == "fallback_share" else cfg.iterations + 2
     paths = _paths(policy, ldm, ensemble, needs=spec.needs)
-    _note_environments(cfg.sim, given_checkpoints(paths))
+    _note_environments(cfg.sim, paths.files())
     with progress_bar(f"calibrate {spec.name} on {cfg.sim.scenario} × {cfg.sim.n_humans}", steps) as advance:
         result = run_calibration(spec, paths, target, cfg, out, on_point=lambda point: advance(1))
     if json_output:

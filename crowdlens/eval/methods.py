@@ -54,6 +54,11 @@ class CheckpointPaths:
     ldm: Path | None = None
     ensemble: Path | None = None
 
+    def files(self) -> list[tuple[str, Path]]:
+        """(kind, path) of each checkpoint given."""
+        given = {"policy": self.policy, "ldm": self.ldm, "ensemble": self.ensemble}
+        return [(kind, path) for kind, path in given.items() if path is not None]
+
 
 @dataclass(frozen=True, slots=True)
 class Models:

@@ -68,6 +68,11 @@ class DetectorModels:
     flows: Mapping[str, Path]
     ensemble: Path | None = None
 
+    def files(self) -> list[tuple[str, Path]]:
+        """(kind, path) of each checkpoint given."""
+        detectors = [("ldm", path) for path in self.ldms.values()] + [("flow", path) for path in self.flows.values()]
+        return [("policy", self.policy), *detectors, *([("ensemble", self.ensemble)] if self.ensemble is not None else [])]
+
 
 @dataclass(frozen=True, slots=True)
 class DetectorOutcome:

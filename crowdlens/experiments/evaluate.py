@@ -135,12 +135,6 @@ def checkpoint_environment_notes(sim: SimConfig, files: Sequence[tuple[str, Path
     )
 
 
-def given_checkpoints(paths: CheckpointPaths) -> list[tuple[str, Path]]:
-    """(kind, path) of each checkpoint given."""
-    given = {"policy": paths.policy, "ldm": paths.ldm, "ensemble": paths.ensemble}
-    return [(kind, path) for kind, path in given.items() if path is not None]
-
-
 def check_calibration_overlap(first: int, episodes: int, calibration: Path) -> None:
     """Refuse episode seeds ``first`` … ``first + episodes − 1`` that ``calibration`` chose its threshold on."""
     # Imported here: calibrate runs its episodes through this module.
