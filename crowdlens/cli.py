@@ -481,6 +481,8 @@ def _paths(policy: str | None, ldm: str | None, ensemble: str | None, *, needs: 
 
 def _note_environments(sim: Any, files: Sequence[tuple[str, Path]]) -> None:
     """One note per way the (kind, path) checkpoints' training environment differs from the one about to run."""
+    if not files:  # a rule-based method: no checkpoint, no shipped manifest to read
+        return
     from crowdlens.experiments.evaluate import checkpoint_environment_notes
     from crowdlens.shipped import shipped_dataset_environments
 
