@@ -4,7 +4,6 @@ parses, and messages that name only commands that exist."""
 from __future__ import annotations
 
 import ast
-import faulthandler
 import json
 import os
 import re
@@ -399,18 +398,15 @@ def test_a_failed_write_gives_one_line_leaves_nothing_and_never_hangs(monkeypatc
         "tables": ["evaluate", "--method", "force", "--episodes", "600", "--record", "none"],  # episodes.parquet
         "model": [*train, "--set", "log_every=1", "--set", "checkpoint_every=2"],  # the resume state and checkpoint
     }
-    faulthandler.dump_traceback_later(120, exit=True, file=sys.__stderr__)  # a hang ends the run (exit 1), not CI's timeout
-    try:
-        for name, args in cases.items():
-            out = tmp_path / name
-            with file_size_limit(10_000):
-                code, lines, _ = console(monkeypatch, capsys, *args, "--out", str(out))
-            errors = [line for line in lines if line.startswith("crowdlens: error:")]  # a training's progress line may stay
-            assert code == 2 and len(errors) == 1 and "File too large" in errors[0] and name in errors[0], (name, lines)
-            if name != "model":  # a training's resume state stays, to resume from
-                assert not out.exists() and not list(tmp_path.glob(f".{name}*")), name
-    finally:
-        faulthandler.cancel_dump_traceback_later()
+    # A hang ends the run with every thread's stack (faulthandler_timeout in pyproject.toml), not at CI's timeout.
+    for name, args in cases.items():
+        out = tmp_path / name
+        with file_size_limit(10_000):
+            code, lines, _ = console(monkeypatch, capsys, *args, "--out", str(out))
+        errors = [line for line in lines if line.startswith("crowdlens: error:")]  # a training's progress line may stay
+        assert code == 2 and len(errors) == 1 and "File too large" in errors[0] and name in errors[0], (name, lines)
+        if name != "model":  # a training's resume state stays, to resume from
+            assert not out.exists() and not list(tmp_path.glob(f".{name}*")), name
 
 
 def test_the_losing_one_of_two_concurrent_evaluations_says_so_and_keeps_the_winner(tmp_path):
