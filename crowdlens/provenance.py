@@ -195,8 +195,8 @@ def staged_directory(final_path: str | os.PathLike[str]) -> Iterator[Path]:
     """Yield a new temporary directory beside ``final_path`` to fill; the block moves it into place itself.
 
     If the block fails the directory is removed. A write that fails inside it (a full disk) is
-    re-raised as an ``OSError`` naming ``final_path``, the name the user gave, not the temporary
-    file's.
+    re-raised as an ``OSError`` naming the file's path under ``final_path`` (the name the user
+    gave, not the temporary directory's), or ``final_path`` itself when the error names no file.
     """
     final = Path(final_path)
     final.parent.mkdir(parents=True, exist_ok=True)
@@ -206,8 +206,11 @@ def staged_directory(final_path: str | os.PathLike[str]) -> Iterator[Path]:
         yield staging
     except OSError as exc:
         shutil.rmtree(staging, ignore_errors=True)
-        if exc.filename is None or str(exc.filename).startswith(str(staging)):
+        if exc.filename is None:
             raise OSError(exc.errno, exc.strerror, str(final)) from exc
+        failed = Path(os.fsdecode(exc.filename))
+        if failed.is_relative_to(staging):
+            raise OSError(exc.errno, exc.strerror, str(final / failed.relative_to(staging))) from exc
         raise
     except BaseException:
         shutil.rmtree(staging, ignore_errors=True)

@@ -393,18 +393,19 @@ def test_a_failed_write_gives_one_line_leaves_nothing_and_never_hangs(monkeypatc
     # A full disk fails a write the way a file-size limit does. Rerun's own file sink hung for good on it
     # (evaluate blocked in the recording's last flush), Polars, safetensors and torch raised their own errors.
     train = ["train", "policy", "--dataset", str(files["dataset"]), "--threads", "1", "--set", "n_steps=4", "--set", "batch_size=8"]
-    cases = {
-        "rec": ["evaluate", "--method", "force", "--episodes", "2"],  # the recordings
-        "tables": ["evaluate", "--method", "force", "--episodes", "600", "--record", "none"],  # episodes.parquet
-        "model": [*train, "--set", "log_every=1", "--set", "checkpoint_every=2"],  # the resume state and checkpoint
+    cases = {  # the command, and the start of the file it names: the one that failed, under the --out given
+        "rec": (["evaluate", "--method", "force", "--episodes", "2"], "rec/recordings/"),
+        "tables": (["evaluate", "--method", "force", "--episodes", "600", "--record", "none"], "tables/episodes.parquet"),
+        "model": ([*train, "--set", "log_every=1", "--set", "checkpoint_every=2"], "model/"),  # resume state or checkpoint
     }
     # A hang ends the run with every thread's stack (faulthandler_timeout in pyproject.toml), not at CI's timeout.
-    for name, args in cases.items():
+    for name, (args, failed) in cases.items():
         out = tmp_path / name
         with file_size_limit(10_000):
             code, lines, _ = console(monkeypatch, capsys, *args, "--out", str(out))
         errors = [line for line in lines if line.startswith("crowdlens: error:")]  # a training's progress line may stay
-        assert code == 2 and len(errors) == 1 and "File too large" in errors[0] and name in errors[0], (name, lines)
+        assert code == 2 and len(errors) == 1 and "File too large" in errors[0], (name, lines)
+        assert errors[0].startswith(f"crowdlens: error: {tmp_path / failed}"), (name, errors)
         if name != "model":  # a training's resume state stays, to resume from
             assert not out.exists() and not list(tmp_path.glob(f".{name}*")), name
 
