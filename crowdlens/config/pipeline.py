@@ -70,7 +70,7 @@ class PipelineConfig:
 
 
 def quickstart_config(*, tiny: bool = False) -> PipelineConfig:
-    """The quickstart: a small dataset and short training, ≤ 5 min on 2 cores (``tiny``: seconds, for tests)."""
+    """The quickstart: a small dataset and short training, 3–6 min on 2 cores by the hour (``tiny``: seconds, for tests)."""
     base = PipelineConfig()
     if tiny:
         ldm = replace(base.ldm, n_steps=40, warm_start_steps=10, log_every=10, checkpoint_every=20, batch_size=32)
