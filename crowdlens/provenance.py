@@ -208,8 +208,9 @@ def staged_directory(final_path: str | os.PathLike[str]) -> Iterator[Path]:
         shutil.rmtree(staging, ignore_errors=True)
         if exc.filename is None:
             raise OSError(exc.errno, exc.strerror, str(final)) from exc
-        failed = Path(os.fsdecode(exc.filename))
-        if failed.is_relative_to(staging):
+        # A file descriptor's error (os.stat(fd)) names its number, not a path: raised as it is.
+        failed = Path(os.fsdecode(exc.filename)) if isinstance(exc.filename, str | bytes | os.PathLike) else None
+        if failed is not None and failed.is_relative_to(staging):
             raise OSError(exc.errno, exc.strerror, str(final / failed.relative_to(staging))) from exc
         raise
     except BaseException:

@@ -230,6 +230,24 @@ def test_an_output_directory_gets_the_permissions_of_a_plain_mkdir(tmp_path):
     assert stat.S_IMODE((tmp_path / "run").stat().st_mode) == stat.S_IMODE((tmp_path / "plain").stat().st_mode)
 
 
+@pytest.mark.parametrize(
+    ("name_failed", "name_raised"),
+    [
+        (lambda staging, root: str(staging / "recordings" / "a.rrd"), lambda root: str(root / "run" / "recordings" / "a.rrd")),
+        (lambda staging, root: str(staging), lambda root: str(root / "run")),
+        (lambda staging, root: None, lambda root: str(root / "run")),
+        (lambda staging, root: str(root / "elsewhere"), lambda root: str(root / "elsewhere")),  # not ours: kept
+        (lambda staging, root: 7, lambda root: 7),  # a file descriptor's error (os.stat(fd)) names its number
+    ],
+    ids=["inside", "itself", "none", "outside", "descriptor"],
+)
+def test_a_failed_write_in_a_staged_directory_names_the_file_under_the_output(tmp_path, name_failed, name_raised):
+    # The staging directory's name means nothing to a user: a failed write names its file under the output.
+    with pytest.raises(OSError, match="No space left") as failed, staged_directory(tmp_path / "run") as staging:
+        raise OSError(28, "No space left on device", name_failed(staging, tmp_path))
+    assert failed.value.filename == name_raised(tmp_path) and not list(tmp_path.iterdir())
+
+
 def test_a_killed_generate_leaves_a_temporary_the_next_run_removes(tmp_path):
     out = tmp_path / "big.mcap"
     cmd = [sys.executable, str(ROOT / "cli.py"), "generate", "--episodes", "5000", "--batch-size", "250", "--out", str(out)]
