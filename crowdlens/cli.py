@@ -11,6 +11,7 @@ import contextlib
 import enum
 import functools
 import json
+import os
 import sys
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
@@ -96,6 +97,27 @@ def user_errors(func: F) -> F:
             raise typer.Exit(code=2) from None
 
     return wrapper  # type: ignore[return-value]
+
+
+def emit(text: str) -> None:
+    """Print a command's result on stdout.
+
+    A stdout that cannot take it (``> file`` on a full disk, a closed terminal) is a user error,
+    one line and exit code 2; the command's files are written by then. A reader that has gone
+    (``| head``) is left to Click, which ends quietly.
+    """
+    try:
+        typer.echo(text)
+    except BrokenPipeError:
+        raise
+    except OSError as exc:
+        # The unwritten text stays in stdout's buffer: point the descriptor at /dev/null so that
+        # the interpreter's last flush does not fail again ("Exception ignored", exit code 120).
+        with contextlib.suppress(OSError, ValueError, AttributeError):
+            devnull = os.open(os.devnull, os.O_WRONLY)
+            os.dup2(devnull, sys.stdout.fileno())
+            os.close(devnull)
+        raise CrowdlensError(f"cannot write the result to standard output: {exc.strerror or exc}") from None
 
 
 @contextmanager
@@ -194,9 +216,9 @@ def simulate(
     keys = ("episodes", "success_rate", "collision_rate", "timeout_rate", "nav_time_s", "min_separation_m")
     stats = {key: row[key] for key in keys}
     if json_output:
-        typer.echo(json.dumps(stats))
+        emit(json.dumps(stats))
         return
-    typer.echo(
+    emit(
         f"{stats['episodes']} episodes of {cfg.sim.scenario} with {cfg.sim.n_humans} humans, {cfg.policy} robot "
         f"(robot {'visible' if cfg.sim.robot_visible else 'invisible'}):\n"
         f"  success {stats['success_rate']:.3f}  collision {stats['collision_rate']:.3f}  timeout {stats['timeout_rate']:.3f}\n"
@@ -343,10 +365,10 @@ def generate(
     except OSError as exc:
         raise CrowdlensError(f"{path}: cannot write ({exc.strerror or exc})") from None
     if json_output:
-        typer.echo(json.dumps(report.to_dict()))
+        emit(json.dumps(report.to_dict()))
         return
     rates = "  ".join(f"{k} {v / report.episodes:.3f}" for k, v in report.outcomes.items())
-    typer.echo(
+    emit(
         f"wrote {report.path}: {report.episodes} episodes, {report.transitions} transitions, "
         f"{_mib(report.size_bytes)}\n  {rates}  mean length {report.mean_length:.1f} steps\n"
         f"  simulate {report.simulate_s:.2f} s, write {report.write_s:.2f} s; sha256 {report.file_sha256[:16]}"
@@ -368,9 +390,9 @@ def data_info(
 
     info = dataset_summary(file)
     if json_output:
-        typer.echo(json.dumps(info, sort_keys=True))
+        emit(json.dumps(info, sort_keys=True))
         return
-    typer.echo(format_dataset_info(info))
+    emit(format_dataset_info(info))
 
 
 @data_app.command("validate")
@@ -383,9 +405,9 @@ def data_validate(file: Annotated[str, typer.Argument(help="A crowdlens .mcap da
 
     report = validate_dataset(file)
     if json_output:
-        typer.echo(json.dumps({**dataclasses.asdict(report), "ok": True}))
+        emit(json.dumps({**dataclasses.asdict(report), "ok": True}))
         return
-    typer.echo(f"{report.path}: ok ({report.episodes} episodes, {report.transitions} transitions, content hash verified)")
+    emit(f"{report.path}: ok ({report.episodes} episodes, {report.transitions} transitions, content hash verified)")
 
 
 @data_app.command("export")
@@ -407,11 +429,11 @@ def data_export(
     kind = observation.value
     report = export(fmt.value, file, out, observation=kind, dataset_id=dataset_id)  # type: ignore[arg-type]
     if json_output:
-        typer.echo(json.dumps(report.to_dict()))
+        emit(json.dumps(report.to_dict()))
         return
     what = f" id {report.dataset_id}" if report.dataset_id else ""
     env = f"; recover_environment() gives {report.env_id}" if report.env_id else ""
-    typer.echo(
+    emit(
         f"wrote {report.format} dataset {report.path}{what}: {report.episodes} episodes, "
         f"{report.transitions} transitions, observation {report.observation} {report.observation_shape}{env}"
     )
@@ -589,9 +611,9 @@ def evaluate(
     with progress_bar(f"evaluate {spec.name} on {cfg.sim.scenario} × {cfg.sim.n_humans}", cfg.episodes) as advance:
         outcome = run_evaluation(spec, cfg, paths, out, on_episode_end=advance, calibration=calibration_file)
     if json_output:
-        typer.echo(json.dumps(summary_records(outcome.summary)[0]))
+        emit(json.dumps(summary_records(outcome.summary)[0]))
         return
-    typer.echo(format_summary(outcome.summary))
+    emit(format_summary(outcome.summary))
     recordings = outcome.out_dir / "recordings"
     # --record none, or --record failures with none: there is nothing to open.
     opened = f"open the recordings: rerun {recordings}" if recordings.is_dir() else "no episode recorded"
@@ -707,7 +729,7 @@ def sweep(
             on_cell=lambda cell, skipped: advance(1),
         )
     table, _ = summary_by_run(out)
-    typer.echo(json.dumps(summary_records(table)) if json_output else format_summary(table))
+    emit(json.dumps(summary_records(table)) if json_output else format_summary(table))
 
 
 def _model_names(paths: Sequence[str]) -> dict[str, Path]:
@@ -756,9 +778,9 @@ def detectors(
     with progress_bar(f"detectors on {cfg.sim.scenario} × {cfg.sim.n_humans}", cfg.episodes) as advance:
         outcome = benchmark_detectors(cfg, models, out, on_episode_end=advance)
     if json_output:
-        typer.echo(json.dumps(outcome.results.to_dicts()))
+        emit(json.dumps(outcome.results.to_dicts()))
         return
-    typer.echo(format_results(outcome.results))
+    emit(format_results(outcome.results))
     typer.echo(f"wrote {outcome.out_dir} in {outcome.seconds:.1f} s", err=True)
 
 
@@ -822,12 +844,12 @@ def calibrate(
     with progress_bar(f"calibrate {spec.name} on {cfg.sim.scenario} × {cfg.sim.n_humans}", steps) as advance:
         result = run_calibration(spec, paths, target, cfg, out, on_point=lambda point: advance(1))
     if json_output:
-        typer.echo(json.dumps({"out": out, "parameter": result.parameter, "threshold": result.threshold, "reached": result.reached}))
+        emit(json.dumps({"out": out, "parameter": result.parameter, "threshold": result.threshold, "reached": result.reached}))
         return
-    typer.echo(f"{'threshold':>12} {'SR':>6} {'CR':>6} {'RT (s)':>7} {'fallback':>8}")
+    emit(f"{'threshold':>12} {'SR':>6} {'CR':>6} {'RT (s)':>7} {'fallback':>8}")
     for point in result.points:
         mark = " <- chosen" if point.threshold == result.threshold else ""
-        typer.echo(f"{point.threshold:12.4f} {point.sr:6.3f} {point.cr:6.3f} {point.rt:7.2f} {point.fallback_share:8.3f}{mark}")
+        emit(f"{point.threshold:12.4f} {point.sr:6.3f} {point.cr:6.3f} {point.rt:7.2f} {point.fallback_share:8.3f}{mark}")
     if not result.reached:
         kept = "the safest (lowest)" if target.kind == "cr" else "the fastest (highest)"
         typer.echo(f"crowdlens: note: no measured threshold meets the target; {kept} one is kept ({out})", err=True)
@@ -846,12 +868,12 @@ def models(json_output: JsonOpt = False) -> None:
             {"path": str(f.path), "role": f.role, "method": f.method, "sha256": f.sha256, "bytes": f.bytes, "command": f.command}
             for f in shipped.files
         ]
-        typer.echo(json.dumps({"dataset": shipped.dataset, "crowdlens_version": shipped.crowdlens_version, "files": rows}))
+        emit(json.dumps({"dataset": shipped.dataset, "crowdlens_version": shipped.crowdlens_version, "files": rows}))
         return
     for f in shipped.files:
-        typer.echo(f"{f.role:<12} {f.name:<34} {f.bytes / 2**20:6.2f} MiB  sha256 {f.sha256[:12]}  made by: {f.command}")
+        emit(f"{f.role:<12} {f.name:<34} {f.bytes / 2**20:6.2f} MiB  sha256 {f.sha256[:12]}  made by: {f.command}")
     data = shipped.dataset
-    typer.echo(f"{'dataset':<12} {data['name']:<34} {'':>10}  sha256 {data['sha256'][:12]}  made by: {data['command']}")
+    emit(f"{'dataset':<12} {data['name']:<34} {'':>10}  sha256 {data['sha256'][:12]}  made by: {data['command']}")
     typer.echo(f"in {shipped.files[0].path.parent if shipped.files else '-'} (crowdlens {shipped.crowdlens_version})", err=True)
 
 
@@ -870,7 +892,7 @@ def summary(
     table, notes = summary_by_run(directories)
     for note in notes:
         typer.echo(f"crowdlens: note: {note}", err=True)
-    typer.echo(json.dumps(summary_records(table)) if json_output else format_summary(table))
+    emit(json.dumps(summary_records(table)) if json_output else format_summary(table))
 
 
 @app.command()
@@ -887,9 +909,9 @@ def render(
 
     report = render_episode(run_dir, episode, out, overwrite=overwrite)
     if json_output:
-        typer.echo(json.dumps(report.to_dict()))
+        emit(json.dumps(report.to_dict()))
         return
-    typer.echo(f"wrote {report.path}: {report.frames} frames at {report.fps:g} fps ({report.seconds:.2f} s)")
+    emit(f"wrote {report.path}: {report.frames} frames at {report.fps:g} fps ({report.seconds:.2f} s)")
 
 
 # --------------------------------------------------------------------------- train
@@ -964,10 +986,10 @@ def _train_seeds(
         )
     rows = [{"seed": seed, "checkpoint": str(path)} for seed, path in zip(seeds, checkpoints, strict=True)]
     if json_output:
-        typer.echo(json.dumps(rows))
+        emit(json.dumps(rows))
         return
     for row in rows:
-        typer.echo(f"s{row['seed']}  {row['checkpoint']}")
+        emit(f"s{row['seed']}  {row['checkpoint']}")
 
 
 def _seed_list_options(
@@ -1036,11 +1058,11 @@ def _train(
         remove_replaced_outputs(result)
     summary = result.summary()
     if json_output:
-        typer.echo(json.dumps(summary, default=str))
+        emit(json.dumps(summary, default=str))
         return
     width = max(len(key) for key in summary)
     for key, value in summary.items():
-        typer.echo(f"{key:<{width}}  {value:.6g}" if isinstance(value, float) else f"{key:<{width}}  {value}")
+        emit(f"{key:<{width}}  {value:.6g}" if isinstance(value, float) else f"{key:<{width}}  {value}")
 
 
 def _settings(encoder: EncoderName | None = None, seed: int | None = None, threads: int | None = None, **more: Any) -> TrainSettings:
@@ -1278,13 +1300,13 @@ def _closing_lines(root: Any, readme: Any, json_output: bool) -> None:
             "recordings": f"{root}/eval/*/recordings",
             "reproduce": f"{root}/reproduce.json",
         }
-        typer.echo(json.dumps(paths))
+        emit(json.dumps(paths))
         return
-    typer.echo(f"report      {readme}")
-    typer.echo(f"tables      {root}/eval/*/episodes.parquet, summary.parquet")
-    typer.echo(f"recordings  rerun {root}/eval/<cell>[_s<training seed>]/recordings")
-    typer.echo(f"query       python -c \"import polars as pl; print(pl.read_parquet('{root}/eval/*/summary.parquet'))\"")
-    typer.echo(f"summary     crowdlens summary {root}/eval")
+    emit(f"report      {readme}")
+    emit(f"tables      {root}/eval/*/episodes.parquet, summary.parquet")
+    emit(f"recordings  rerun {root}/eval/<cell>[_s<training seed>]/recordings")
+    emit(f"query       python -c \"import polars as pl; print(pl.read_parquet('{root}/eval/*/summary.parquet'))\"")
+    emit(f"summary     crowdlens summary {root}/eval")
 
 
 @app.command()
@@ -1356,9 +1378,9 @@ def report(
     check_run_dir(root)
     readme = build_report(root, out, cells=run_cells(root), discussion=text)
     if json_output:
-        typer.echo(json.dumps({"report": str(readme), "directory": str(readme.parent), "numbers": str(readme.parent / "numbers.json")}))
+        emit(json.dumps({"report": str(readme), "directory": str(readme.parent), "numbers": str(readme.parent / "numbers.json")}))
         return
-    typer.echo(readme)
+    emit(str(readme))
 
 
 def main() -> None:

@@ -150,6 +150,29 @@ def test_the_real_cli_prints_one_line_and_exits_2(files, index):
     assert proc.stdout == ""
 
 
+@pytest.mark.skipif(not Path("/dev/full").exists(), reason="needs Linux's /dev/full")
+@pytest.mark.parametrize("args", [["models"], ["simulate", "--episodes", "2", "--humans", "2", "--json"]])
+def test_a_stdout_that_cannot_take_the_result_gives_one_line(args):
+    # `crowdlens ... > file` on a full disk: every write to /dev/full fails with ENOSPC
+    with open("/dev/full", "w") as full:
+        proc = subprocess.run([sys.executable, str(ROOT / "cli.py"), *args], stdout=full, stderr=subprocess.PIPE, text=True, timeout=120)
+    assert proc.returncode == 2, proc.stderr
+    assert proc.stderr.splitlines() == ["crowdlens: error: cannot write the result to standard output: No space left on device"]
+
+
+def test_a_reader_that_has_gone_ends_the_command_quietly():
+    # `crowdlens ... | head`: the pipe's reader is gone before the result is written (EPIPE)
+    read_end, write_end = os.pipe()
+    os.close(read_end)
+    try:
+        proc = subprocess.run(
+            [sys.executable, str(ROOT / "cli.py"), "models"], stdout=write_end, stderr=subprocess.PIPE, text=True, timeout=120
+        )
+    finally:
+        os.close(write_end)
+    assert proc.returncode == 1 and "error" not in proc.stderr and "Traceback" not in proc.stderr, proc.stderr
+
+
 @pytest.fixture(scope="module")
 def tiny(tmp_path_factory) -> dict[str, Path]:
     """A tiny policy with its LDM, and a second policy (so that an LDM's parent can differ)."""
