@@ -269,6 +269,10 @@ def test_tradeoff_best_rt_below_two_percent(built: Path):
     assert numbers["8"]["verdict"] == "neither"
     fig5 = section(text, "fig-5")
     assert "Force-based at 6 humans: ours —; paper CR 0.02, RT 19.93 s." in fig5
+    # the summary tells a sweep that was not run from one none of whose points is below 2 %
+    summary = section(text, "summary")
+    assert "6 humans — best RT at CR < 2 %: LDM 19.00 s at CR 0.000 (k=-1.0), ensemble not run." in summary
+    assert "8 humans — best RT at CR < 2 %: LDM not run, ensemble not run." in summary
 
 
 def test_table_iii_picks_the_collision_the_ldm_avoids(built: Path):

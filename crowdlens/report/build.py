@@ -68,11 +68,11 @@ from crowdlens.report.tradeoff import (
     SweepPoint,
     Tradeoff,
     best_rt_below,
+    best_rt_below_text,
     beyond_paper_findings,
     compare_best,
     equal_cr,
     has_data,
-    point_text,
     tradeoff,
     tradeoff_findings,
     tradeoff_panel,
@@ -206,8 +206,8 @@ def _build_report_into(final: Path, run: Path, *, cells: Sequence[Cell] | None, 
             *t1_defaults[:1],
             *(
                 f"Figs. 4–5, {h} humans — best RT at CR < {100 * paper.TRADEOFF_CR_LEVEL:g} %: LDM "
-                f"{point_text(best_rt_below(curves[h].ldm, paper.TRADEOFF_CR_LEVEL))}, ensemble "
-                f"{point_text(best_rt_below(curves[h].esm, paper.TRADEOFF_CR_LEVEL))}."
+                f"{best_rt_below_text(curves[h].ldm, paper.TRADEOFF_CR_LEVEL)}, ensemble "
+                f"{best_rt_below_text(curves[h].esm, paper.TRADEOFF_CR_LEVEL)}."
                 for h in (4, 6, 8)
             ),
         ]

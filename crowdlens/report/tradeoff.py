@@ -234,6 +234,13 @@ def point_text(point: SweepPoint | None) -> str:
     return f"{point.ours.rt:.2f} s at CR {point.ours.cr:.3f} ({point.label})"
 
 
+def best_rt_below_text(points: Sequence[SweepPoint], cr_level: float) -> str:
+    """:func:`point_text` of :func:`best_rt_below`; ``not run`` when no cell of the sweep ran, which "none" would hide."""
+    if all(p.ours is None for p in points):
+        return "not run"
+    return point_text(best_rt_below(points, cr_level))
+
+
 def compare_best(ldm: SweepPoint | None, esm: SweepPoint | None) -> str:
     """Which detector reaches a region faster: ``ldm``, ``esm``, ``tie``, ``ldm only``, ``esm only`` or ``neither``."""
     if ldm is None and esm is None:
