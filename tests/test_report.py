@@ -265,14 +265,19 @@ def test_tradeoff_best_rt_below_two_percent(built: Path):
     assert numbers["4"]["esm"]["rt"] == pytest.approx(17.5)
     assert numbers["4"]["verdict"] == "ldm"
     assert numbers["6"]["ldm"]["rt"] == pytest.approx(19.0) and numbers["6"]["esm"] is None
-    assert numbers["6"]["verdict"] == "ldm only"
-    assert numbers["8"]["verdict"] == "neither"
+    # the paper's claims compare the two detectors: no verdict while one of the sweeps has no cell run
+    assert numbers["6"]["verdict"] == "not run" and numbers["8"]["verdict"] == "not run"
     fig5 = section(text, "fig-5")
     assert "Force-based at 6 humans: ours —; paper CR 0.02, RT 19.93 s." in fig5
     # the summary tells a sweep that was not run from one none of whose points is below 2 %
     summary = section(text, "summary")
     assert "6 humans — best RT at CR < 2 %: LDM 19.00 s at CR 0.000 (k=-1.0), ensemble not run." in summary
     assert "8 humans — best RT at CR < 2 %: LDM not run, ensemble not run." in summary
+    assert (
+        "Best RT at CR < 2 %: LDM 19.00 s at CR 0.000 (k=-1.0); ensemble not run — a detector's sweep was not run: "
+        "the claim cannot be tested." in fig5
+    )
+    assert "Lowest CR reached: LDM not run; ensemble not run." in fig5
 
 
 def test_table_iii_picks_the_collision_the_ldm_avoids(built: Path):
@@ -379,5 +384,17 @@ def test_best_rt_below():
     assert tradeoff.best_rt_below(points, 0.02).label == "c"
     assert tradeoff.best_rt_below(points[:1], 0.02) is None
     assert tradeoff.lowest_cr(points).label == "c"
+    # a verdict once both sweeps ran; "not run" (not "none") for a sweep with no cell run
+    not_run = tradeoff.SweepPoint("esm", "q0.90", 0.9, "esm_q0.90", None)
+    below = tradeoff.SweepPoint(
+        "esm", "q0.50", 0.5, "esm_q0.50", Metrics(episodes=100, sr=1.0, tr=0.0, cr=0.0, rt=13.0, ct=1.0, fallback=0.1)
+    )
+    sweeps = {"humans": 4, "ldm": tuple(points), "force": None, "cql": None}
+    assert tradeoff.tradeoff_verdict(tradeoff.Tradeoff(esm=(not_run,), **sweeps), 0.02) == "not run"
+    assert tradeoff.tradeoff_verdict(tradeoff.Tradeoff(esm=(not_run, below), **sweeps), 0.02) == "esm"
+    assert tradeoff.best_rt_below_text([not_run], 0.02) == "not run"
+    assert tradeoff.best_rt_below_text(points[:1], 0.02) == "none"
+    assert tradeoff.compare_best(None, None) == "neither" and tradeoff.compare_best(points[2], None) == "ldm only"
+    assert tradeoff.compare_best(points[2], below) == "esm"
     assert tables.cr_reduction(0.18, 0.05) == pytest.approx(0.7222, abs=1e-4)
     assert tables.cr_reduction(0.0, 0.0) is None

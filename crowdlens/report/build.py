@@ -70,13 +70,13 @@ from crowdlens.report.tradeoff import (
     best_rt_below,
     best_rt_below_text,
     beyond_paper_findings,
-    compare_best,
     equal_cr,
     has_data,
     tradeoff,
     tradeoff_findings,
     tradeoff_panel,
     tradeoff_table,
+    tradeoff_verdict,
     versus_force,
 )
 from crowdlens.viz import plots
@@ -358,7 +358,7 @@ def _numbers(
                 "cr_level": level,
                 "ldm": _sweep_dict(best_rt_below(t.ldm, level)),
                 "esm": _sweep_dict(best_rt_below(t.esm, level)),
-                "verdict": compare_best(best_rt_below(t.ldm, level), best_rt_below(t.esm, level)),
+                "verdict": tradeoff_verdict(t, level),
             }
             for h, t in curves.items()
         },

@@ -234,11 +234,18 @@ def point_text(point: SweepPoint | None) -> str:
     return f"{point.ours.rt:.2f} s at CR {point.ours.cr:.3f} ({point.label})"
 
 
+def _ran(points: Sequence[SweepPoint]) -> bool:
+    return any(p.ours is not None for p in points)
+
+
+def sweep_text(points: Sequence[SweepPoint], point: SweepPoint | None) -> str:
+    """:func:`point_text` of ``point``, one of ``points``; ``not run`` when no cell of that sweep ran, which "none" would hide."""
+    return point_text(point) if _ran(points) else "not run"
+
+
 def best_rt_below_text(points: Sequence[SweepPoint], cr_level: float) -> str:
-    """:func:`point_text` of :func:`best_rt_below`; ``not run`` when no cell of the sweep ran, which "none" would hide."""
-    if all(p.ours is None for p in points):
-        return "not run"
-    return point_text(best_rt_below(points, cr_level))
+    """:func:`sweep_text` of :func:`best_rt_below`."""
+    return sweep_text(points, best_rt_below(points, cr_level))
 
 
 def compare_best(ldm: SweepPoint | None, esm: SweepPoint | None) -> str:
@@ -253,6 +260,15 @@ def compare_best(ldm: SweepPoint | None, esm: SweepPoint | None) -> str:
     return "tie" if ldm.ours.rt == esm.ours.rt else "ldm" if ldm.ours.rt < esm.ours.rt else "esm"
 
 
+def tradeoff_verdict(t: Tradeoff, cr_level: float) -> str:
+    """:func:`compare_best` of the two detectors' best RT below ``cr_level``; ``not run`` when a detector's sweep has
+    no cell run, as the paper's claim compares the two."""
+    if not (_ran(t.ldm) and _ran(t.esm)):
+        return "not run"
+    return compare_best(best_rt_below(t.ldm, cr_level), best_rt_below(t.esm, cr_level))
+
+
+_NOT_RUN_VERDICT = "a detector's sweep was not run: the claim cannot be tested"
 _VERDICT = {
     "ldm": "the LDM detector is faster: agrees with the paper",
     "ldm only": "only the LDM detector gets there: agrees with the paper",
@@ -260,20 +276,20 @@ _VERDICT = {
     "esm only": "only the ensemble gets there: contradicts the paper",
     "tie": "equally fast: neither confirms nor contradicts",
     "neither": "neither detector gets there: the claim cannot be tested",
+    "not run": _NOT_RUN_VERDICT,
 }
 
 
 def tradeoff_findings(t: Tradeoff, cr_level: float = paper.TRADEOFF_CR_LEVEL) -> list[str]:
     level = f"{100 * cr_level:g} %"
-    ldm_best, esm_best = best_rt_below(t.ldm, cr_level), best_rt_below(t.esm, cr_level)
     lines = [
         f"Paper ({t.humans} humans): {paper.TRADEOFF_CLAIMS[t.humans]}.",
-        f"Best RT at CR < {level}: LDM {point_text(ldm_best)}; ensemble {point_text(esm_best)} — "
-        f"{_VERDICT[compare_best(ldm_best, esm_best)]}.",
+        f"Best RT at CR < {level}: LDM {best_rt_below_text(t.ldm, cr_level)}; ensemble {best_rt_below_text(t.esm, cr_level)} — "
+        f"{_VERDICT[tradeoff_verdict(t, cr_level)]}.",
     ]
     if t.humans == 4:
         ldm_hi, esm_hi = best_rt_at_or_above(t.ldm, cr_level), best_rt_at_or_above(t.esm, cr_level)
-        verdict = compare_best(ldm_hi, esm_hi)
+        verdict = compare_best(ldm_hi, esm_hi) if _ran(t.ldm) and _ran(t.esm) else "not run"
         text = {
             "esm": "the ensemble is faster: agrees with the paper",
             "esm only": "only the ensemble has such points",
@@ -281,9 +297,10 @@ def tradeoff_findings(t: Tradeoff, cr_level: float = paper.TRADEOFF_CR_LEVEL) ->
             "ldm only": "only the LDM detector has such points",
             "tie": "equally fast",
             "neither": "no point of either detector",
+            "not run": _NOT_RUN_VERDICT,
         }[verdict]
-        lines.append(f"Best RT at CR ≥ {level}: LDM {point_text(ldm_hi)}; ensemble {point_text(esm_hi)} — {text}.")
-    lines.append(f"Lowest CR reached: LDM {point_text(lowest_cr(t.ldm))}; ensemble {point_text(lowest_cr(t.esm))}.")
+        lines.append(f"Best RT at CR ≥ {level}: LDM {sweep_text(t.ldm, ldm_hi)}; ensemble {sweep_text(t.esm, esm_hi)} — {text}.")
+    lines.append(f"Lowest CR reached: LDM {sweep_text(t.ldm, lowest_cr(t.ldm))}; ensemble {sweep_text(t.esm, lowest_cr(t.esm))}.")
     ran = sum(p.ours is not None for p in t.ldm + t.esm)
     lines.append(f"{ran} of {len(t.ldm) + len(t.esm)} sweep cells run; points without a successful episode have no RT and are not drawn.")
     for p in t.published:
