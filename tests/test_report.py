@@ -278,6 +278,9 @@ def test_tradeoff_best_rt_below_two_percent(built: Path):
         "the claim cannot be tested." in fig5
     )
     assert "Lowest CR reached: LDM not run; ensemble not run." in fig5
+    assert "- default LDM filter vs ESM-NE at equal CR: not computable (default LDM filter not run)." in fig4
+    assert "- Default LDM filter vs Force: not computable (Default LDM filter not run)." in fig4
+    assert "default LDM gate vs ESM-NE at equal CR: not computable (default LDM gate and ESM-NE not run)." in fig5
 
 
 def test_table_iii_picks_the_collision_the_ldm_avoids(built: Path):

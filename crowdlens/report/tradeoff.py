@@ -136,6 +136,10 @@ def _plottable(points: Sequence[SweepPoint]) -> list[_Plottable]:
     return [_Plottable(p, p.ours.cr, p.ours.rt) for p in points if p.ours is not None and p.ours.rt is not None]
 
 
+def _ran(points: Sequence[SweepPoint]) -> bool:
+    return any(p.ours is not None for p in points)
+
+
 def best_rt_below(points: Sequence[SweepPoint], cr_level: float, *, inclusive: bool = False) -> SweepPoint | None:
     """The point with the lowest RT among those with CR < ``cr_level`` (≤ if ``inclusive``; first in sweep order on ties)."""
     below = [p for p in _plottable(points) if p.cr < cr_level or (inclusive and p.cr <= cr_level + 1e-12)]
@@ -176,6 +180,9 @@ def versus_force(t: Tradeoff, detector: str, margin: float = FORCE_CR_MARGIN) ->
 
 
 def _equal_cr_line(t: Tradeoff, detector: str, name: str) -> str:
+    missing = [who for who, points in ((name, t.with_calibrated(detector)), ("ESM-NE", t.with_calibrated("esm"))) if not _ran(points)]
+    if missing:
+        return f"{name} vs ESM-NE at equal CR: not computable ({' and '.join(missing)} not run)."
     rows = equal_cr(t, detector)
     parts, wins, both = [], 0, 0
     for row in rows:
@@ -195,6 +202,8 @@ def _force_line(t: Tradeoff, detector: str, name: str) -> str | None:
     vs = versus_force(t, detector)
     if vs is None:
         return None
+    if not _ran(t.with_calibrated(detector)):
+        return f"{name} vs Force: not computable ({name} not run)."
     if vs["rt"] is None:
         return f"{name} has no point with CR ≤ {vs['cr_level']:.3f} (Force's CR + {100 * FORCE_CR_MARGIN:g} pt)."
     gain = vs["faster_s"]
@@ -232,10 +241,6 @@ def point_text(point: SweepPoint | None) -> str:
     if point is None or point.ours is None:
         return "none"
     return f"{point.ours.rt:.2f} s at CR {point.ours.cr:.3f} ({point.label})"
-
-
-def _ran(points: Sequence[SweepPoint]) -> bool:
-    return any(p.ours is not None for p in points)
 
 
 def sweep_text(points: Sequence[SweepPoint], point: SweepPoint | None) -> str:
