@@ -67,3 +67,16 @@ def test_columns_with_a_unit_say_it():
             base = name.removesuffix("_lo").removesuffix("_hi")  # interval bounds share their metric's unit
             if dtype.is_float() and base not in dimensionless:
                 assert base.endswith(suffixes), name
+
+
+def test_readme_lists_every_enums_values_in_order():
+    # "Enums: `method` (`cql`, …), `scenario` (…)": a value added to an Enum must reach the README
+    text = " ".join(README.read_text().split("### Table schemas", 1)[1].split("The run keys", 1)[0].split())
+    listed = {name: re.findall(r"`([\w-]+)`", values) for name, values in re.findall(r"`(\w+)` \(((?:`[\w-]+`(?:, )?)+)\)", text)}
+    enums = {
+        name: dtype.categories.to_list()
+        for schema in (metrics.EPISODES_SCHEMA, metrics.STEPS_SCHEMA)
+        for name, dtype in schema.items()
+        if isinstance(dtype, pl.Enum)
+    }
+    assert listed == enums
