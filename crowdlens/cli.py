@@ -22,7 +22,13 @@ import typer
 
 from crowdlens import __version__
 from crowdlens.config import (
+    DEFAULT_OBSERVATION,
+    DEFAULT_PRESET,
+    GENERATE_BATCH_SIZE,
+    GENERATE_WORKERS,
+    RUN_DIRECTORIES,
     SWEEP_LOCAL_WORKERS,
+    SWEEP_METHODS,
     Backend,
     CalibrateConfig,
     DetectorConfig,
@@ -155,7 +161,9 @@ ScenarioOpt = Annotated[
     ScenarioName | None, typer.Option(case_sensitive=False, help="Scenario of paper §V.A" + _default(EvalConfig, "sim.scenario"))
 ]
 HumansOpt = Annotated[int | None, typer.Option(min=1, help="Number of humans" + _default(EvalConfig, "sim.n_humans"))]
-PresetOpt = Annotated[PresetName, typer.Option(case_sensitive=False, help="Simulator defaults: paper or crowdnav.")]
+PresetOpt = Annotated[
+    PresetName | None, typer.Option(case_sensitive=False, help=f"Simulator defaults: paper or crowdnav [default: {DEFAULT_PRESET}].")
+]
 VisibleOpt = Annotated[
     bool | None,
     typer.Option("--robot-visible/--robot-invisible", help="Do humans see the robot?" + _default(EvalConfig, "sim.robot_visible")),
@@ -171,11 +179,11 @@ JsonOpt = Annotated[bool, typer.Option("--json", help="Print one JSON object ins
 
 
 def _sim(
-    preset: PresetName, scenario: ScenarioName | None, humans: int | None, robot_visible: bool | None, quantization: bool | None
+    preset: PresetName | None, scenario: ScenarioName | None, humans: int | None, robot_visible: bool | None, quantization: bool | None
 ) -> Any:
     """The preset's simulator with the scenario flags a command was given (None keeps the preset's)."""
     return sim_config(
-        preset.value,
+        preset.value if preset else DEFAULT_PRESET,
         scenario=scenario.value if scenario else None,
         n_humans=humans,
         robot_visible=robot_visible,
@@ -196,7 +204,7 @@ def simulate(
     ] = None,
     episodes: Annotated[int | None, typer.Option(min=1, help="Number of episodes" + _default(SimulateConfig, "episodes"))] = None,
     seed: Annotated[int | None, typer.Option(min=0, help="Root seed: episode i uses seed + i" + _default(SimulateConfig, "seed"))] = None,
-    preset: PresetOpt = PresetName.paper,
+    preset: PresetOpt = None,
     robot_visible: VisibleOpt = None,
     human_quantization: QuantizationOpt = None,
     json_output: JsonOpt = False,
@@ -325,7 +333,7 @@ def generate(
         PolicyName | None,
         typer.Option(case_sensitive=False, help="Robot expert, quantized to the 81 actions" + _default(GenerateConfig, "expert")),
     ] = None,
-    preset: PresetOpt = PresetName.paper,
+    preset: PresetOpt = None,
     robot_visible: VisibleOpt = None,
     human_quantization: QuantizationOpt = None,
     viz_topics: Annotated[
@@ -336,8 +344,12 @@ def generate(
         float | None, typer.Option(min=0.0, help="Extra clearance of the ORCA expert, m" + _default(GenerateConfig, "expert_safety_space"))
     ] = None,
     out: Annotated[str | None, typer.Option(help="Output .mcap [default: datasets/generate-<scenario><N>-<hash>-s<seed>.mcap].")] = None,
-    workers: Annotated[int, typer.Option(min=1, help="Processes to spread each batch over (1 is usually fastest).")] = 1,
-    batch_size: Annotated[int, typer.Option(min=1, help="Episodes stepped together and written per batch.")] = 1024,
+    workers: Annotated[
+        int | None, typer.Option(min=1, help=f"Processes to spread each batch over (1 is usually fastest) [default: {GENERATE_WORKERS}].")
+    ] = None,
+    batch_size: Annotated[
+        int | None, typer.Option(min=1, help=f"Episodes stepped together and written per batch [default: {GENERATE_BATCH_SIZE}].")
+    ] = None,
     overwrite: Annotated[
         bool, typer.Option("--overwrite", help="Replace a crowdlens dataset of another configuration at --out (never another file).")
     ] = False,
@@ -361,7 +373,14 @@ def generate(
     label = f"generate {cfg.sim.scenario} × {cfg.sim.n_humans} humans ({cfg.expert})"
     try:
         with _interrupts_as_errors(path), progress_bar(label, cfg.episodes) as advance:
-            report = generate_dataset(path, cfg, workers=workers, batch_size=batch_size, on_episode_end=advance, overwrite=overwrite)
+            report = generate_dataset(
+                path,
+                cfg,
+                workers=GENERATE_WORKERS if workers is None else workers,
+                batch_size=GENERATE_BATCH_SIZE if batch_size is None else batch_size,
+                on_episode_end=advance,
+                overwrite=overwrite,
+            )
     except OSError as exc:
         raise CrowdlensError(f"{path}: cannot write ({exc.strerror or exc})") from None
     if json_output:
@@ -417,16 +436,18 @@ def data_export(
     fmt: Annotated[ExportFormat, typer.Option("--format", case_sensitive=False, help="Target format.")],
     out: Annotated[str, typer.Option(help="Output directory (Minari: its MINARI_DATASETS_PATH).")],
     observation: Annotated[
-        ObservationKind,
-        typer.Option(case_sensitive=False, help="ego: N×13 ego-centric rows; joint: raw world-frame state."),
-    ] = ObservationKind.ego,
+        ObservationKind | None,
+        typer.Option(
+            case_sensitive=False, help=f"ego: N×13 ego-centric rows; joint: raw world-frame state [default: {DEFAULT_OBSERVATION}]."
+        ),
+    ] = None,
     dataset_id: Annotated[str | None, typer.Option(help="Minari dataset id [default: crowdlens/<file stem>-v0].")] = None,
     json_output: JsonOpt = False,
 ) -> None:
     """Hand the transitions to Minari or d3rlpy (needs the crowdlens[minari] / crowdlens[d3rlpy] extra)."""
     from crowdlens.data.export import export
 
-    kind = observation.value
+    kind = observation.value if observation else DEFAULT_OBSERVATION
     report = export(fmt.value, file, out, observation=kind, dataset_id=dataset_id)  # type: ignore[arg-type]
     if json_output:
         emit(json.dumps(report.to_dict()))
@@ -587,7 +608,7 @@ def evaluate(
     steps: StepsOpt = False,
     latents: LatentsOpt = False,
     ct_samples: CTSamplesOpt = None,
-    preset: PresetOpt = PresetName.paper,
+    preset: PresetOpt = None,
     robot_visible: VisibleOpt = None,
     human_quantization: QuantizationOpt = None,
     json_output: Annotated[bool, typer.Option("--json", help="Print the summary as JSON.")] = False,
@@ -646,7 +667,7 @@ def _backend(backend: BackendName | None, address: str | None, workers: int | No
 @user_errors
 def sweep(
     out: Annotated[str, typer.Option(help="Directory of the grid; one subdirectory per cell.")],
-    methods: Annotated[str, typer.Option(help="Comma-separated methods.")] = "cql,cql-ldm,force",
+    methods: Annotated[str | None, typer.Option(help=f"Comma-separated methods [default: {','.join(SWEEP_METHODS)}].")] = None,
     scenarios: Annotated[str | None, typer.Option(help="Comma-separated scenarios" + _default(EvalConfig, "sim.scenario"))] = None,
     humans: Annotated[str | None, typer.Option(help="Comma-separated crowd sizes" + _default(EvalConfig, "sim.n_humans"))] = None,
     k: Annotated[str | None, typer.Option(help="Comma-separated LDM k values of the cql-ldm cells [default: the method's].")] = None,
@@ -666,7 +687,7 @@ def sweep(
     record: RecordOpt = None,
     steps: StepsOpt = False,
     ct_samples: CTSamplesOpt = None,
-    preset: PresetOpt = PresetName.paper,
+    preset: PresetOpt = None,
     robot_visible: VisibleOpt = None,
     human_quantization: QuantizationOpt = None,
     overwrite: Annotated[
@@ -704,7 +725,7 @@ def sweep(
         "novelty_threshold": _csv(novelty, float, "--novelty"),
         "novelty_quantile": _csv(novelty_quantile, float, "--novelty-quantile"),
     }
-    specs = method_grid(_csv(methods, str, "--methods"), params, OPTION_NAMES)
+    specs = method_grid(_csv(methods, str, "--methods", unset=list(SWEEP_METHODS)), params, OPTION_NAMES)
     files = [path for text in calibration or [] for path in (_shipped_calibrations() if text == "shipped" else [Path(text)])]
     found = [(read_calibration(path), path) for path in files]
     needs = {role for spec in [*specs, *(c.method for c, _ in found)] for role in spec.needs}
@@ -759,7 +780,7 @@ def detectors(
     horizons: Annotated[str | None, typer.Option(help="Comma-separated horizons in steps" + _default(DetectorConfig, "horizons"))] = None,
     scenario: ScenarioOpt = None,
     humans: HumansOpt = None,
-    preset: PresetOpt = PresetName.paper,
+    preset: PresetOpt = None,
     robot_visible: VisibleOpt = None,
     human_quantization: QuantizationOpt = None,
     json_output: Annotated[bool, typer.Option("--json", help="Print the results as a JSON list of rows.")] = False,
@@ -818,7 +839,7 @@ def calibrate(
     ] = None,
     scenario: ScenarioOpt = None,
     humans: HumansOpt = None,
-    preset: PresetOpt = PresetName.paper,
+    preset: PresetOpt = None,
     robot_visible: VisibleOpt = None,
     human_quantization: QuantizationOpt = None,
     json_output: JsonOpt = False,
@@ -1312,16 +1333,18 @@ def _closing_lines(root: Any, readme: Any, json_output: bool) -> None:
 @app.command()
 @user_errors
 def quickstart(
-    out: Annotated[str, typer.Option(help="Run directory.")] = "runs/quickstart",
+    out: Annotated[str | None, typer.Option(help=f"Run directory [default: {RUN_DIRECTORIES['quickstart']}].")] = None,
     tiny: Annotated[bool, typer.Option("--tiny", help="A seconds-long smoke run (tests).", hidden=True)] = False,
     json_output: Annotated[bool, typer.Option("--json", help="Print the final paths as one JSON object.")] = False,
 ) -> None:
-    """The main job: small dataset, brief training, evaluate cql / cql-ldm / force, write a report (≤ 5 min)."""
+    """The main job: small dataset, brief training, evaluate cql / cql-ldm / force, write a report (3–6 min on 2 cores)."""
     from crowdlens.config import quickstart_config
     from crowdlens.experiments.pipeline import Pipeline
 
-    pipeline = Pipeline(quickstart_config(tiny=tiny), out)
-    with _resumable(f"the finished stages in {out} are kept: rerun the same command to continue"), _task_display("quickstart") as on_event:
+    cfg = quickstart_config(tiny=tiny)
+    root = RUN_DIRECTORIES[cfg.protocol] if out is None else out
+    pipeline = Pipeline(cfg, root)
+    with _resumable(f"the finished stages in {root} are kept: rerun the same command to continue"), _task_display("quickstart") as on_event:
         readme = pipeline.run(on_event=on_event)
     _closing_lines(pipeline.root, readme, json_output)
 
@@ -1329,7 +1352,7 @@ def quickstart(
 @app.command()
 @user_errors
 def reproduce(
-    out: Annotated[str, typer.Option(help="Run directory (resumable).")] = "runs/paper",
+    out: Annotated[str | None, typer.Option(help=f"Run directory (resumable) [default: {RUN_DIRECTORIES['paper']}].")] = None,
     episodes: EpisodesOpt = None,
     record: Annotated[
         RecordChoice | None,
@@ -1348,9 +1371,10 @@ def reproduce(
 
     overrides = {"eval.episodes": episodes, "eval.record": record.value if record else None, "training_seeds": training_seeds}
     cfg = override(PipelineConfig(), overrides)
-    pipeline = Pipeline(cfg, out)
+    root = RUN_DIRECTORIES[cfg.protocol] if out is None else out
+    pipeline = Pipeline(cfg, root)
     chosen = _backend(backend, address)
-    with _resumable(f"the finished stages in {out} are kept: rerun the same command to continue"), _task_display("reproduce") as on_event:
+    with _resumable(f"the finished stages in {root} are kept: rerun the same command to continue"), _task_display("reproduce") as on_event:
         readme = pipeline.run(on_event=on_event, backend=chosen)
     _closing_lines(pipeline.root, readme, json_output)
 

@@ -42,7 +42,7 @@ import numpy as np
 from gymnasium import spaces
 from gymnasium.envs.registration import EnvSpec
 
-from crowdlens.config import SimConfig, from_dict, override, to_dict
+from crowdlens.config import DEFAULT_OBSERVATION, SimConfig, from_dict, override, to_dict
 from crowdlens.sim.actions import N_ACTIONS, action_velocities
 from crowdlens.sim.dynamics import Event
 from crowdlens.sim.env import CrowdEnv
@@ -59,13 +59,13 @@ from crowdlens.sim.scenarios import check_layout
 from crowdlens_gymnasium_hook import ENTRY_POINT, ENV_ID  # the id's one home, installed beside crowdlens
 
 
-def observation_space(n_humans: int, observation: ObservationKind = "ego") -> spaces.Box:
+def observation_space(n_humans: int, observation: ObservationKind = DEFAULT_OBSERVATION) -> spaces.Box:
     """The env's observation space (also the Minari exports'): float32 within ±OBSERVATION_BOUND."""
     shape = observation_shape(n_humans, observation)
     return spaces.Box(-OBSERVATION_BOUND, OBSERVATION_BOUND, shape=shape, dtype=np.float32)
 
 
-def env_spec(sim: SimConfig, observation: ObservationKind = "ego") -> EnvSpec:
+def env_spec(sim: SimConfig, observation: ObservationKind = DEFAULT_OBSERVATION) -> EnvSpec:
     """The spec of the env on ``sim`` with JSON kwargs (what a Minari dataset stores as ``env_spec``)."""
     return EnvSpec(id=ENV_ID, entry_point=ENTRY_POINT, kwargs={"sim": to_dict(sim), "observation": observation})
 
@@ -86,7 +86,7 @@ class CrowdNavEnv(gymnasium.Env[np.ndarray, np.int64]):
         self,
         sim: SimConfig | Mapping[str, Any] | None = None,
         *,
-        observation: ObservationKind = "ego",
+        observation: ObservationKind = DEFAULT_OBSERVATION,
         render_mode: str | None = None,
         **overrides: Any,
     ) -> None:

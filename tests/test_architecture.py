@@ -73,6 +73,27 @@ def test_only_cli_imports_typer():
         assert "typer" not in {n.split(".")[0] for n in _imports(path)}, path
 
 
+def test_cli_options_only_override():
+    # Every default has one home (crowdlens.config): an option left out is None and leaves the
+    # config's value; a flag is off unless given.
+    import typer
+
+    from crowdlens.cli import app
+
+    def options(command, path):
+        for name, sub in getattr(command, "commands", {}).items():
+            yield from options(sub, [*path, name])
+        for param in command.params:
+            yield " ".join(path), param
+
+    restated = [
+        f"{where} --{param.name}={param.default!r}"
+        for where, param in options(typer.main.get_command(app), [])
+        if param.default not in (None, False, ()) and not getattr(param, "is_flag", False)
+    ]
+    assert restated == []
+
+
 def test_no_global_random_state_and_no_print():
     for path in PACKAGE.rglob("*.py"):
         tree = ast.parse(path.read_text())

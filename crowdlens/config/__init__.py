@@ -25,19 +25,21 @@ from crowdlens.config.core import (
     to_dict,
     to_json,
 )
-from crowdlens.config.data import EXPERTS, Expert, GenerateConfig
+from crowdlens.config.data import DEFAULT_OBSERVATION, EXPERTS, GENERATE_BATCH_SIZE, GENERATE_WORKERS, Expert, GenerateConfig
 from crowdlens.config.eval import (
     CALIBRATION_SEED,
     DEFAULT_EVAL_SEED,
     RECORD_MODES,
+    SWEEP_METHODS,
     CalibrateConfig,
     DetectorConfig,
     EvalConfig,
     RecordMode,
     SimulateConfig,
 )
-from crowdlens.config.pipeline import PROTOCOLS, PipelineConfig, quickstart_config
+from crowdlens.config.pipeline import PROTOCOLS, RUN_DIRECTORIES, PipelineConfig, quickstart_config
 from crowdlens.config.sim import (
+    DEFAULT_PRESET,
     PRESETS,
     SCENARIOS,
     OrcaParams,
@@ -55,13 +57,19 @@ __all__ = [
     "CALIBRATION_SEED",
     "CONFIG_SCHEMA_VERSION",
     "DEFAULT_EVAL_SEED",
+    "DEFAULT_OBSERVATION",
+    "DEFAULT_PRESET",
     "ENCODER_KINDS",
     "EXPERTS",
+    "GENERATE_BATCH_SIZE",
+    "GENERATE_WORKERS",
     "PRESETS",
     "PROTOCOLS",
     "RECORD_MODES",
+    "RUN_DIRECTORIES",
     "SCENARIOS",
     "SWEEP_LOCAL_WORKERS",
+    "SWEEP_METHODS",
     "Backend",
     "BackendKind",
     "CQLConfig",

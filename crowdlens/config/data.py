@@ -12,6 +12,15 @@ from crowdlens.config.sim import SimConfig, SocialForceParams
 Expert = Literal["orca", "force"]
 EXPERTS: tuple[str, ...] = typing.get_args(Expert)
 
+DEFAULT_OBSERVATION: Literal["ego"] = "ego"
+"""The observation of ``data export`` and the Gymnasium env unless one is asked for: the ego-centric rows (N, 13)
+(``crowdlens.sim.observe``)."""
+GENERATE_WORKERS = 1
+"""``generate``'s processes per batch without ``--workers``: this process alone, usually the fastest (numba steps
+the whole batch)."""
+GENERATE_BATCH_SIZE = 1024
+"""Episodes ``generate`` steps together and writes per batch without ``--batch-size`` (the episodes do not depend on it)."""
+
 
 @dataclass(frozen=True, kw_only=True, slots=True)
 class GenerateConfig:

@@ -20,6 +20,9 @@ RobotPolicyName = Literal["orca", "force"]
 DEFAULT_EVAL_SEED = 100_000
 """Test episodes start here, far from the dataset seeds (0, 1, … by default)."""
 
+SWEEP_METHODS: tuple[str, ...] = ("cql", "cql-ldm", "force")
+"""The methods of a ``sweep`` without ``--methods``: Att-CQL, Att-CQL-LDM and the force-based policy (Table I's)."""
+
 
 @dataclass(frozen=True, kw_only=True, slots=True)
 class EvalConfig:

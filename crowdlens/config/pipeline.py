@@ -16,6 +16,8 @@ from crowdlens.config.train import CQLConfig, FlowConfig, LDMConfig, TrainSettin
 
 Protocol = Literal["paper", "quickstart"]
 PROTOCOLS: tuple[str, ...] = typing.get_args(Protocol)
+RUN_DIRECTORIES: dict[Protocol, str] = {"paper": "runs/paper", "quickstart": "runs/quickstart"}
+"""The run directory of ``reproduce`` (the paper's protocol) and ``quickstart`` without ``--out``."""
 
 
 @dataclass(frozen=True, kw_only=True, slots=True)

@@ -159,6 +159,8 @@ class SimConfig:
 
 
 Preset = Literal["paper", "crowdnav"]
+DEFAULT_PRESET: Preset = "paper"
+"""The preset of every command without ``--preset``: ``SimConfig()`` as it is."""
 PRESETS: dict[str, dict[str, Any]] = {
     "paper": {},
     # CrowdNav's env.config: robot fixed at (0, -4) -> (0, 4), invisible, 5 humans, no speed noise,
@@ -174,7 +176,7 @@ PRESETS: dict[str, dict[str, Any]] = {
 """Named changes to ``SimConfig()``: ``paper`` (the defaults) and ``crowdnav`` (CrowdNav's own setting)."""
 
 
-def sim_config(preset: str = "paper", **overrides: Any) -> SimConfig:
+def sim_config(preset: str = DEFAULT_PRESET, **overrides: Any) -> SimConfig:
     """The preset's SimConfig with ``overrides`` applied (None values are ignored).
 
     Raises:

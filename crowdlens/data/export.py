@@ -38,7 +38,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from crowdlens import __version__
-from crowdlens.config import SimConfig
+from crowdlens.config import DEFAULT_OBSERVATION, SimConfig
 from crowdlens.data.loader import EPISODE_FILE_STRIDE, LoadedDataset, PathsLike, load_dataset
 from crowdlens.data.transitions import TransitionArrays
 from crowdlens.errors import CrowdlensError
@@ -174,7 +174,7 @@ def export_minari(
     paths: PathsLike,
     out_dir: str | os.PathLike[str],
     *,
-    observation: Observation = "ego",
+    observation: Observation = DEFAULT_OBSERVATION,
     dataset_id: str | None = None,
 ) -> ExportReport:
     """Write a Minari dataset under ``out_dir`` (used as ``MINARI_DATASETS_PATH``).
@@ -294,7 +294,7 @@ def d3rlpy_arrays(episodes: Episodes) -> dict[str, NDArray[Any]]:
     }
 
 
-def export_d3rlpy(paths: PathsLike, out_dir: str | os.PathLike[str], *, observation: Observation = "ego") -> ExportReport:
+def export_d3rlpy(paths: PathsLike, out_dir: str | os.PathLike[str], *, observation: Observation = DEFAULT_OBSERVATION) -> ExportReport:
     """Write ``out_dir/<first file's stem>.h5``, a d3rlpy ``MDPDataset`` (ReplayBuffer.dump format).
 
     Load it with ``d3rlpy.dataset.ReplayBuffer.load(f, d3rlpy.dataset.InfiniteBuffer())``. An
@@ -328,7 +328,7 @@ def export(
     paths: PathsLike,
     out_dir: str | os.PathLike[str],
     *,
-    observation: Observation = "ego",
+    observation: Observation = DEFAULT_OBSERVATION,
     dataset_id: str | None = None,
 ) -> ExportReport:
     """Dispatch to ``export_minari`` / ``export_d3rlpy``."""

@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from crowdlens.config import GenerateConfig, config_hash, to_dict, to_json
+from crowdlens.config import GENERATE_BATCH_SIZE, GENERATE_WORKERS, GenerateConfig, config_hash, to_dict, to_json
 from crowdlens.data.mcap_io import DatasetWriter
 from crowdlens.errors import CrowdlensError
 from crowdlens.locks import owned_path
@@ -182,8 +182,8 @@ def generate_dataset(
     path: str | os.PathLike[str],
     cfg: GenerateConfig,
     *,
-    workers: int = 1,
-    batch_size: int = 1024,
+    workers: int = GENERATE_WORKERS,
+    batch_size: int = GENERATE_BATCH_SIZE,
     controller: Controller | None = None,
     on_episode_end: Callable[[int], None] | None = None,
     overwrite: bool = False,

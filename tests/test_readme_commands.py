@@ -1,0 +1,65 @@
+"""The README's command table says what the CLI does: its options exist, and a value shown beside an option is the
+default that option's --help shows (both read from the configs; the README restates them, so this keeps them equal)."""
+
+from __future__ import annotations
+
+import itertools
+import re
+from pathlib import Path
+
+import typer
+
+from crowdlens.cli import app
+
+README = Path(__file__).resolve().parents[1] / "README.md"
+
+
+def _command_rows() -> list[tuple[list[str], str]]:
+    """(command path, usage cell) of each row of the README's command table, one per command of a ``a\\|b`` row."""
+    rows = []
+    for line in README.read_text().splitlines():
+        if not line.startswith("| `crowdlens "):
+            continue
+        usage = line[3:].split("` |", 1)[0]
+        words = []
+        for word in usage.split()[1:]:
+            if word.startswith(("-", "[")) or word.isupper() or word.endswith("..."):
+                break
+            words.append(word.split("\\|"))
+        rows += [(list(path), usage) for path in itertools.product(*words)]
+    return rows
+
+
+def _command(path: list[str]):
+    command = typer.main.get_command(app)
+    for name in path:
+        command = command.commands[name]  # type: ignore[attr-defined]
+    return command
+
+
+def _shown_default(param) -> str | None:
+    found = re.search(r"\[default: ([^\]]+)\]", param.help or "")
+    return found.group(1).rstrip(".") if found else None
+
+
+def test_every_command_and_option_of_the_readme_exists():
+    rows = _command_rows()
+    assert len(rows) >= 19
+    for path, usage in rows:
+        names = {name for param in _command(path).params for name in (*param.opts, *param.secondary_opts)}
+        assert set(re.findall(r"--[\w-]+", usage)) <= names, (path, set(re.findall(r"--[\w-]+", usage)) - names)
+
+
+def test_a_value_the_readme_shows_beside_an_option_is_its_default():
+    checked = 0
+    for path, usage in _command_rows():
+        params = {opt: param for param in _command(path).params for opt in param.opts}
+        # "[--episodes 500]": a literal value; "[--out DIR]", "[--k K1,K2]", "[--set field=value]": a placeholder;
+        # "[--expert orca\|force]": choices
+        for option, value in re.findall(r"\[(--[\w-]+) ([^\]\s\\|]+)\]", usage):
+            if option not in params or re.fullmatch(r"[A-Z][A-Z0-9_,:.…]*", value) or "=" in value:
+                continue
+            shown = _shown_default(params[option]) or ""
+            assert shown == value or shown.startswith(f"{value} "), (path, option, value, shown)  # "1 locally; with …"
+            checked += 1
+    assert checked >= 20
