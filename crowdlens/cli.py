@@ -313,11 +313,12 @@ def _resumable(kept: str) -> contextlib.AbstractContextManager[None]:
     return _on_interrupt(stop)
 
 
-def _interrupts_as_errors(path: Any) -> contextlib.AbstractContextManager[None]:
-    """Ctrl-C or SIGTERM while writing: the atomic writer drops its temporary; report it in one line."""
+def _interrupted_write(path: Any) -> contextlib.AbstractContextManager[None]:
+    """Ctrl-C or SIGTERM while writing ``path``: the atomic writer drops its temporary; one line saying so, exit 130."""
 
     def stop() -> NoReturn:
-        raise CrowdlensError(f"interrupted; nothing written to {path}")
+        typer.echo(f"crowdlens: interrupted; nothing written to {path}", err=True)
+        raise typer.Exit(130)
 
     return _on_interrupt(stop)
 
@@ -372,7 +373,7 @@ def generate(
     path = out if out is not None else default_output_path(cfg)
     label = f"generate {cfg.sim.scenario} × {cfg.sim.n_humans} humans ({cfg.expert})"
     try:
-        with _interrupts_as_errors(path), progress_bar(label, cfg.episodes) as advance:
+        with _interrupted_write(path), progress_bar(label, cfg.episodes) as advance:
             report = generate_dataset(
                 path,
                 cfg,

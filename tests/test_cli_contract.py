@@ -474,6 +474,22 @@ def test_sigterm_unwinds_every_command_like_ctrl_c(tmp_path):
     assert [p.name for p in tmp_path.iterdir()] == ["numba"]  # no run directory, staging or lock
 
 
+def test_sigterm_in_generate_exits_130_and_writes_nothing(tmp_path):
+    # generate turned an interrupt into a user error (exit 2); a scheduler's retry logic reads 130 as "interrupted"
+    from crowdlens.locks import path_lock
+
+    out = tmp_path / "d.mcap"
+    cmd = [sys.executable, str(ROOT / "cli.py"), "generate", "--episodes", "40000", "--out", str(out)]
+    proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True, cwd=ROOT)
+    deadline = time.monotonic() + 60
+    while not path_lock(out).exists() and time.monotonic() < deadline:
+        time.sleep(0.02)
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130 and err.splitlines() == [f"crowdlens: interrupted; nothing written to {out}"], err
+    assert list(tmp_path.iterdir()) == []
+
+
 def test_ctrl_c_in_train_says_how_to_resume_and_the_resumed_run_equals_an_uninterrupted_one(files, tmp_path):
     import time
 
