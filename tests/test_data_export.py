@@ -8,14 +8,16 @@ import json
 
 import numpy as np
 import pytest
-from fakes import generate_cfg
+from fakes import file_size_limit, generate_cfg
 from typer.testing import CliRunner
 
 from crowdlens.cli import app
 from crowdlens.config import GenerateConfig
-from crowdlens.data.export import d3rlpy_arrays, split_episodes
+from crowdlens.data.export import d3rlpy_arrays, export_minari, split_episodes
 from crowdlens.data.generate import generate_dataset
 from crowdlens.data.loader import load_transitions
+from crowdlens.errors import CrowdlensError
+from crowdlens.locks import owned_path
 from crowdlens.sim.observe import EGO_DIM, ego_rows, observation_array
 
 runner = CliRunner()
@@ -117,6 +119,23 @@ def test_minari_export_takes_a_relative_out_directory(dataset, tmp_path, monkeyp
     monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "exports"))
     assert minari.load_dataset("crowdlens/mixed-v0").total_episodes == 8
     assert [p.name for p in (tmp_path / "exports").iterdir()] == ["crowdlens"]  # no staging directory left behind
+
+
+def test_a_minari_export_holds_its_dataset_and_a_failed_one_leaves_no_directory(dataset, tmp_path):
+    pytest.importorskip("minari")
+    path, _ = dataset
+    out = tmp_path / "exports"
+    with owned_path(out / "crowdlens" / "mixed-v0"):  # another live export of the same id
+        with pytest.raises(CrowdlensError, match="in use by another crowdlens run"):
+            export_minari(path, out)
+    assert not out.exists()
+    # A full disk fails Minari's write the way a file-size limit does: neither the staging directory nor the
+    # directories made for the dataset stay (an interrupted export unwinds the same way).
+    with file_size_limit(1_000), pytest.raises(OSError):
+        export_minari(path, out)
+    assert not out.exists()
+    assert export_minari(path, out).path == out / "crowdlens" / "mixed-v0"
+    assert sorted(p.name for p in (out / "crowdlens").iterdir()) == ["mixed-v0", "namespace_metadata.json"]
 
 
 def test_d3rlpy_export_round_trips(dataset, tmp_path):

@@ -42,6 +42,7 @@ from crowdlens.config import DEFAULT_OBSERVATION, SimConfig
 from crowdlens.data.loader import EPISODE_FILE_STRIDE, LoadedDataset, PathsLike, load_dataset
 from crowdlens.data.transitions import TransitionArrays
 from crowdlens.errors import CrowdlensError
+from crowdlens.locks import owned_path
 from crowdlens.sim.actions import N_ACTIONS
 from crowdlens.sim.observe import ObservationKind, observation_array
 
@@ -195,62 +196,63 @@ def export_minari(
     check_dataset_id(dataset_id)
     root = Path(out_dir)
     final = root / dataset_id
-    if final.exists():
-        raise CrowdlensError(f"{final}: a Minari dataset with this id exists; remove it or pass --dataset-id")
-    root.mkdir(parents=True, exist_ok=True)
-    spec = env_spec(sim, observation)
-    space = observation_space(sim.n_humans, observation)
-    if episodes.observations[0].shape[1:] != space.shape:
-        raise CrowdlensError(f"observations of shape {episodes.observations[0].shape[1:]} do not fit the env's {space.shape}")
-    buffers = [
-        EpisodeBuffer(
-            id=i,
-            seed=seed,
-            observations=obs,
-            actions=actions,
-            rewards=rewards,
-            terminations=terms,
-            truncations=truncs,
-        )
-        for i, (seed, obs, actions, rewards, terms, truncs) in enumerate(
-            zip(
-                episodes.seeds,
-                episodes.observations,
-                episodes.actions,
-                episodes.rewards,
-                episodes.terminations,
-                episodes.truncations,
-                strict=True,
+    # Held from the check to the rename: no other export of this id replaces it in between. Directories it
+    # created stay only with the dataset in them (an interrupted or failed export leaves none).
+    with owned_path(final):
+        if final.exists():
+            raise CrowdlensError(f"{final}: a Minari dataset with this id exists; remove it or pass --dataset-id")
+        spec = env_spec(sim, observation)
+        space = observation_space(sim.n_humans, observation)
+        if episodes.observations[0].shape[1:] != space.shape:
+            raise CrowdlensError(f"observations of shape {episodes.observations[0].shape[1:]} do not fit the env's {space.shape}")
+        buffers = [
+            EpisodeBuffer(
+                id=i,
+                seed=seed,
+                observations=obs,
+                actions=actions,
+                rewards=rewards,
+                terminations=terms,
+                truncations=truncs,
             )
-        )
-    ]
-    info = loaded.files[0]
-    with tempfile.TemporaryDirectory(prefix=".minari-", dir=root) as tmp:
-        with _minari_root(Path(tmp)), warnings.catch_warnings():
-            # Minari's advice for hub uploads (code permalink, e-mail) does not apply to a local export.
-            warnings.filterwarnings("ignore", message=".*(code_permalink|author_email).*")
-            minari.create_dataset_from_buffers(
-                dataset_id,
-                buffers,
-                env=spec,
-                eval_env=spec,
-                observation_space=space,
-                action_space=spaces.Discrete(N_ACTIONS),
-                requirements=[f"crowdlens=={__version__}", "gymnasium>=1.0"],
-                algorithm_name=f"{info.metadata.get('expert', 'orca')} expert, quantized to 81 actions",
-                author="crowdlens",
-                description=(
-                    f"crowdlens demonstrations exported from {', '.join(f.path.name for f in loaded.files)} "
-                    f"(content sha256 {info.content_sha256[:12]}); observation '{observation}' "
-                    f"({_observation_doc(observation)})"
-                ),
-                data_format="arrow",
+            for i, (seed, obs, actions, rewards, terms, truncs) in enumerate(
+                zip(
+                    episodes.seeds,
+                    episodes.observations,
+                    episodes.actions,
+                    episodes.rewards,
+                    episodes.terminations,
+                    episodes.truncations,
+                    strict=True,
+                )
             )
-        final.parent.mkdir(parents=True, exist_ok=True)
-        namespace_file = Path(tmp) / dataset_id.split("/")[0] / "namespace_metadata.json"
-        if namespace_file.exists() and not (root / dataset_id.split("/")[0] / "namespace_metadata.json").exists():
-            shutil.copy2(namespace_file, root / dataset_id.split("/")[0] / "namespace_metadata.json")
-        os.replace(Path(tmp) / dataset_id, final)
+        ]
+        info = loaded.files[0]
+        with tempfile.TemporaryDirectory(prefix=".minari-", dir=root) as tmp:
+            with _minari_root(Path(tmp)), warnings.catch_warnings():
+                # Minari's advice for hub uploads (code permalink, e-mail) does not apply to a local export.
+                warnings.filterwarnings("ignore", message=".*(code_permalink|author_email).*")
+                minari.create_dataset_from_buffers(
+                    dataset_id,
+                    buffers,
+                    env=spec,
+                    eval_env=spec,
+                    observation_space=space,
+                    action_space=spaces.Discrete(N_ACTIONS),
+                    requirements=[f"crowdlens=={__version__}", "gymnasium>=1.0"],
+                    algorithm_name=f"{info.metadata.get('expert', 'orca')} expert, quantized to 81 actions",
+                    author="crowdlens",
+                    description=(
+                        f"crowdlens demonstrations exported from {', '.join(f.path.name for f in loaded.files)} "
+                        f"(content sha256 {info.content_sha256[:12]}); observation '{observation}' "
+                        f"({_observation_doc(observation)})"
+                    ),
+                    data_format="arrow",
+                )
+            namespace_file = Path(tmp) / dataset_id.split("/")[0] / "namespace_metadata.json"
+            if namespace_file.exists() and not (root / dataset_id.split("/")[0] / "namespace_metadata.json").exists():
+                shutil.copy2(namespace_file, root / dataset_id.split("/")[0] / "namespace_metadata.json")
+            os.replace(Path(tmp) / dataset_id, final)
     return ExportReport("minari", final, dataset_id, len(buffers), len(loaded.transitions), observation, space.shape, spec.id)
 
 
@@ -304,7 +306,6 @@ def export_d3rlpy(paths: PathsLike, out_dir: str | os.PathLike[str], *, observat
     from d3rlpy import ActionSpace
     from d3rlpy.dataset import MDPDataset
 
-    from crowdlens.locks import owned_path
     from crowdlens.provenance import atomic_path
 
     loaded = load_dataset(paths)
