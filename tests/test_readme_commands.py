@@ -6,6 +6,7 @@ from __future__ import annotations
 import itertools
 import re
 from pathlib import Path
+from typing import Any
 
 import typer
 
@@ -33,7 +34,7 @@ def _command_rows() -> list[tuple[list[str], str]]:
 def _command(path: list[str]):
     command = typer.main.get_command(app)
     for name in path:
-        command = command.commands[name]  # type: ignore[attr-defined]
+        command = command.commands[name]
     return command
 
 
@@ -63,3 +64,27 @@ def test_a_value_the_readme_shows_beside_an_option_is_its_default():
             assert shown == value or shown.startswith(f"{value} "), (path, option, value, shown)  # "1 locally; with …"
             checked += 1
     assert checked >= 20
+
+
+def test_the_python_example_runs_and_matches_evaluate(tmp_path, capsys):
+    # The README's "In Python" block as a user would paste it, then the same episodes through `crowdlens evaluate`.
+    import polars as pl
+
+    from crowdlens.shipped import shipped_dir
+
+    block = README.read_text().split("### In Python", 1)[1].split("```python\n", 1)[1].split("```", 1)[0]
+    namespace: dict[str, Any] = {}
+    exec(compile(block, "README.md", "exec"), namespace)  # noqa: S102 - the project's own README
+    records = namespace["records"]
+    outcomes = [record.outcome for record in records]
+    assert capsys.readouterr().out.startswith(str(outcomes))
+    models = shipped_dir()
+    args = ["evaluate", "--method", "cql-ldm", "--k", "-0.5", "--humans", "6", "--episodes", "10", "--seed", "100000"]
+    args += ["--policy", str(models / "policy.safetensors"), "--ldm", str(models / "ldm.safetensors"), "--record", "none"]
+    from typer.testing import CliRunner
+
+    result = CliRunner().invoke(app, [*args, "--out", str(tmp_path / "run")])
+    assert result.exit_code == 0, result.output
+    episodes = pl.read_parquet(tmp_path / "run" / "episodes.parquet")
+    assert episodes["outcome"].cast(pl.String).to_list() == outcomes
+    assert episodes["steps"].to_list() == [record.length for record in records]
