@@ -194,6 +194,33 @@ def export_minari(
     episodes = split_episodes(loaded.transitions, observation)
     dataset_id = dataset_id or default_dataset_id(loaded)
     check_dataset_id(dataset_id)
+    spec = env_spec(sim, observation)
+    space = observation_space(sim.n_humans, observation)
+    if episodes.observations[0].shape[1:] != space.shape:
+        raise CrowdlensError(f"observations of shape {episodes.observations[0].shape[1:]} do not fit the env's {space.shape}")
+    buffers = [
+        EpisodeBuffer(
+            id=i,
+            seed=seed,
+            observations=obs,
+            actions=actions,
+            rewards=rewards,
+            terminations=terms,
+            truncations=truncs,
+        )
+        for i, (seed, obs, actions, rewards, terms, truncs) in enumerate(
+            zip(
+                episodes.seeds,
+                episodes.observations,
+                episodes.actions,
+                episodes.rewards,
+                episodes.terminations,
+                episodes.truncations,
+                strict=True,
+            )
+        )
+    ]
+    info = loaded.files[0]
     root = Path(out_dir)
     final = root / dataset_id
     # Held from the check to the rename: no other export of this id replaces it in between. Directories it
@@ -201,33 +228,6 @@ def export_minari(
     with owned_path(final):
         if final.exists():
             raise CrowdlensError(f"{final}: a Minari dataset with this id exists; remove it or pass --dataset-id")
-        spec = env_spec(sim, observation)
-        space = observation_space(sim.n_humans, observation)
-        if episodes.observations[0].shape[1:] != space.shape:
-            raise CrowdlensError(f"observations of shape {episodes.observations[0].shape[1:]} do not fit the env's {space.shape}")
-        buffers = [
-            EpisodeBuffer(
-                id=i,
-                seed=seed,
-                observations=obs,
-                actions=actions,
-                rewards=rewards,
-                terminations=terms,
-                truncations=truncs,
-            )
-            for i, (seed, obs, actions, rewards, terms, truncs) in enumerate(
-                zip(
-                    episodes.seeds,
-                    episodes.observations,
-                    episodes.actions,
-                    episodes.rewards,
-                    episodes.terminations,
-                    episodes.truncations,
-                    strict=True,
-                )
-            )
-        ]
-        info = loaded.files[0]
         with tempfile.TemporaryDirectory(prefix=".minari-", dir=root) as tmp:
             with _minari_root(Path(tmp)), warnings.catch_warnings():
                 # Minari's advice for hub uploads (code permalink, e-mail) does not apply to a local export.
