@@ -2,16 +2,20 @@
 
 from __future__ import annotations
 
+import json
+import subprocess
 import sys
 
 import numpy as np
 import polars as pl
 import pytest
 
+from crowdlens import __version__
 from crowdlens.config import EvalConfig, SimConfig
 from crowdlens.errors import CrowdlensError
 from crowdlens.eval.methods import CheckpointPaths, Force
 from crowdlens.experiments.evaluate import evaluate
+from crowdlens.provenance import file_sha256
 from crowdlens.viz.rerun_log import read_episode_scene
 from crowdlens.viz.video import render_episode
 
@@ -33,6 +37,10 @@ def test_gif_has_one_frame_per_state(run, tmp_path):
     with Image.open(report.path) as gif:
         assert gif.n_frames == steps + 1 == report.frames
         assert gif.size == (480, 480) and gif.info["duration"] == 250  # ms per frame: real time at dt = 0.25 s
+        provenance = json.loads(gif.info["comment"])
+    recording = f"force-s{seed}.rrd"
+    assert provenance["inputs"] == {recording: file_sha256(run / "recordings" / recording)}
+    assert (provenance["crowdlens_version"], provenance["episode_seed"], provenance["run_id"]) == (__version__, seed, "force")
     scene = read_episode_scene(run / f"recordings/force-s{seed}.rrd")
     assert scene.positions.shape == (steps + 1, 4, 2) and scene.goals.shape == (4, 2) and scene.dt == 0.25
 
@@ -45,6 +53,15 @@ def test_mp4_is_h264_and_holds_every_frame(run, tmp_path):
     frames = [np.frombuffer(f, dtype=np.uint8) for f in reader]
     assert meta["codec"] == "h264" and meta["size"] == (480, 480) and meta["fps"] == 4
     assert len(frames) == report.frames
+    # the provenance in the container's metadata, as ffmpeg itself reads it back
+    dump = subprocess.run(
+        [imageio_ffmpeg.get_ffmpeg_exe(), "-v", "error", "-i", str(report.path), "-f", "ffmetadata", "-"],
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout
+    comment = next(line.removeprefix("comment=") for line in dump.splitlines() if line.startswith("comment="))
+    assert json.loads(comment)["inputs"] == {"force-s100000.rrd": file_sha256(run / "recordings/force-s100000.rrd")}
 
 
 def test_refusals_name_the_problem(run, tmp_path, monkeypatch):

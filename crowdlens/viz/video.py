@@ -10,6 +10,7 @@ binary).
 
 from __future__ import annotations
 
+import json
 import os
 import time
 from collections.abc import Sequence
@@ -21,9 +22,10 @@ import numpy as np
 import polars as pl
 from numpy.typing import NDArray
 
+from crowdlens import __version__
 from crowdlens.errors import CrowdlensError
 from crowdlens.locks import owned_path
-from crowdlens.provenance import atomic_path
+from crowdlens.provenance import atomic_path, file_sha256
 from crowdlens.viz.frames import HALF_EXTENT_M, SCENE_COLORS, FrameRenderer, SceneFrame
 from crowdlens.viz.rerun_log import EpisodeScene, read_episode_scene
 
@@ -77,13 +79,14 @@ def _video_suffix(path: Path) -> str:
     return suffix
 
 
-def write_video(frames: Sequence[NDArray[np.uint8]], path: str | Path, fps: float) -> Path:
+def write_video(frames: Sequence[NDArray[np.uint8]], path: str | Path, fps: float, *, comment: str = "") -> Path:
     """Write (H, W, 3) uint8 frames as a GIF (Pillow) or an MP4 (H.264, yuv420p; extra crowdlens[video]), atomically.
 
     Args:
         frames: the frames, all of one size.
         path: the video file; its suffix picks the format.
         fps: frames per second.
+        comment: text stored in the file (the GIF comment; the MP4's ``comment`` metadata), e.g. its provenance.
 
     Raises:
         CrowdlensError: an unknown suffix, or MP4 without the extra installed.
@@ -99,7 +102,13 @@ def write_video(frames: Sequence[NDArray[np.uint8]], path: str | Path, fps: floa
             # The temporary file has no .mp4 suffix, so the container is named; yuv420p is the pixel
             # format every player decodes (it needs even sizes, see frames.FRAME_PIXELS).
             writer = imageio_ffmpeg.write_frames(
-                str(tmp), (width, height), fps=fps, codec="libx264", pix_fmt_out="yuv420p", output_params=["-f", "mp4"], macro_block_size=16
+                str(tmp),
+                (width, height),
+                fps=fps,
+                codec="libx264",
+                pix_fmt_out="yuv420p",
+                output_params=["-f", "mp4", "-metadata", f"comment={comment}"],
+                macro_block_size=16,
             )
             writer.send(None)  # start ffmpeg
             for frame in frames:
@@ -109,7 +118,9 @@ def write_video(frames: Sequence[NDArray[np.uint8]], path: str | Path, fps: floa
     images = _gif_frames(frames)
     with atomic_path(final) as tmp:
         # GIF frame durations are in ms (stored as centiseconds); loop=0 repeats forever.
-        images[0].save(tmp, format="GIF", save_all=True, append_images=images[1:], duration=round(1000 / fps), loop=0)
+        images[0].save(
+            tmp, format="GIF", save_all=True, append_images=images[1:], duration=round(1000 / fps), loop=0, comment=comment.encode()
+        )
     return final
 
 
@@ -169,6 +180,17 @@ def _check_target(path: Path, *, overwrite: bool) -> None:
         raise CrowdlensError(f"{path} exists; pass --overwrite to replace it, or choose another --out")
 
 
+def video_provenance(recording: Path, episode_seed: int, properties: dict[str, Any]) -> dict[str, Any]:
+    """What a video records of where it came from: the crowdlens version, the episode, and the recording's name and sha256."""
+    return {
+        "kind": "video",
+        "crowdlens_version": __version__,
+        "episode_seed": episode_seed,
+        **{key: properties.get(key) for key in ("run_id", "method", "scenario", "outcome")},
+        "inputs": {recording.name: file_sha256(recording)},
+    }
+
+
 def render_episode(run_dir: str | Path, episode_seed: int, out: str | Path, *, overwrite: bool = False) -> VideoReport:
     """Write a video of one recorded episode of an evaluation run (see the module docstring).
 
@@ -195,5 +217,5 @@ def render_episode(run_dir: str | Path, episode_seed: int, out: str | Path, *, o
         label = f"{props.get('method', '')} {props.get('scenario', '')} s{episode_seed} ({props.get('outcome', '')})  "
         frames = scene_frames(scene, label=label)
         fps = 1.0 / scene.dt
-        final = write_video(frames, target, fps)
+        final = write_video(frames, target, fps, comment=json.dumps(video_provenance(path, episode_seed, props), sort_keys=True))
     return VideoReport(path=final, episode_seed=episode_seed, frames=len(frames), fps=fps, seconds=time.perf_counter() - start)
