@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import itertools
 import re
+import shlex
 from pathlib import Path
 from typing import Any
 
@@ -88,3 +89,31 @@ def test_the_python_example_runs_and_matches_evaluate(tmp_path, capsys):
     episodes = pl.read_parquet(tmp_path / "run" / "episodes.parquet")
     assert episodes["outcome"].cast(pl.String).to_list() == outcomes
     assert episodes["steps"].to_list() == [record.length for record in records]
+
+
+def test_every_crowdlens_command_in_the_docs_names_options_that_exist():
+    # The command lines of the READMEs' shell blocks and inline code, and of the committed report's provenance
+    # (the command table's usage cells are checked above)
+    root = README.parent
+    lines = []
+    for doc in ("README.md", "datasets/README.md", "benchmarks/README.md", "reports/paper/README.md"):
+        text = (root / doc).read_text()
+        blocks = [block.replace("\\\n", " ") for block in re.findall(r"```bash\n(.*?)```", text, re.S)]
+        lines += [line.split("#")[0][line.index("crowdlens ") :] for block in blocks for line in block.splitlines() if "crowdlens " in line]
+        lines += [
+            inline for row in text.splitlines() if not row.startswith("| `crowdlens ") for inline in re.findall(r"`(crowdlens [^`]+)`", row)
+        ]
+    checked = 0
+    for line in lines:
+        words = shlex.split(line)
+        command, path = typer.main.get_command(app), []
+        while words[1 + len(path) :] and words[1 + len(path)] in getattr(command, "commands", {}):
+            name = words[1 + len(path)]
+            command, path = command.commands[name], [*path, name]
+        if not path:
+            continue
+        names = {name for param in command.params for name in (*param.opts, *param.secondary_opts)} | {"--help"}
+        used = {word.split("=")[0] for word in words if word.startswith("--")}
+        assert used <= names, (line, used - names)
+        checked += 1
+    assert checked >= 50
