@@ -3,6 +3,7 @@ default that option's --help shows (both read from the configs; the README resta
 
 from __future__ import annotations
 
+import functools
 import itertools
 import re
 import shlex
@@ -32,8 +33,13 @@ def _command_rows() -> list[tuple[list[str], str]]:
     return rows
 
 
+@functools.cache
+def _group():
+    return typer.main.get_command(app)
+
+
 def _command(path: list[str]):
-    command = typer.main.get_command(app)
+    command = _group()
     for name in path:
         command = command.commands[name]
     return command
@@ -103,10 +109,10 @@ def test_every_crowdlens_command_in_the_docs_names_options_that_exist():
         lines += [
             inline for row in text.splitlines() if not row.startswith("| `crowdlens ") for inline in re.findall(r"`(crowdlens [^`]+)`", row)
         ]
-    checked = 0
+    checked, group = 0, _group()
     for line in lines:
         words = shlex.split(line)
-        command, path = typer.main.get_command(app), []
+        command, path = group, []
         while words[1 + len(path) :] and words[1 + len(path)] in getattr(command, "commands", {}):
             name = words[1 + len(path)]
             command, path = command.commands[name], [*path, name]
