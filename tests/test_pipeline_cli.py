@@ -51,6 +51,24 @@ def test_quickstart_produces_report_tables_and_readable_recordings(quick):
             assert rec.application_id == "crowdlens" and rec.steps.height > 0
 
 
+def test_the_quickstart_on_ray_evaluates_like_the_local_one(quick, tmp_path):
+    """The tiny protocol with every training and cell a task of a Ray instance the run starts (``reproduce --backend
+    ray`` without ``--address``): the tables of the local run, whose process and worker processes did the same work."""
+    pytest.importorskip("ray")
+    from crowdlens.config import Backend, quickstart_config
+    from crowdlens.experiments.pipeline import Pipeline
+
+    on_ray = tmp_path / "ray"
+    Pipeline(quickstart_config(tiny=True), on_ray).run(backend=Backend(kind="ray", workers=2), report=False)
+    cells = sorted(d.name for d in (quick / "eval").iterdir() if d.is_dir())
+    assert cells == sorted(d.name for d in (on_ray / "eval").iterdir() if d.is_dir())
+    assert any(name.startswith("sarl-cql-ldm") for name in cells)
+    timing = ("decision_ms_mean", "decision_ms_p95")  # per-episode latencies
+    for name in cells:
+        local, remote = (pl.read_parquet(root / "eval" / name / "episodes.parquet").drop(timing) for root in (quick, on_ray))
+        assert local.equals(remote), name
+
+
 def test_learned_cells_are_averaged_over_the_training_seeds(quick):
     numbers = json.loads((quick / "report" / "numbers.json").read_text())
     ours = numbers["table1"]["Att-CQL"]["ours"]

@@ -1,4 +1,5 @@
-"""The Ray backend on a real local Ray instance: the local tables (sweep and pipeline), resume across backends, one-line errors."""
+"""The Ray backend on a real local Ray instance: the local tables (sweep; the pipeline's are in test_pipeline_cli.py), resume across
+backends, one-line errors."""
 
 from __future__ import annotations
 
@@ -16,11 +17,10 @@ from fakes import console, cores_probe, probed_cores
 from typer.testing import CliRunner
 
 from crowdlens.cli import app
-from crowdlens.config import Backend, EvalConfig, quickstart_config
+from crowdlens.config import EvalConfig
 from crowdlens.errors import CrowdlensError
 from crowdlens.eval.methods import CheckpointPaths, method_spec
 from crowdlens.experiments.evaluate import EvaluateJob
-from crowdlens.experiments.pipeline import Pipeline
 from crowdlens.experiments.tasks import Task, TaskEvent, run_tasks
 
 ray = pytest.importorskip("ray")
@@ -116,20 +116,6 @@ def test_a_killed_sweep_resumes_on_the_other_backend(ray_instance, local_sweep, 
     assert {name: (out / name / "episodes.parquet").stat().st_mtime_ns for name in before} == before  # skipped, not redone
     assert not leftover.exists()
     _assert_same(local_sweep, out)
-
-
-def test_the_pipeline_on_ray_trains_the_models_that_evaluate_like_the_local_ones(ray_instance, tmp_path):
-    """``reproduce --backend ray`` on a tiny protocol: trainings and cells as Ray tasks, the local backend's tables."""
-    tables = {}
-    for kind in ("local", "ray"):
-        root = tmp_path / kind
-        Pipeline(quickstart_config(tiny=True), root).run(backend=Backend(kind=kind, workers=2), report=False)
-        tables[kind] = {
-            d.name: pl.read_parquet(d / "episodes.parquet").drop(TIMING) for d in sorted((root / "eval").iterdir()) if d.is_dir()
-        }
-    assert list(tables["local"]) == list(tables["ray"]) and any(name.startswith("sarl-cql-ldm") for name in tables["ray"])
-    for name, frame in tables["local"].items():
-        assert frame.equals(tables["ray"][name]), name
 
 
 def test_ray_tasks_run_after_their_dependencies_and_report_progress(ray_instance, tmp_path):
