@@ -35,6 +35,7 @@ FAULT_TESTS = frozenset(
         "test_failed_write_leaves_no_file",
         "test_refusals_name_the_problem",
         "test_small_and_bad_inputs",
+        "test_a_minari_export_holds_its_dataset_and_a_failed_one_leaves_no_directory",
     }
 )
 
