@@ -265,10 +265,14 @@ def compare_best(ldm: SweepPoint | None, esm: SweepPoint | None) -> str:
     return "tie" if ldm.ours.rt == esm.ours.rt else "ldm" if ldm.ours.rt < esm.ours.rt else "esm"
 
 
+def _both_ran(t: Tradeoff) -> bool:
+    """Whether both detectors' sweeps have a cell run: the paper's claims compare the two."""
+    return _ran(t.ldm) and _ran(t.esm)
+
+
 def tradeoff_verdict(t: Tradeoff, cr_level: float) -> str:
-    """:func:`compare_best` of the two detectors' best RT below ``cr_level``; ``not run`` when a detector's sweep has
-    no cell run, as the paper's claim compares the two."""
-    if not (_ran(t.ldm) and _ran(t.esm)):
+    """:func:`compare_best` of the two detectors' best RT below ``cr_level``; ``not run`` unless :func:`_both_ran`."""
+    if not _both_ran(t):
         return "not run"
     return compare_best(best_rt_below(t.ldm, cr_level), best_rt_below(t.esm, cr_level))
 
@@ -294,7 +298,7 @@ def tradeoff_findings(t: Tradeoff, cr_level: float = paper.TRADEOFF_CR_LEVEL) ->
     ]
     if t.humans == 4:
         ldm_hi, esm_hi = best_rt_at_or_above(t.ldm, cr_level), best_rt_at_or_above(t.esm, cr_level)
-        verdict = compare_best(ldm_hi, esm_hi) if _ran(t.ldm) and _ran(t.esm) else "not run"
+        verdict = compare_best(ldm_hi, esm_hi) if _both_ran(t) else "not run"
         text = {
             "esm": "the ensemble is faster: agrees with the paper",
             "esm only": "only the ensemble has such points",
