@@ -303,21 +303,12 @@ def _on_interrupt(handle: Callable[[], NoReturn]) -> Iterator[None]:
         handle()  # outside the except block: the interrupt is not chained to what it raises
 
 
-def _resumable(kept: str) -> contextlib.AbstractContextManager[None]:
-    """Ctrl-C or SIGTERM in a long resumable run: one line saying what was kept and how to go on, exit 130."""
+def _interrupted_says(what: str) -> contextlib.AbstractContextManager[None]:
+    """Ctrl-C or SIGTERM: one line saying ``what`` (what a resumable run kept and how to go on; that a write left
+    nothing), exit 130."""
 
     def stop() -> NoReturn:
-        typer.echo(f"crowdlens: interrupted; {kept}", err=True)
-        raise typer.Exit(130)
-
-    return _on_interrupt(stop)
-
-
-def _interrupted_write(path: Any) -> contextlib.AbstractContextManager[None]:
-    """Ctrl-C or SIGTERM while writing ``path``: the atomic writer drops its temporary; one line saying so, exit 130."""
-
-    def stop() -> NoReturn:
-        typer.echo(f"crowdlens: interrupted; nothing written to {path}", err=True)
+        typer.echo(f"crowdlens: interrupted; {what}", err=True)
         raise typer.Exit(130)
 
     return _on_interrupt(stop)
@@ -373,7 +364,7 @@ def generate(
     path = out if out is not None else default_output_path(cfg)
     label = f"generate {cfg.sim.scenario} × {cfg.sim.n_humans} humans ({cfg.expert})"
     try:
-        with _interrupted_write(path), progress_bar(label, cfg.episodes) as advance:
+        with _interrupted_says(f"nothing written to {path}"), progress_bar(label, cfg.episodes) as advance:
             report = generate_dataset(
                 path,
                 cfg,
@@ -739,7 +730,7 @@ def sweep(
     base = _eval_config(_sim(preset, None, None, robot_visible, human_quantization), episodes, seed, record, steps, False, ct_samples)
     cells = grid(base, methods=specs, scenarios=scenario_list, humans=human_list, calibrations=calibrated)
     with (
-        _resumable(f"the finished cells in {out} are kept: rerun the same command to continue"),
+        _interrupted_says(f"the finished cells in {out} are kept: rerun the same command to continue"),
         progress_bar("sweep", len(cells)) as advance,
     ):
         run_sweep(
@@ -992,7 +983,7 @@ def _train_seeds(
         override(settings, {field: seed})  # checked as --seed is (range, ensemble size)
     cfg = override(hyperparameters, parse_assignments(type(hyperparameters), sets or []))
     with (
-        _resumable(f"the finished trainings in {out} are kept: rerun the same command to continue"),
+        _interrupted_says(f"the finished trainings in {out} are kept: rerun the same command to continue"),
         progress_bar(f"train {kind} × {len(seeds)} seeds", len(seeds)) as advance,
     ):
         checkpoints = train_seeds(
@@ -1072,7 +1063,7 @@ def _train(
 
         extras["sinks"] = [TensorBoardSink(tensorboard)]
     resumable = f"the last resumable state in {out} is kept: rerun the same command with --resume to continue"
-    with owned_directory(out), _resumable(resumable):
+    with owned_directory(out), _interrupted_says(resumable):
         # Again under the lock: a training that finished into --out since the first check is not replaced.
         claim_out_dir(out, resume=resume, overwrite=overwrite, ignore={LOCK_NAME})
         result = run(cfg, data.transitions, extras)
@@ -1345,7 +1336,10 @@ def quickstart(
     cfg = quickstart_config(tiny=tiny)
     root = RUN_DIRECTORIES[cfg.protocol] if out is None else out
     pipeline = Pipeline(cfg, root)
-    with _resumable(f"the finished stages in {root} are kept: rerun the same command to continue"), _task_display("quickstart") as on_event:
+    with (
+        _interrupted_says(f"the finished stages in {root} are kept: rerun the same command to continue"),
+        _task_display("quickstart") as on_event,
+    ):
         readme = pipeline.run(on_event=on_event)
     _closing_lines(pipeline.root, readme, json_output)
 
@@ -1375,7 +1369,10 @@ def reproduce(
     root = RUN_DIRECTORIES[cfg.protocol] if out is None else out
     pipeline = Pipeline(cfg, root)
     chosen = _backend(backend, address)
-    with _resumable(f"the finished stages in {root} are kept: rerun the same command to continue"), _task_display("reproduce") as on_event:
+    with (
+        _interrupted_says(f"the finished stages in {root} are kept: rerun the same command to continue"),
+        _task_display("reproduce") as on_event,
+    ):
         readme = pipeline.run(on_event=on_event, backend=chosen)
     _closing_lines(pipeline.root, readme, json_output)
 
